@@ -1,0 +1,27 @@
+# Every target creates the virtual environment first if it is missing.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.icadapt-installed
+EXTRAS ?= test,ray,libero
+export MUJOCO_GL ?= egl
+export OMP_NUM_THREADS ?= 2
+
+.PHONY: install test bench demo clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[$(EXTRAS)]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_policy.py
+	$(PY) benchmarks/bench_eval.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

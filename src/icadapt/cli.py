@@ -1,0 +1,100 @@
+"""The `icadapt` command line, generated from each command's config dataclass.
+
+Every field of a command's frozen config dataclass becomes a flag
+(``--field-name``; booleans get ``--x/--no-x``; ``metadata={"positional": True}``
+makes a positional argument) with the field's ``metadata["help"]``. Bad input
+exits with status 2 and a message that names the flag or file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+Command = tuple[type, Callable[[Any], Any], str]
+
+
+def _base_type(annotation: Any) -> Any:
+    """``int | None`` -> ``int``; other annotations unchanged."""
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return annotation
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, config_cls: type) -> None:
+    """Add one argument per field of ``config_cls``."""
+    hints = typing.get_type_hints(config_cls)
+    for f in dataclasses.fields(config_cls):
+        kind = _base_type(hints[f.name])
+        has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        default = f.default if f.default is not dataclasses.MISSING else None
+        help_text = f.metadata.get("help", "")
+        if has_default and kind is not bool:
+            help_text += f" (default: {default})"
+        if f.metadata.get("positional"):
+            parser.add_argument(f.name, type=kind, help=help_text, metavar=f.name.upper())
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if kind is bool:
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+        elif typing.get_origin(kind) is tuple:
+            item = typing.get_args(kind)[0]
+            parser.add_argument(flag, dest=f.name, type=item, nargs="+", default=default, required=not has_default, help=help_text)
+        else:
+            parser.add_argument(flag, dest=f.name, type=kind, default=default, required=not has_default, help=help_text)
+
+
+def config_from_args(config_cls: type, args: argparse.Namespace) -> Any:
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls)}
+    for f in dataclasses.fields(config_cls):
+        if isinstance(values[f.name], list):
+            values[f.name] = tuple(values[f.name])
+    return config_cls(**values)
+
+
+def _collect(cfg: Any) -> None:
+    from icadapt.data.collect import collect
+
+    print(collect(cfg))
+
+
+def _commands() -> dict[str, Command]:
+    from icadapt.data.collect import CollectConfig
+
+    return {
+        "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
+    }
+
+
+def build_parser(commands: dict[str, Command]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="icadapt", description="In-context adaptation for imitation-learned robot policies.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (config_cls, _, help_text) in commands.items():
+        add_config_arguments(sub.add_parser(name, help=help_text, description=help_text), config_cls)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    commands = _commands()
+    parser = build_parser(commands)
+    args = parser.parse_args(argv)
+    config_cls, run, _ = commands[args.command]
+    try:
+        cfg = config_from_args(config_cls, args)
+        run(cfg)
+    except (ValueError, OSError, KeyError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"icadapt {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

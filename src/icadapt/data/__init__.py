@@ -1,0 +1,1 @@
+"""Demonstration data: the HDF5 episode store, expert collection and training windows."""

@@ -1,0 +1,342 @@
+"""Paper-style figures with the plotted numbers beside them.
+
+``plot_success_curves`` draws success rate against a constant perturbation eps (the
+paper's Fig. 3, and Fig. 4 when several curves overlay): 95 % Wilson bands, solid lines
+inside each curve's training range and bold dashed lines outside it, the training range
+shaded, and each curve's relative extrapolation distance (see ``icadapt.metrics``)
+written on the axes with its 50 %-of-in-distribution level dotted.
+``plot_schedule_bars`` draws success under time-varying dynamics schedules as grouped
+bars with Wilson error bars.
+
+Every figure is written as ``<stem>.png`` plus ``<stem>.csv`` holding its numbers, each
+through a temporary file renamed into place, so a reader never sees half a file.
+Figures are rendered with matplotlib's Agg canvas directly (no pyplot), which leaves the
+process-wide backend and rcParams untouched.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import operator
+import os
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
+from icadapt.metrics import REDResult, in_distribution_mean, relative_extrapolation_distance, wilson_interval
+
+_DPI = 120
+# Same tolerance as metrics' in-distribution test, so the solid part of a curve is
+# exactly the cells that S_in averages.
+_IN_DIST_TOL = 1e-9
+_CURVE_CSV_HEADER = ("label", "eps", "successes", "episodes", "rate", "ci_low", "ci_high")
+_BARS_CSV_HEADER = ("policy", "schedule", "successes", "episodes", "rate", "ci_low", "ci_high")
+
+
+def _cell(successes: Any, episodes: Any, where: str) -> tuple[int, int]:
+    """Validate one plotted cell's counts (via ``wilson_interval``) and return them as ints."""
+    try:
+        wilson_interval(successes, episodes)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"{where}: {err}") from None
+    if episodes == 0:
+        raise ValueError(f"{where}: episodes must be > 0 for a plotted cell, got 0")
+    return operator.index(successes), operator.index(episodes)
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One policy's success counts over a grid of constant perturbations eps.
+
+    ``delta`` is the half-width of the policy's training range ``U[-delta, delta]``;
+    ``None`` for a policy without one (e.g. a scripted expert), which is then drawn solid
+    throughout and gets no RED.
+    """
+
+    label: str
+    eps: tuple[float, ...]
+    successes: tuple[int, ...]
+    episodes: tuple[int, ...]
+    delta: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.label, str) or not self.label:
+            raise ValueError(f"Curve.label must be a non-empty string, got {self.label!r}")
+        where = f"Curve {self.label!r}"
+        eps = tuple(float(e) for e in self.eps)
+        if not (len(eps) == len(self.successes) == len(self.episodes)):
+            raise ValueError(
+                f"{where}: eps, successes and episodes must have the same length, "
+                f"got {len(eps)}, {len(self.successes)} and {len(self.episodes)}"
+            )
+        if not eps:
+            raise ValueError(f"{where}: eps is empty; a curve needs at least one grid cell")
+        if not all(math.isfinite(e) for e in eps):
+            raise ValueError(f"{where}: eps must be finite, got {list(eps)}")
+        if len(set(eps)) != len(eps):
+            raise ValueError(f"{where}: eps has duplicate grid values; pool the episodes of each cell first")
+        cells = [_cell(s, n, f"{where} at eps={e:g}") for e, s, n in zip(eps, self.successes, self.episodes)]
+        successes = tuple(c[0] for c in cells)
+        episodes = tuple(c[1] for c in cells)
+        if self.delta is not None:
+            delta = float(self.delta)
+            if not (math.isfinite(delta) and delta > 0):
+                raise ValueError(f"{where}: delta must be a positive finite number or None, got {self.delta!r}")
+            object.__setattr__(self, "delta", delta)
+        # Accept any sequences (lists, numpy arrays) but store hashable, immutable tuples.
+        object.__setattr__(self, "eps", eps)
+        object.__setattr__(self, "successes", successes)
+        object.__setattr__(self, "episodes", episodes)
+
+
+def _png_path(out_png: str | Path) -> Path:
+    path = Path(out_png)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"out_png must be a path ending in .png (the CSV goes beside it), got {str(path)!r}")
+    return path
+
+
+def _colours(n: int) -> list[Any]:
+    if n <= 10:
+        return list(matplotlib.colormaps["tab10"].colors[:n])
+    return list(matplotlib.colormaps["turbo"](np.linspace(0.05, 0.95, n)))
+
+
+def _temp_beside(path: Path) -> Path:
+    # Same directory, so the final os.replace is a rename within one file system. A fresh
+    # name opened normally (not mkstemp) keeps the user's umask permissions on the result.
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+
+
+def _publish(fig: Figure, png: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> Path:
+    png.parent.mkdir(parents=True, exist_ok=True)
+    csv_path = png.with_suffix(".csv")
+    temps: list[Path] = []
+    try:
+        tmp_csv = _temp_beside(csv_path)
+        temps.append(tmp_csv)
+        with tmp_csv.open("x", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            writer.writerow(header)
+            writer.writerows(rows)
+        tmp_png = _temp_beside(png)
+        temps.append(tmp_png)
+        fig.savefig(tmp_png, format="png", dpi=_DPI)
+        os.replace(tmp_csv, csv_path)
+        os.replace(tmp_png, png)
+    finally:
+        for t in temps:
+            t.unlink(missing_ok=True)
+    return png
+
+
+def _red_side_text(red: float, lower_bound: bool) -> str:
+    return f"{'≥' if lower_bound else ''}{100 * red:.0f}%"
+
+
+def _red_text(res: REDResult) -> str:
+    """``RED <negative side> / <positive side>``, with ``≥`` on a lower-bound side."""
+    neg = _red_side_text(res.negative.red, res.negative.lower_bound)
+    pos = _red_side_text(res.positive.red, res.positive.lower_bound)
+    return f"RED {neg} / {pos}"
+
+
+def _draw_curve(ax: Axes, curve: Curve, e: np.ndarray, pct: np.ndarray, colour: Any, legend: str) -> None:
+    solid = {"color": colour, "linestyle": "-", "linewidth": 1.5, "marker": "o", "markersize": 3.5}
+    dashed = {"color": colour, "linestyle": "--", "linewidth": 2.6, "marker": "o", "markersize": 3.5}
+    if curve.delta is None:
+        ax.plot(e, pct, label=legend, **solid)
+        return
+    inside = np.flatnonzero(np.abs(e) <= curve.delta + _IN_DIST_TOL)
+    if inside.size == 0:
+        ax.plot(e, pct, label=legend, **dashed)
+        return
+    # The in-distribution cells of a sorted grid are contiguous; each o.o.d. side is a
+    # dashed segment that starts at the outermost in-distribution cell so the line is unbroken.
+    first, last = int(inside[0]), int(inside[-1])
+    ax.plot(e[first : last + 1], pct[first : last + 1], label=legend, **solid)
+    if first > 0:
+        ax.plot(e[: first + 1], pct[: first + 1], **dashed)
+    if last < e.size - 1:
+        ax.plot(e[last:], pct[last:], **dashed)
+
+
+def _annotate_red(ax: Axes, label: str, delta: float, e: np.ndarray, rate: np.ndarray, colour: Any) -> str:
+    """Draw the curve's 50 % level and crossings; return its RED text for the legend."""
+    try:
+        s_in = in_distribution_mean(e, rate, delta)
+    except ValueError as err:
+        raise ValueError(f"Curve {label!r}: {err}") from None
+    if s_in == 0.0:
+        # A policy that fails everywhere in distribution is a legitimate result to plot.
+        return "RED n/a (0% in distribution)"
+    res = relative_extrapolation_distance(e, rate, delta)
+    ax.axhline(100 * res.threshold, color=colour, linestyle=":", linewidth=1.0)
+    for side, sign in ((res.negative, -1.0), (res.positive, 1.0)):
+        if side.lower_bound:
+            continue
+        # The paper writes each side's RED beside the point where success halves; outward
+        # and above the marker is where a falling curve leaves room.
+        ax.plot([sign * side.eps50], [100 * res.threshold], marker="x", color=colour, markersize=7, mew=2)
+        ax.annotate(
+            _red_side_text(side.red, False), (sign * side.eps50, 100 * res.threshold),
+            xytext=(5 * sign, 4), textcoords="offset points", ha="left" if sign > 0 else "right",
+            color=colour, fontsize=8, fontweight="bold",
+        )
+    return _red_text(res)
+
+
+def plot_success_curves(
+    curves: Sequence[Curve],
+    out_png: str | Path,
+    *,
+    title: str = "",
+    xlabel: str = "perturbation eps",
+    shade_delta: float | None = None,
+) -> Path:
+    """Success (%) vs eps for one or more curves; writes ``out_png`` and a CSV beside it.
+
+    The shaded training range is ``±shade_delta``, or ``±curves[0].delta`` when not given
+    (none if both are None). Returns the PNG path.
+    """
+    curves = list(curves)
+    if not curves:
+        raise ValueError("curves is empty: plot_success_curves needs at least one Curve")
+    for c in curves:
+        if not isinstance(c, Curve):
+            raise TypeError(f"curves must hold Curve objects, got {type(c).__name__}")
+    labels = [c.label for c in curves]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"curve labels must be unique (they key the CSV rows), got {labels}")
+    shade = shade_delta if shade_delta is not None else curves[0].delta
+    if shade is not None and not (math.isfinite(shade) and shade > 0):
+        raise ValueError(f"shade_delta must be a positive finite number or None, got {shade!r}")
+    png = _png_path(out_png)
+
+    # Constrained layout makes room for the legend outside the axes, clear of the data.
+    fig = Figure(figsize=(8.4, 4.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    handles: list[Any] = []
+    if shade is not None:
+        ax.axvspan(-shade, shade, color="0.88", zorder=0)
+        handles.append(Patch(color="0.88", label=f"training range ±{shade:g}"))
+
+    rows: list[tuple[Any, ...]] = []
+    for curve, colour in zip(curves, _colours(len(curves))):
+        order = np.argsort(curve.eps, kind="stable")
+        e = np.asarray(curve.eps, dtype=np.float64)[order]
+        s = np.asarray(curve.successes)[order]
+        n = np.asarray(curve.episodes)[order]
+        rate = s / n
+        bounds = np.array([wilson_interval(int(si), int(ni)) for si, ni in zip(s, n)])
+        rows.extend(
+            (curve.label, float(ei), int(si), int(ni), float(ri), float(lo), float(hi))
+            for ei, si, ni, ri, (lo, hi) in zip(e, s, n, rate, bounds)
+        )
+        ax.fill_between(e, 100 * bounds[:, 0], 100 * bounds[:, 1], color=colour, alpha=0.2, linewidth=0)
+        legend = curve.label
+        if curve.delta is not None:
+            legend += "\n" + _annotate_red(ax, curve.label, curve.delta, e, rate, colour)
+        _draw_curve(ax, curve, e, 100 * rate, colour, legend)
+
+    curve_handles, _ = ax.get_legend_handles_labels()
+    handles = curve_handles + handles
+    if any(c.delta is not None for c in curves):
+        handles += [
+            Line2D([], [], color="0.35", linestyle="-", linewidth=1.5, label="in distribution"),
+            Line2D([], [], color="0.35", linestyle="--", linewidth=2.6, label="out of distribution"),
+            Line2D([], [], color="0.35", linestyle=":", linewidth=1.0, label="50% of in-dist. success"),
+        ]
+    ax.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax.set_ylim(-3, 103)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate (%)")
+    if title:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3, linewidth=0.6)
+    return _publish(fig, png, _CURVE_CSV_HEADER, rows)
+
+
+def plot_schedule_bars(
+    labels: Sequence[str],
+    groups: Mapping[str, Sequence[tuple[int, int]]],
+    out_png: str | Path,
+    *,
+    title: str = "",
+) -> Path:
+    """Grouped bars: x = schedule ``labels``, one bar per policy in ``groups``.
+
+    ``groups`` maps a policy name to its ``(successes, episodes)`` per schedule, aligned
+    with ``labels``. Error bars are 95 % Wilson intervals. Writes ``out_png`` and a CSV
+    beside it; returns the PNG path.
+    """
+    labels = list(labels)
+    if not labels:
+        raise ValueError("labels is empty: plot_schedule_bars needs at least one schedule")
+    if not all(isinstance(lab, str) and lab for lab in labels):
+        raise ValueError(f"labels must be non-empty strings, got {labels}")
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"schedule labels must be unique, got {labels}")
+    if not groups:
+        raise ValueError("groups is empty: plot_schedule_bars needs at least one policy")
+    cells: dict[str, list[tuple[int, int]]] = {}
+    for policy, counts in groups.items():
+        if not isinstance(policy, str) or not policy:
+            raise ValueError(f"groups keys must be non-empty policy names, got {policy!r}")
+        counts = list(counts)
+        if len(counts) != len(labels):
+            raise ValueError(
+                f"groups[{policy!r}] has {len(counts)} (successes, episodes) pairs but there are "
+                f"{len(labels)} schedule labels; they must align"
+            )
+        parsed = []
+        for lab, pair in zip(labels, counts):
+            where = f"groups[{policy!r}] at schedule {lab!r}"
+            if len(pair) != 2:
+                raise ValueError(f"{where}: expected a (successes, episodes) pair, got {pair!r}")
+            parsed.append(_cell(pair[0], pair[1], where))
+        cells[policy] = parsed
+    png = _png_path(out_png)
+
+    fig = Figure(figsize=(max(4.8, 1.0 + 0.45 * len(labels) * len(cells)), 4.0))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    x = np.arange(len(labels), dtype=np.float64)
+    width = 0.8 / len(cells)
+    rows: list[tuple[Any, ...]] = []
+    for i, ((policy, counts), colour) in enumerate(zip(cells.items(), _colours(len(cells)))):
+        s = np.array([c[0] for c in counts])
+        n = np.array([c[1] for c in counts])
+        rate = s / n
+        bounds = np.array([wilson_interval(int(si), int(ni)) for si, ni in zip(s, n)])
+        rows.extend(
+            (policy, lab, int(si), int(ni), float(ri), float(lo), float(hi))
+            for lab, si, ni, ri, (lo, hi) in zip(labels, s, n, rate, bounds)
+        )
+        pos = x + (i - (len(cells) - 1) / 2) * width
+        yerr = 100 * np.vstack([rate - bounds[:, 0], bounds[:, 1] - rate])
+        ax.bar(pos, 100 * rate, width * 0.92, yerr=yerr, capsize=3, color=colour, label=policy,
+               error_kw={"elinewidth": 1.0, "ecolor": "0.25"})
+        for p, r, hi in zip(pos, rate, bounds[:, 1]):
+            ax.text(p, 100 * hi + 1.5, f"{100 * r:.1f}%", ha="center", va="bottom", fontsize=7.5)
+    ax.set_xticks(x, labels)
+    ax.set_ylim(0, 112)
+    ax.set_ylabel("success rate (%)")
+    ax.set_xlabel("dynamics schedule")
+    if title:
+        ax.set_title(title)
+    ax.grid(True, axis="y", alpha=0.3, linewidth=0.6)
+    ax.legend(fontsize=8, loc="upper right", framealpha=0.85)
+    fig.tight_layout()
+    return _publish(fig, png, _BARS_CSV_HEADER, rows)
