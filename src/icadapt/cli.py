@@ -65,11 +65,19 @@ def _collect(cfg: Any) -> None:
     print(collect(cfg))
 
 
+def _eval(cfg: Any) -> None:
+    from icadapt.sweep import run_eval
+
+    run_eval(cfg)
+
+
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
+    from icadapt.sweep import EvalConfig
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
+        "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
     }
 
 

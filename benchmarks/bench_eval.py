@@ -1,0 +1,85 @@
+"""Evaluation throughput: episodes per minute of a sweep with the rollout engine.
+
+    python benchmarks/bench_eval.py [--run RUN_DIR] [--workers 2] [--slots 4] [--out benchmarks/results/eval.json]
+
+Measures the scripted expert on Meta-World pick-place (and a trained policy when
+``--run`` names its run directory) over the cells of a small additive grid, so
+that both successful (short) and failing (full-length) episodes count, once
+in-process with one slot, then with the worker configuration asked for and with
+twice its slots. Times include starting the workers, as a sweep's do.
+Prints a table and writes the numbers as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
+from icadapt.evaluate import PolicySpec, episode_jobs, rollout  # noqa: E402
+from icadapt.sweep import grid_cells  # noqa: E402
+
+
+def measure(task_name: str, policy: PolicySpec, grid: str, episodes: int, workers: int, slots: int) -> dict:
+    task = make_task(task_name)
+    jobs = [job for i, c in enumerate(grid_cells(grid)) for job in episode_jobs(c.dynamics, episodes, cell=i)]
+    built = policy.build(task)
+    start = time.perf_counter()
+    results = rollout(task, built, jobs, slots=slots, workers=workers)
+    seconds = time.perf_counter() - start
+    steps = sum(r.steps for r in results)
+    return {
+        "task": task_name,
+        "policy": policy.label,
+        "grid": grid,
+        "episodes": len(results),
+        "successes": sum(r.success for r in results),
+        "errors": sum(r.error is not None for r in results),
+        "workers": workers,
+        "slots": slots,
+        "seconds": seconds,
+        "steps": steps,
+        "episodes_per_minute": 60.0 * len(results) / seconds,
+        "steps_per_second": steps / seconds,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="metaworld/pick-place-v3")
+    parser.add_argument("--grid", default="additive:x:-0.2..0.2:5", help="cells the episodes are spread over")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes per cell for the expert")
+    parser.add_argument("--run", type=Path, default=None, help="a training run directory to measure as well")
+    parser.add_argument("--run-episodes", type=int, default=2, help="episodes per cell for --run")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--slots", type=int, default=4)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/eval.json"))
+    args = parser.parse_args()
+
+    cases = [(PolicySpec(), args.episodes)]
+    if args.run is not None:
+        cases.append((PolicySpec(str(args.run)), args.run_episodes))
+    rows = []
+    for policy, episodes in cases:
+        for workers, slots in ((0, 1), (args.workers, args.slots), (args.workers, 2 * args.slots)):
+            rows.append(measure(args.task, policy, args.grid, episodes, workers, slots))
+            r = rows[-1]
+            print(f"{r['policy']:>24}  workers {workers}  slots {slots:>2}  {r['episodes']:>4} episodes  "
+                  f"{r['seconds']:7.1f} s  {r['episodes_per_minute']:7.1f} episodes/min  "
+                  f"{r['steps_per_second']:7.0f} steps/s  success {r['successes']}/{r['episodes']}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    # The load average says how much of the machine other processes took while this ran.
+    machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "load_average": os.getloadavg()}
+    report = {"machine": machine, "results": rows}
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,626 @@
+"""Sweeps: a policy evaluated over a grid of fixed dynamics, or a list of schedules, N episodes each.
+
+Output directory::
+
+    sweep.json      what was swept (task, policy, cells, episodes, seed) + git commit
+    cells.jsonl     one line per finished cell: counts, Wilson CI, timing, episode records
+    cells.csv       the same without the episode records, for a spreadsheet
+    success_curve.png/.csv  (grid sweeps)   or   schedules.png/.csv  (schedule sweeps)
+    red.json        relative extrapolation distance, when the training delta is known
+    videos/         mp4 rollouts of chosen cells
+
+``cells.jsonl`` is rewritten whole after each cell, to a temporary file that is
+fsynced and renamed over the old one. Appending a line would be cheaper, but a
+crash or a kill during the write could leave a torn last line that the next
+resume must guess about; a rename is atomic, so a reader sees either the old
+complete file or the new one. The files stay small (a few MB even with traces).
+
+Resume: rerunning the same sweep into the same directory skips the cells already
+in ``cells.jsonl``; a ``sweep.json`` that describes another sweep is refused.
+Every cell uses the same episode seeds (episode k: env seed ``seed + k``), so
+the cells of a sweep, and two policies swept with the same seed, meet the same
+initial states.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import re
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from icadapt import __version__
+from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
+from icadapt.envs import Task, make_task
+from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
+from icadapt.metrics import REDResult, SuccessRate, relative_extrapolation_distance
+from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
+
+SWEEP_FILE = "sweep.json"
+CELLS_FILE = "cells.jsonl"
+CSV_FILE = "cells.csv"
+CURVE_FILE = "success_curve.png"
+BARS_FILE = "schedules.png"
+RED_FILE = "red.json"
+VIDEO_DIR = "videos"
+_CSV_HEADER = (
+    "cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "errors", "wall_time",
+)
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One sweep cell: its dynamics, labelled by spec; ``value`` is the grid number (None for a schedule)."""
+
+    label: str
+    value: float | None
+    dynamics: Dynamics
+
+
+def _grid_numbers(families: Sequence[Dynamics]) -> list[float]:
+    """The number that varies along a sweep grid, read from each family's spec.
+
+    The specs of one grid differ only where the grid was written (a bare additive
+    grid sets every dim alike), so the first number that differs between them is
+    the grid value.
+    """
+    numbers = [[float(m) for m in _NUMBER.findall(d.spec)] for d in families]
+    width = len(numbers[0])
+    if any(len(n) != width for n in numbers):
+        raise ValueError(f"sweep families {[d.spec for d in families]} do not share one shape")
+    for i in range(width):
+        column = [n[i] for n in numbers]
+        if len(set(column)) > 1:
+            return column
+    raise ValueError(f"sweep families {[d.spec for d in families]} do not vary")
+
+
+def grid_cells(spec: str) -> tuple[Cell, ...]:
+    """The cells of a grid sweep such as ``additive:x:-1.0..1.0:21`` (see `icadapt.dynamics.parse_sweep`)."""
+    families = parse_sweep(spec)
+    values = _grid_numbers(families)
+    return tuple(Cell(d.spec, v, d) for d, v in zip(families, values))
+
+
+def schedule_cells(specs: Sequence[str]) -> tuple[Cell, ...]:
+    """One cell per dynamics spec, e.g. ``gaussian:x:0.3``, ``step:x:0,0.4@50``."""
+    cells = tuple(Cell(d.spec, None, d) for d in (parse_dynamics(s) for s in specs))
+    labels = [c.label for c in cells]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"schedules repeat a dynamics spec: {labels}")
+    return cells
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """What a sweep evaluates. Exactly one of ``grid`` (a sweep spec) and ``schedules`` (dynamics specs)."""
+
+    task: Task
+    policy: PolicySpec = PolicySpec()
+    grid: str | None = None
+    schedules: tuple[str, ...] = ()
+    episodes: int = 20
+    seed: int = 0
+    traces: bool = False
+    cells: tuple[Cell, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if (self.grid is None) == (not self.schedules):
+            raise ValueError("a sweep needs exactly one of grid (e.g. 'additive:x:-1.0..1.0:21') and schedules")
+        if self.episodes <= 0:
+            raise ValueError(f"sweep episodes must be positive, got {self.episodes}")
+        object.__setattr__(self, "schedules", tuple(self.schedules))
+        cells = grid_cells(self.grid) if self.grid is not None else schedule_cells(self.schedules)
+        object.__setattr__(self, "cells", cells)
+
+    @property
+    def kind(self) -> str:
+        return "grid" if self.grid is not None else "schedules"
+
+    def describe(self) -> dict[str, Any]:
+        """What identifies the sweep: resuming into a directory needs an equal description."""
+        return {
+            "task": {"name": self.task.name, "settings": self.task.settings()},
+            "policy": self.policy.to_dict(),
+            "grid": self.grid,
+            "schedules": list(self.schedules),
+            "cells": [c.label for c in self.cells],
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "traces": self.traces,
+        }
+
+    @classmethod
+    def from_description(cls, data: dict[str, Any]) -> SweepSpec:
+        task = make_task(data["task"]["name"], **data["task"]["settings"])
+        return cls(
+            task=task,
+            policy=PolicySpec.from_dict(data["policy"]),
+            grid=data["grid"],
+            schedules=tuple(data["schedules"]),
+            episodes=int(data["episodes"]),
+            seed=int(data["seed"]),
+            traces=bool(data["traces"]),
+        )
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """A finished cell: its episode records, in episode order."""
+
+    cell: str
+    value: float | None
+    records: tuple[EpisodeResult, ...]
+
+    @property
+    def success(self) -> SuccessRate:
+        return SuccessRate(sum(r.success for r in self.records), len(self.records))
+
+    @property
+    def mean_steps(self) -> float:
+        return float(np.mean([r.steps for r in self.records]))
+
+    @property
+    def errors(self) -> int:
+        return sum(r.error is not None for r in self.records)
+
+    @property
+    def wall_time(self) -> float:
+        """Seconds from the cell's first reset to its last episode's end."""
+        return max(r.started + r.wall_time for r in self.records) - min(r.started for r in self.records)
+
+    def summary(self) -> dict[str, Any]:
+        s = self.success
+        lo, hi = s.interval
+        return {
+            "cell": self.cell,
+            "value": self.value,
+            "successes": s.successes,
+            "episodes": s.episodes,
+            "rate": s.rate,
+            "ci_low": lo,
+            "ci_high": hi,
+            "mean_steps": self.mean_steps,
+            "errors": self.errors,
+            "wall_time": self.wall_time,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self.summary(), "records": [r.to_dict() for r in self.records]}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], cell_index: int) -> CellResult:
+        records = tuple(EpisodeResult.from_dict(r, cell=cell_index) for r in data["records"])
+        value = data["value"]
+        return cls(cell=str(data["cell"]), value=None if value is None else float(value), records=records)
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    spec: SweepSpec
+    out_dir: Path
+    cells: tuple[CellResult, ...]
+    plot: Path
+    red: REDResult | None
+    wall_time: float
+    skipped: int = 0
+
+    def table(self) -> str:
+        return format_table(self.cells)
+
+
+class Executor(Protocol):
+    """Runs the episodes of some cells and reports each finished episode (with ``cell`` = the cell's index)."""
+
+    def run(
+        self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
+    ) -> None: ...
+
+
+def _jobs(spec: SweepSpec, cells: Sequence[tuple[int, Cell]]) -> list[EpisodeJob]:
+    return [job for i, cell in cells for job in episode_jobs(cell.dynamics, spec.episodes, spec.seed, cell=i)]
+
+
+@dataclass(frozen=True)
+class LocalExecutor:
+    """The process-based engine: ``slots`` envs over ``workers`` spawned processes, one policy here.
+
+    All pending cells' episodes form one queue, so slots do not idle at cell boundaries.
+    """
+
+    workers: int = 2
+    slots: int = 4
+
+    def __post_init__(self) -> None:
+        if self.workers < 0 or self.slots <= 0:
+            raise ValueError(f"local executor needs workers >= 0 and slots > 0, got {self.workers}, {self.slots}")
+
+    def run(
+        self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
+    ) -> None:
+        policy = spec.policy.build(spec.task)
+        rollout(
+            spec.task, policy, _jobs(spec, cells), slots=self.slots, workers=self.workers,
+            traces=spec.traces, on_result=on_result,
+        )
+
+
+def _ray_batch(task: Task, policy: PolicySpec, jobs: list[EpisodeJob], slots: int, traces: bool) -> list[EpisodeResult]:
+    """One Ray task: a batch of episodes, stepped in the Ray worker's own process."""
+    return rollout(task, policy.build(task), jobs, slots=slots, workers=0, traces=traces)
+
+
+@dataclass(frozen=True)
+class RayExecutor:
+    """Spreads batches of ``batch`` episodes over a Ray cluster, one CPU each.
+
+    ``address`` is passed to ``ray.init`` (``"auto"`` joins a running cluster;
+    None starts a local one) unless Ray is already initialised. Each batch runs
+    with ``slots`` envs in its Ray worker. The cluster's workers must be able to
+    import icadapt.
+    """
+
+    address: str | None = None
+    batch: int = 10
+    slots: int = 1
+    num_cpus: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.batch <= 0 or self.slots <= 0 or self.num_cpus <= 0:
+            raise ValueError(f"ray executor needs batch, slots and num_cpus > 0, got {self.batch}, {self.slots}, {self.num_cpus}")
+
+    def run(
+        self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
+    ) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("the ray executor needs Ray: pip install 'icadapt[ray]'") from None
+        owns = not ray.is_initialized()
+        if owns:
+            ray.init(address=self.address)
+        remote = ray.remote(num_cpus=self.num_cpus)(_ray_batch)
+        jobs = _jobs(spec, cells)
+        pending = [
+            remote.remote(spec.task, spec.policy, jobs[i : i + self.batch], self.slots, spec.traces)
+            for i in range(0, len(jobs), self.batch)
+        ]
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for result in ray.get(done[0]):
+                    on_result(result)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            if owns:
+                ray.shutdown()
+
+
+# --- files ---------------------------------------------------------------------------------
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, 0o644)  # mkstemp makes files private; these are results to share
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    # Make the rename itself durable.
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def git_commit() -> str | None:
+    """The commit of the checkout icadapt runs from, or None outside a git checkout."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+            capture_output=True, text=True, timeout=10, check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
+    path = out / SWEEP_FILE
+    want = spec.describe()
+    if not path.exists():
+        if (out / CELLS_FILE).exists():
+            raise ValueError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
+        _write_atomic(path, json.dumps({**want, "git_commit": git_commit(), "icadapt": __version__,
+                                        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
+        return
+    try:
+        have = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err}); it should describe the sweep in {out}") from None
+    differ = [key for key in want if have.get(key) != want[key]]
+    if differ:
+        details = "; ".join(f"{k}: {have.get(k)!r} there, {want[k]!r} now" for k in differ)
+        raise ValueError(
+            f"{path} describes a different sweep ({details}); resume only the same sweep, "
+            "or write to another output directory"
+        )
+
+
+def load_cells(out_dir: str | Path, spec: SweepSpec) -> dict[str, CellResult]:
+    """The finished cells in ``out_dir/cells.jsonl``, checked against ``spec``."""
+    path = Path(out_dir) / CELLS_FILE
+    if not path.exists():
+        return {}
+    index = {c.label: i for i, c in enumerate(spec.cells)}
+    done: dict[str, CellResult] = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            data = json.loads(line)
+            label = data["cell"]
+            if label not in index:
+                raise ValueError(f"cell {label!r} is not in this sweep")
+            result = CellResult.from_dict(data, index[label])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{path}, line {number}: not a finished cell of this sweep ({err})") from None
+        if len(result.records) != spec.episodes:
+            raise ValueError(f"{path}, line {number}: cell {label!r} has {len(result.records)} episodes, "
+                             f"the sweep has {spec.episodes}")
+        done[label] = result
+    return done
+
+
+def _write_cells(out: Path, spec: SweepSpec, done: dict[str, CellResult]) -> None:
+    ordered = [done[c.label] for c in spec.cells if c.label in done]
+    _write_atomic(out / CELLS_FILE, "".join(json.dumps(r.to_dict()) + "\n" for r in ordered))
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(_CSV_HEADER)
+    for r in ordered:
+        s = r.summary()
+        writer.writerow(["" if s[k] is None else s[k] for k in _CSV_HEADER])
+    _write_atomic(out / CSV_FILE, buf.getvalue())
+
+
+# --- tables --------------------------------------------------------------------------------
+
+
+def _rows(cells: Sequence[CellResult]) -> list[tuple[str, str, str, str, str]]:
+    rows = []
+    for r in cells:
+        s = r.success
+        lo, hi = s.interval
+        rows.append((
+            r.cell, f"{100 * s.rate:.1f}% ({s.successes}/{s.episodes})",
+            f"[{100 * lo:.1f}, {100 * hi:.1f}]", f"{r.mean_steps:.1f}", str(r.errors),
+        ))
+    return rows
+
+
+_TABLE_HEADER = ("cell", "success", "95% CI", "mean steps", "errors")
+
+
+def format_table(cells: Sequence[CellResult]) -> str:
+    """A plain-text table of cell, success and 95 % Wilson CI."""
+    rows = [_TABLE_HEADER, *_rows(cells)]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(_TABLE_HEADER))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def print_table(cells: Sequence[CellResult], title: str = "") -> None:
+    """Print the table with rich when it is installed, else as plain text."""
+    try:
+        from rich.console import Console
+        from rich.table import Table
+        from rich.text import Text
+    except ImportError:
+        print(f"{title}\n{format_table(cells)}" if title else format_table(cells))
+        return
+    # Text, not str: specs like "additive:x:=0" would otherwise render ":x:" as an emoji.
+    table = Table(title=Text(title) if title else None)
+    for name in _TABLE_HEADER:
+        table.add_column(name, justify="left" if name == "cell" else "right")
+    for row in _rows(cells):
+        table.add_row(*(Text(v) for v in row))
+    Console().print(table)
+
+
+# --- the sweep -----------------------------------------------------------------------------
+
+
+def training_delta(policy: PolicySpec) -> float | None:
+    """The half-width delta of a run's training dynamics ``additive:<dims>:U(-delta,delta)``, if it has one."""
+    if policy.is_expert:
+        return None
+    from icadapt.checkpoint import read_run_config
+
+    spec = read_run_config(Path(policy.source))["train"].get("train_dynamics")
+    if not isinstance(spec, str):
+        return None
+    dynamics = parse_dynamics(spec)
+    if isinstance(dynamics, Additive) and dynamics.low == -dynamics.high:
+        return dynamics.high
+    return None
+
+
+def _select(cells: Sequence[Cell], wanted: Sequence[str]) -> list[Cell]:
+    """Cells named by spec, or by grid value (``"0.5"``)."""
+    chosen = []
+    for name in wanted:
+        match = [c for c in cells if c.label == name or (c.value is not None and _same_number(name, c.value))]
+        if not match:
+            raise ValueError(f"video cell {name!r} is not in this sweep; cells are {[c.label for c in cells]}")
+        chosen.extend(match)
+    return chosen
+
+
+def _same_number(text: str, value: float) -> bool:
+    try:
+        return abs(float(text) - value) <= 1e-9
+    except ValueError:
+        return False
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out_dir: str | Path,
+    *,
+    executor: Executor | None = None,
+    delta: float | None = None,
+    progress: bool = True,
+    print_results: bool = True,
+    on_cell: Callable[[CellResult], None] | None = None,
+    video_cells: Sequence[str] = (),
+    video_episodes: int = 2,
+) -> SweepResult:
+    """Run (or resume) ``spec`` into ``out_dir`` and return its cells, plot and RED.
+
+    ``delta`` is the policy's training range half-width for RED and the plot's
+    dashed out-of-distribution parts; when None it is read from the policy's run
+    config (see `training_delta`). ``on_cell`` is called after each finished cell
+    has been written. ``video_cells`` (specs or grid values) get
+    ``video_episodes`` mp4 rollouts each in ``out_dir/videos``.
+    """
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_sweep_file(out, spec)
+    executor = executor if executor is not None else LocalExecutor()
+    delta = delta if delta is not None else training_delta(spec.policy)
+    videos = _select(spec.cells, video_cells)
+
+    done = load_cells(out, spec)
+    skipped = len(done)
+    todo = [(i, c) for i, c in enumerate(spec.cells) if c.label not in done]
+    partial: dict[int, list[EpisodeResult]] = {i: [] for i, _ in todo}
+    bar = tqdm(
+        total=len(spec.cells) * spec.episodes, initial=skipped * spec.episodes, unit="ep",
+        disable=not progress, desc=spec.policy.label, dynamic_ncols=True,
+    )
+    counts = [sum(r.success.successes for r in done.values()), skipped * spec.episodes]
+
+    def on_result(result: EpisodeResult) -> None:
+        counts[0] += result.success
+        counts[1] += 1
+        bar.update(1)
+        bar.set_postfix_str(f"success {counts[0]}/{counts[1]}")
+        records = partial[result.cell]
+        records.append(result)
+        if len(records) == spec.episodes:
+            cell = spec.cells[result.cell]
+            finished = CellResult(cell.label, cell.value, tuple(sorted(records, key=lambda r: r.index)))
+            done[cell.label] = finished
+            _write_cells(out, spec, done)
+            if on_cell is not None:
+                on_cell(finished)
+
+    try:
+        if todo:
+            executor.run(spec, todo, on_result)
+    finally:
+        bar.close()
+    missing = [c.label for c in spec.cells if c.label not in done]
+    if missing:
+        raise RuntimeError(f"the executor finished without the cells {missing}")
+
+    cells = tuple(done[c.label] for c in spec.cells)
+    title = f"{spec.task.name}: {spec.policy.label}"
+    red = None
+    if spec.kind == "grid":
+        curve = Curve(
+            label=spec.policy.label,
+            eps=tuple(c.value for c in cells),
+            successes=tuple(c.success.successes for c in cells),
+            episodes=tuple(c.success.episodes for c in cells),
+            delta=delta,
+        )
+        plot = plot_success_curves([curve], out / CURVE_FILE, title=title)
+        if delta is not None:
+            red = _write_red(out, curve, delta)
+    else:
+        plot = plot_schedule_bars(
+            [c.cell for c in cells], {spec.policy.label: [(c.success.successes, c.success.episodes) for c in cells]},
+            out / BARS_FILE, title=title,
+        )
+    for cell in videos:
+        record_videos(spec.task, spec.policy, cell.dynamics, video_episodes, out / VIDEO_DIR, base_seed=spec.seed)
+    if print_results:
+        print_table(cells, title)
+        if red is not None:
+            print(f"RED (delta {delta:g}): {100 * red.mean:.1f}% (negative side {100 * red.negative.red:.1f}%, "
+                  f"positive side {100 * red.positive.red:.1f}%{', lower bound' if red.lower_bound else ''})")
+    return SweepResult(spec, out, cells, plot, red, time.perf_counter() - start, skipped)
+
+
+def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
+    rates = [s / n for s, n in zip(curve.successes, curve.episodes)]
+    try:
+        red = relative_extrapolation_distance(curve.eps, rates, delta)
+    except ValueError as err:
+        _write_atomic(out / RED_FILE, json.dumps({"delta": delta, "error": str(err)}, indent=2) + "\n")
+        return None
+    _write_atomic(out / RED_FILE, json.dumps(red.to_dict(), indent=2) + "\n")
+    return red
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """``icadapt eval``: one policy over a grid of fixed dynamics or a list of schedules."""
+
+    policy: str = field(metadata={"help": "'expert' or a training run directory"})
+    task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3"})
+    out: Path = field(metadata={"help": "output directory (resumed when it holds the same sweep)"})
+    sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})
+    schedules: tuple[str, ...] = field(default=(), metadata={"help": "dynamics specs, e.g. 'gaussian:x:0.3' 'powerlaw:x:-0.2,0.25'"})
+    episodes: int = field(default=20, metadata={"help": "episodes per cell; episode k uses seed seed+k in every cell"})
+    seed: int = field(default=0, metadata={"help": "base seed"})
+    obs_mode: str = field(default="state", metadata={"help": "state or pixels"})
+    workers: int = field(default=2, metadata={"help": "env worker processes (0 steps envs in this process)"})
+    slots: int = field(default=4, metadata={"help": "envs run at once; the policy's inference is batched over them"})
+    executor: str = field(default="local", metadata={"help": "local or ray"})
+    address: str | None = field(default=None, metadata={"help": "Ray cluster address ('auto' joins a running one)"})
+    delta: float | None = field(default=None, metadata={"help": "training range half-width for RED (read from the run when omitted)"})
+    traces: bool = field(default=False, metadata={"help": "record per-step commanded and executed actions"})
+    videos: tuple[str, ...] = field(default=(), metadata={"help": "cells (specs or grid values) to record mp4 videos of"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+    def __post_init__(self) -> None:
+        if self.executor not in ("local", "ray"):
+            raise ValueError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
+        if (self.sweep is None) == (not self.schedules):
+            raise ValueError("give exactly one of --sweep (a grid) and --schedules")
+
+
+def run_eval(cfg: EvalConfig) -> SweepResult:
+    task = make_task(cfg.task, obs_mode=cfg.obs_mode)
+    spec = SweepSpec(
+        task=task, policy=PolicySpec(cfg.policy), grid=cfg.sweep, schedules=cfg.schedules,
+        episodes=cfg.episodes, seed=cfg.seed, traces=cfg.traces,
+    )
+    executor: Executor = (
+        RayExecutor(address=cfg.address) if cfg.executor == "ray" else LocalExecutor(workers=cfg.workers, slots=cfg.slots)
+    )
+    return run_sweep(spec, cfg.out, executor=executor, delta=cfg.delta, progress=cfg.progress, video_cells=cfg.videos)

@@ -1,0 +1,199 @@
+"""The rollout engine on real Meta-World: outcomes, determinism over slots/workers, faults, traces, videos."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from icadapt.dynamics import parse_dynamics
+from icadapt.envs import make_task
+from icadapt.envs.metaworld import MetaWorldTask
+from icadapt.evaluate import EpisodeResult, PolicySpec, episode_jobs, evaluate, record_videos, rollout
+from icadapt.sweep import LocalExecutor, SweepSpec, run_sweep
+
+PICK = "metaworld/pick-place-v3"
+
+
+class _FaultyEnv(gym.Wrapper):
+    """Faults at step ``fault_step`` of the episode reset with ``fault_seed``."""
+
+    def __init__(self, env: gym.Env, fault: str, fault_seed: int, fault_step: int) -> None:
+        super().__init__(env)
+        self.fault, self.fault_seed, self.fault_step = fault, fault_seed, fault_step
+        self._seed: int | None = None
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._seed, self._t = seed, 0
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._t += 1
+        if self._seed == self.fault_seed and self._t == self.fault_step:
+            if self.fault == "raise":
+                raise RuntimeError("simulated simulator fault")
+            if self.fault == "nan":
+                obs = {**obs, "state": np.full_like(obs["state"], np.nan)}
+            if self.fault == "exit":
+                os._exit(3)
+        return obs, reward, terminated, truncated, info
+
+
+@dataclass(frozen=True)
+class FaultyTask(MetaWorldTask):
+    """Meta-World pick-place whose env faults once (module level, so spawned workers can unpickle it)."""
+
+    fault: str = "raise"
+    fault_seed: int = 1
+    fault_step: int = 5
+
+    def make_env(self) -> gym.Env:
+        return _FaultyEnv(super().make_env(), self.fault, self.fault_seed, self.fault_step)
+
+
+class RecordingPolicy:
+    """The scripted expert, recording how the engine calls it."""
+
+    def __init__(self, expert: Any, nan_at_call: int | None = None) -> None:
+        self.expert = expert
+        self.batch_sizes: list[int] = []
+        self.slot_resets: list[int] = []
+        self.nan_at_call = nan_at_call
+
+    def reset(self, indices=None) -> None:
+        if indices is not None:
+            self.slot_resets.extend(indices)
+        self.expert.reset(indices)
+
+    def select_action(self, obs):
+        self.batch_sizes.append(len(obs["state"]))
+        actions = self.expert.select_action(obs)
+        if self.nan_at_call is not None and len(self.batch_sizes) == self.nan_at_call:
+            actions = actions.copy()
+            actions[0, 0] = np.nan
+        return actions
+
+
+def successes(results: list[EpisodeResult]) -> int:
+    return sum(r.success for r in results)
+
+
+def test_expert_succeeds_without_perturbation_and_fails_at_plus_half():
+    task = make_task(PICK)
+    nominal = evaluate(task, PolicySpec(), parse_dynamics("additive:x:=0"), 3, workers=0, slots=3)
+    assert successes(nominal) == 3
+    assert all(r.error is None and r.steps < 100 for r in nominal)
+    shifted = evaluate(task, PolicySpec(), parse_dynamics("additive:x:=0.5"), 3, workers=0, slots=3)
+    assert successes(shifted) <= 1
+    assert all(r.theta == (0.5,) for r in shifted)
+
+
+def test_episode_k_is_the_same_whatever_the_slots_and_workers():
+    task = make_task(PICK)
+    dynamics = parse_dynamics("additive:x:U(-0.2,0.2)")
+    serial = evaluate(task, PolicySpec(), dynamics, 6, base_seed=100, workers=0, slots=1)
+    parallel = evaluate(task, PolicySpec(), dynamics, 6, base_seed=100, workers=2, slots=4)
+    assert [r.outcome() for r in serial] == [r.outcome() for r in parallel]
+    for k, r in enumerate(serial):
+        assert r.index == k and r.seed == 100 + k
+        np.testing.assert_array_equal(r.theta, dynamics.sample(np.random.default_rng(100 + k)))
+    assert 0 < successes(serial) < 6, "the check is only informative if outcomes differ between episodes"
+
+
+def test_policy_gets_one_batch_per_step_with_a_row_per_slot_and_a_reset_per_episode():
+    task = make_task(PICK)
+    policy = RecordingPolicy(task.make_expert())
+    results = rollout(task, policy, episode_jobs(parse_dynamics("none"), 5), slots=2, workers=0)
+    assert set(policy.batch_sizes) == {2}
+    assert len(policy.slot_resets) == 5 and set(policy.slot_resets) == {0, 1}
+    assert successes(results) == 5
+
+
+def test_an_env_that_raises_fails_that_episode_with_its_reason_and_the_run_goes_on():
+    task = FaultyTask(PICK, fault="raise", fault_seed=1, fault_step=5)
+    results = evaluate(task, PolicySpec(), parse_dynamics("none"), 3, workers=0, slots=2)
+    bad = results[1]
+    assert not bad.success and bad.steps == 4
+    assert bad.error is not None and "RuntimeError: simulated simulator fault" in bad.error and "step 4" in bad.error
+    assert all(r.success and r.error is None for r in (results[0], results[2]))
+
+
+def test_a_non_finite_observation_fails_that_episode():
+    task = FaultyTask(PICK, fault="nan", fault_seed=0, fault_step=3)
+    results = evaluate(task, PolicySpec(), parse_dynamics("none"), 2, workers=0, slots=1)
+    assert results[0].error == "non-finite observation 'state' at step 2"
+    assert not results[0].success and results[1].success and results[1].error is None
+
+
+def test_a_non_finite_commanded_action_fails_that_episode():
+    task = make_task(PICK)
+    policy = RecordingPolicy(task.make_expert(), nan_at_call=3)
+    results = rollout(task, policy, episode_jobs(parse_dynamics("none"), 2), slots=1, workers=0)
+    assert results[0].error == "non-finite commanded action at step 2" and not results[0].success
+    assert results[1].success
+
+
+@pytest.mark.slow
+def test_a_worker_process_that_dies_fails_its_episode_and_is_replaced():
+    task = FaultyTask(PICK, fault="exit", fault_seed=0, fault_step=5)
+    results = evaluate(task, PolicySpec(), parse_dynamics("none"), 3, workers=1, slots=1)
+    assert results[0].error == "worker process died (exit code 3)" and not results[0].success
+    assert all(r.success and r.error is None for r in results[1:])
+
+
+def test_faulty_episodes_do_not_stop_a_sweep(tmp_path):
+    task = FaultyTask(PICK, fault="raise", fault_seed=1, fault_step=5)
+    spec = SweepSpec(task=task, schedules=("none", "additive:x:=0.02"), episodes=3)
+    result = run_sweep(spec, tmp_path, executor=LocalExecutor(workers=0, slots=3), progress=False, print_results=False)
+    for cell in result.cells:
+        assert cell.success.successes == 2 and cell.errors == 1
+        assert "simulated simulator fault" in cell.records[1].error
+    assert (tmp_path / "schedules.png").exists()
+
+
+@pytest.mark.parametrize("spec", ["additive:x:=0.2", "sinusoid:x:0.3,20"])
+def test_traces_record_commanded_and_executed_actions_under_the_dynamics(spec):
+    task = make_task(PICK, max_episode_steps=30)
+    dynamics = parse_dynamics(spec)
+    (result,) = evaluate(task, PolicySpec(), dynamics, 1, workers=0, slots=1, traces=True)
+    trace = result.trace
+    assert trace is not None and trace.commanded.shape == (result.steps, 4) == trace.executed.shape
+    np.testing.assert_array_equal(trace.t, np.arange(result.steps))
+    theta = np.asarray(result.theta)
+    np.testing.assert_allclose(trace.executed, dynamics.apply(trace.commanded, theta, trace.t))
+    k, b = dynamics.coefficients(theta, trace.t)
+    np.testing.assert_allclose(trace.executed[:, 0], k[:, 0] * trace.commanded[:, 0] + b[:, 0])
+    np.testing.assert_array_equal(trace.executed[:, 1:], trace.commanded[:, 1:])
+    offset = trace.executed[:, 0] - trace.commanded[:, 0]
+    if dynamics.constant:
+        np.testing.assert_allclose(offset, -0.2)
+    else:
+        assert np.ptp(offset) > 0.1, "a sinusoid's offset must vary over the episode"
+    again = EpisodeResult.from_dict(result.to_dict())
+    np.testing.assert_array_equal(again.trace.executed, trace.executed)
+
+
+def test_record_videos_writes_one_playable_mp4_per_episode(tmp_path, monkeypatch):
+    import imageio.v2 as imageio
+
+    task = make_task(PICK, max_episode_steps=20)
+    errors = []
+    # The worker picks its GL backend from MUJOCO_GL when it starts: try this machine's, then software GL.
+    for backend in dict.fromkeys([os.environ.get("MUJOCO_GL", "egl"), "osmesa"]):
+        monkeypatch.setenv("MUJOCO_GL", backend)
+        try:
+            paths = record_videos(task, PolicySpec(), parse_dynamics("none"), 1, tmp_path)
+            break
+        except RuntimeError as err:
+            errors.append(f"{backend}: {err}")
+    else:
+        pytest.skip(f"no GL backend renders here: {errors}")
+    assert [p.name for p in paths] == ["none_ep0.mp4"]
+    frames = imageio.mimread(paths[0])
+    assert len(frames) == 21 and frames[0].shape == (64, 64, 3)
