@@ -66,15 +66,20 @@ class CollectReport:
 
 def rollout_expert(task: Task, env, expert, seed: int) -> tuple[Episode, bool]:
     """One expert episode as an `Episode` (before filtering) and whether it succeeded."""
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
     expert.reset()
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs if k != "privileged"}
-    actions, labels, rewards = [], [], []
+    actions, labels, rewards, states = [], [], [], []
     success = False
+    attrs = {"seed": seed}
+    if "init_state_index" in info:
+        attrs["init_state_index"] = int(info["init_state_index"])
     for _ in range(task.max_episode_steps):
         executed, label = expert.act({k: v[None] for k, v in obs.items()})
         for k in frames:
             frames[k].append(obs[k])
+        if "sim_state" in info:  # simulators that can replay (LIBERO) report the state before each action
+            states.append(info["sim_state"])
         actions.append(executed[0])
         labels.append(label[0])
         obs, reward, terminated, truncated, info = env.step(executed[0])
@@ -91,7 +96,8 @@ def rollout_expert(task: Task, env, expert, seed: int) -> tuple[Episode, bool]:
         rewards=np.asarray(rewards, dtype=np.float32),
         dones=dones,
         labels=np.asarray(labels, dtype=np.float32) if expert.noise > 0 else None,
-        attrs={"seed": seed, "success": success},
+        attrs={**attrs, "success": success},
+        states=np.asarray(states, dtype=np.float64) if states else None,
     )
     return episode, success
 
@@ -112,6 +118,7 @@ def drop_noops(task: Task, episode: Episode) -> tuple[Episode, int]:
             dones=dones,
             labels=None if episode.labels is None else episode.labels[keep],
             attrs=episode.attrs,
+            states=None if episode.states is None else episode.states[keep],
         ),
         removed,
     )

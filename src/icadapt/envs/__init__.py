@@ -16,6 +16,7 @@ from typing import Any, Callable
 
 from icadapt.envs.base import Policy, ScriptedExpert, Task
 from icadapt.envs.metaworld import MetaWorldTask
+from icadapt.envs.libero import LiberoTask
 
 _FAMILIES: dict[str, Callable[..., Task]] = {"metaworld": MetaWorldTask}
 
@@ -23,6 +24,9 @@ _FAMILIES: dict[str, Callable[..., Task]] = {"metaworld": MetaWorldTask}
 def register_family(prefix: str, factory: Callable[..., Task]) -> None:
     """Make ``<prefix>/...`` task names resolve to ``factory(name=..., **settings)``."""
     _FAMILIES[prefix] = factory
+
+
+register_family("libero", LiberoTask)
 
 
 def make_task(name: str, **settings: Any) -> Task:
