@@ -71,12 +71,20 @@ def _eval(cfg: Any) -> None:
     run_eval(cfg)
 
 
+def _train(cfg: Any) -> None:
+    from icadapt.train import train
+
+    print(f"run directory: {train(cfg)}")
+
+
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
     from icadapt.sweep import EvalConfig
+    from icadapt.train import TrainConfig
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
+        "train": (TrainConfig, _train, "train a history-conditioned diffusion policy under randomized dynamics"),
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
     }
 

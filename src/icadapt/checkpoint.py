@@ -1,0 +1,244 @@
+"""Run directories and checkpoints: safetensors + JSON, written atomically, verified on load.
+
+Layout of a run directory::
+
+    config.json                      TrainConfig, resolved PolicyConfig, data shapes
+    log.jsonl                        training log (train.py)
+    checkpoints/latest               name of the newest complete checkpoint
+    checkpoints/step_00001000/
+        model.safetensors            policy weights
+        ema.safetensors              EMA weights (when training kept an EMA)
+        normalizer.safetensors       fitted action/state ranges
+        training_state.pt            optimizer + LR schedule + torch RNG (tensors and plain values only)
+        meta.json                    step, and the SHA-256 of every file above
+
+A checkpoint is built in a hidden temporary directory and renamed into place,
+then ``latest`` is replaced (write + rename), so a crash never leaves a
+half-written checkpoint under a real name. Loading checks every file's digest
+and every tensor's name and shape, and never unpickles arbitrary objects
+(``torch.load(weights_only=True)``); any problem is a ``CheckpointError``
+naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import secrets
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from icadapt.policy.config import PolicyConfig
+from icadapt.policy.normalizer import Normalizer
+from icadapt.policy.policy import DiffusionPolicy
+
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+CHECKPOINTS = "checkpoints"
+LATEST = "latest"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or run directory that cannot be used; the message names the file."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync_write(path: Path, text: str) -> None:
+    with open(path, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    _fsync_write(tmp, json.dumps(data, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig, shapes: dict[str, Any]) -> None:
+    """``config.json``: the TrainConfig (as a dict), the resolved PolicyConfig and the data shapes."""
+    write_json_atomic(Path(run_dir) / CONFIG_FILE, {
+        "format_version": FORMAT_VERSION, "train": train, "policy": policy.to_dict(), "shapes": shapes,
+    })
+
+
+def read_run_config(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / CONFIG_FILE
+    data = read_json(path)
+    missing = [k for k in ("format_version", "train", "policy", "shapes") if k not in data]
+    if missing:
+        raise CheckpointError(f"{path}: lacks {missing}; is this a run directory written by icadapt train?")
+    if data["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: format_version {data['format_version']}, this code reads {FORMAT_VERSION}")
+    return data
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The newest complete checkpoint directory, or None when the run has none yet."""
+    pointer = Path(run_dir) / CHECKPOINTS / LATEST
+    if not pointer.exists():
+        return None
+    name = pointer.read_text().strip()
+    path = pointer.parent / name
+    if not name.startswith("step_") or not path.is_dir():
+        raise CheckpointError(f"{pointer}: names {name!r}, which is not a checkpoint directory in {pointer.parent}")
+    return path
+
+
+def save_checkpoint(run_dir: Path, step: int, policy: DiffusionPolicy, ema: dict[str, torch.Tensor] | None,
+                    optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+                    keep: int = 2) -> Path:
+    """Write ``checkpoints/step_<step>`` atomically, point ``latest`` at it, keep the newest ``keep``."""
+    root = Path(run_dir) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"step_{step:08d}"
+    tmp = root / f".tmp_{final.name}_{secrets.token_hex(4)}"
+    tmp.mkdir()
+    try:
+        save_file(_contiguous(policy.state_dict()), tmp / "model.safetensors")
+        if ema is not None:
+            save_file(_contiguous(ema), tmp / "ema.safetensors")
+        save_file(policy.normalizer.state_tensors(), tmp / "normalizer.safetensors")
+        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "torch_rng": torch.get_rng_state()}, tmp / "training_state.pt")
+        files = {p.name: _sha256(p) for p in sorted(tmp.iterdir())}
+        _fsync_write(tmp / "meta.json", json.dumps({"step": step, "sha256": files}, indent=2))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    pointer_tmp = root / f".{LATEST}.{secrets.token_hex(4)}.tmp"
+    _fsync_write(pointer_tmp, final.name)
+    os.replace(pointer_tmp, root / LATEST)
+    for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def _contiguous(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+
+
+def verify_checkpoint(ckpt: Path) -> dict[str, Any]:
+    """``meta.json`` of ``ckpt`` after checking every listed file against its SHA-256."""
+    meta = read_json(ckpt / "meta.json")
+    digests = meta.get("sha256")
+    if not isinstance(meta.get("step"), int) or not isinstance(digests, dict) or "model.safetensors" not in digests:
+        raise CheckpointError(f"{ckpt / 'meta.json'}: expected 'step' (int) and 'sha256' listing model.safetensors")
+    for name, digest in digests.items():
+        path = ckpt / name
+        if not path.is_file():
+            raise CheckpointError(f"{path}: missing from the checkpoint")
+        if _sha256(path) != digest:
+            raise CheckpointError(f"{path}: corrupted or truncated (SHA-256 differs from {ckpt / 'meta.json'})")
+    return meta
+
+
+def read_tensors(path: Path, expected: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+    """Load a safetensors file; with ``expected``, refuse unless names and shapes match it exactly."""
+    try:
+        tensors = load_file(path)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing") from None
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: unreadable safetensors file ({exc})") from None
+    if expected is not None:
+        missing = sorted(set(expected) - set(tensors))
+        extra = sorted(set(tensors) - set(expected))
+        wrong = [f"{k}: file {tuple(tensors[k].shape)}, model {tuple(v.shape)}"
+                 for k, v in expected.items() if k in tensors and tensors[k].shape != v.shape]
+        if missing or extra or wrong:
+            raise CheckpointError(
+                f"{path}: does not match the configured model (missing {missing[:5]}, unexpected {extra[:5]}, "
+                f"shape mismatches {wrong[:5]}); was it written with another config?"
+            )
+    return tensors
+
+
+def load_training_state(ckpt: Path, policy: DiffusionPolicy, optimizer: torch.optim.Optimizer,
+                        scheduler: torch.optim.lr_scheduler.LRScheduler) -> tuple[int, dict[str, torch.Tensor] | None]:
+    """Restore weights, optimizer, schedule and torch RNG from ``ckpt``; returns (step, EMA tensors or None)."""
+    meta = verify_checkpoint(ckpt)
+    expected = policy.state_dict()
+    policy.load_state_dict(read_tensors(ckpt / "model.safetensors", expected))
+    ema = read_tensors(ckpt / "ema.safetensors", expected) if (ckpt / "ema.safetensors").exists() else None
+    path = ckpt / "training_state.pt"
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+    except (pickle.UnpicklingError, RuntimeError, KeyError, ValueError, EOFError, TypeError, OSError) as exc:
+        raise CheckpointError(f"{path}: cannot restore the optimizer/schedule state ({exc})") from None
+    return meta["step"], ema
+
+
+def read_normalizer(ckpt: Path) -> Normalizer:
+    path = ckpt / "normalizer.safetensors"
+    try:
+        return Normalizer.from_tensors(read_tensors(path), source=str(path))
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
+
+
+def build_policy(run: dict[str, Any], normalizer: Normalizer, *, source: str) -> DiffusionPolicy:
+    """A fresh policy of the shape a run config describes."""
+    try:
+        config = PolicyConfig.from_dict(run["policy"], source=source)
+        shapes = run["shapes"]
+        image = shapes.get("image_shape")
+        return DiffusionPolicy(config, normalizer, int(shapes["action_dim"]), shapes.get("state_dim"),
+                               None if image is None else tuple(image))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{source}: cannot build the policy it describes ({exc})") from None
+
+
+def load_policy(run_dir: str | Path, use_ema: bool = True, device: str | torch.device = "cpu",
+                **inference: Any) -> DiffusionPolicy:
+    """The run's newest checkpoint as a policy in eval mode.
+
+    ``use_ema`` takes the EMA weights when the run kept an EMA (``ema=False`` runs have only
+    the raw weights, which are then used). ``inference`` may override the inference-only settings
+    ``sampler``, ``num_inference_steps``, ``ddim_eta`` and ``n_act``.
+    """
+    run_dir = Path(run_dir)
+    run = read_run_config(run_dir)
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise CheckpointError(f"{run_dir / CHECKPOINTS}: no checkpoint yet")
+    verify_checkpoint(ckpt)
+    policy = build_policy(run, read_normalizer(ckpt), source=str(run_dir / CONFIG_FILE))
+    name = "ema.safetensors" if use_ema and (ckpt / "ema.safetensors").exists() else "model.safetensors"
+    policy.load_state_dict(read_tensors(ckpt / name, policy.state_dict()))
+    if inference:
+        policy.set_inference(**inference)
+    return policy.to(device).eval()

@@ -1,0 +1,126 @@
+"""Configuration of the history-conditioned transformer diffusion policy."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+OBS_ENCODERS = ("state", "conv", "resnet18")
+SAMPLERS = ("ddim", "ddpm")
+# Settings that change only how a trained policy samples and acts, never its weights.
+INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything that fixes the policy's shape and its sampler.
+
+    The context at step t is the observations o[t-K..t] and the commanded
+    actions c[t-K..t-1] (K = ``history``); the policy predicts the chunk
+    c[t..t+H-1] (H = ``horizon``) and executes its first ``n_act`` actions.
+    ``drop_past_obs`` keeps only o[t]; ``drop_past_actions`` keeps no action
+    token (the paper's §5.2 ablations). ``sampler="ddpm"`` runs all
+    ``num_train_timesteps`` steps; ``num_inference_steps`` and ``ddim_eta`` apply to DDIM only.
+    ``ddim_eta=1`` adds the DDPM posterior noise on DDIM's coarse grid; ``0`` is deterministic DDIM,
+    which cannot undo an early misstep: on a model overfit to 20 windows it left one chunk in
+    twenty off by up to 2 (actions in [-1, 1]) where eta 1 stayed within 0.15.
+    ``action_scale`` s: the policy works in units of s x the env's action units
+    (see ``icadapt.data.windows`` for the exact semantics).
+    """
+
+    history: int = 1
+    horizon: int = 16
+    n_act: int = 8
+    width: int = 128
+    layers: int = 4
+    heads: int = 4
+    dropout: float = 0.1
+    cond_layers: int = 0
+    obs_encoder: str = "state"
+    pixels_with_state: bool = False
+    crop_ratio: float = 0.9
+    causal: bool = True
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    sampler: str = "ddim"
+    ddim_eta: float = 1.0
+    drop_past_actions: bool = False
+    drop_past_obs: bool = False
+    action_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, field: str, expected: str) -> None:
+            if not ok:
+                raise ValueError(f"PolicyConfig.{field} must be {expected}, got {getattr(self, field)!r}")
+
+        need(isinstance(self.history, int) and self.history >= 0, "history", "an int >= 0")
+        need(isinstance(self.horizon, int) and self.horizon >= 1, "horizon", "an int >= 1")
+        need(isinstance(self.n_act, int) and 1 <= self.n_act <= self.horizon, "n_act",
+             f"an int in [1, horizon={self.horizon}]")
+        need(isinstance(self.heads, int) and self.heads >= 1, "heads", "an int >= 1")
+        need(isinstance(self.width, int) and self.width >= 1 and self.width % self.heads == 0, "width",
+             f"a positive multiple of heads={self.heads}")
+        need(isinstance(self.layers, int) and self.layers >= 1, "layers", "an int >= 1")
+        need(isinstance(self.cond_layers, int) and self.cond_layers >= 0, "cond_layers", "an int >= 0")
+        need(0.0 <= self.dropout < 1.0, "dropout", "in [0, 1)")
+        need(self.obs_encoder in OBS_ENCODERS, "obs_encoder", f"one of {OBS_ENCODERS}")
+        need(0.0 < self.crop_ratio <= 1.0, "crop_ratio", "in (0, 1]")
+        need(isinstance(self.num_train_timesteps, int) and self.num_train_timesteps >= 2, "num_train_timesteps",
+             "an int >= 2")
+        need(
+            isinstance(self.num_inference_steps, int) and 1 <= self.num_inference_steps <= self.num_train_timesteps,
+            "num_inference_steps",
+            f"an int in [1, num_train_timesteps={self.num_train_timesteps}]",
+        )
+        need(self.sampler in SAMPLERS, "sampler", f"one of {SAMPLERS}")
+        need(0.0 <= self.ddim_eta <= 1.0, "ddim_eta", "in [0, 1]")
+        need(self.action_scale > 0.0, "action_scale", "> 0")
+
+    @property
+    def obs_steps(self) -> int:
+        """Observation tokens per context: K+1, or 1 with ``drop_past_obs``."""
+        return 1 if self.drop_past_obs else self.history + 1
+
+    @property
+    def action_tokens(self) -> int:
+        """Past commanded-action tokens per context: K, or 0 with ``drop_past_actions``."""
+        return 0 if self.drop_past_actions else self.history
+
+    @property
+    def uses_pixels(self) -> bool:
+        return self.obs_encoder != "state"
+
+    @property
+    def uses_state(self) -> bool:
+        return self.obs_encoder == "state" or self.pixels_with_state
+
+    def replace(self, **changes: Any) -> PolicyConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, source: str = "config") -> PolicyConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown PolicyConfig keys {unknown}; expected a subset of {sorted(known)}")
+        return cls(**data)
+
+
+# paper: the DP-T shape of the paper's image experiments (ANCHORS.md), a history of 2 obs + 1 action.
+# cpu: small enough to train in minutes on two cores. Its one self-attention layer over the context
+# lets tokens compare an observation change with the action that caused it before the chunk reads
+# them; on the toy task of tests/test_policy.py it cut the history model's error from about 0.15 to 0.06
+# after 1000 steps, where DP-T's per-token MLP (cond_layers=0) learns the comparison much more slowly.
+PRESETS: dict[str, PolicyConfig] = {
+    "paper": PolicyConfig(
+        history=1, horizon=16, n_act=8, width=256, layers=8, heads=4, dropout=0.3, obs_encoder="resnet18"
+    ),
+    "cpu": PolicyConfig(
+        history=1, horizon=16, n_act=8, width=128, layers=4, heads=4, dropout=0.1, cond_layers=1,
+        obs_encoder="conv",
+    ),
+}

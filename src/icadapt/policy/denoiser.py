@@ -1,0 +1,153 @@
+"""The transformer denoiser: a noisy action chunk attends to the context tokens.
+
+Conditioning tokens (the decoder's memory), in order:
+  * one diffusion-step token: sinusoidal embedding + MLP;
+  * one token per observation step o[t-k] (``ObsEncoder``);
+  * one token per past commanded action c[t-k], through its own projector
+    (the paper's "dedicated projector").
+Each context token also gets a learned embedding of its kind (step / obs /
+action) and of how many steps back it lies, added before the per-token MLP (as
+in DP-T with ``n_cond_layers=0``) so that the MLP can give o[t] and o[t-1]
+different signs and let attention read a difference. ``cond_layers > 0``
+replaces that MLP by a self-attention encoder over the context tokens.
+
+The H action tokens (a Linear of the noisy chunk + a learned position
+embedding) go through an ``nn.TransformerDecoder`` (pre-norm, GELU, FF 4x),
+optionally causal among themselves. Every context token lies at or before the
+chunk's first step, so no memory mask is needed: DP-T's memory mask only hides
+future observations, and there are none here. History slots before the
+episode began are hidden with a key-padding mask; the step token never is, so
+no row of attention is ever empty.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from icadapt.policy.config import PolicyConfig
+from icadapt.policy.encoders import ObsEncoder
+
+KIND_STEP, KIND_OBS, KIND_ACTION = 0, 1, 2
+
+
+class SinusoidalEmbedding(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        exponent = torch.arange(half, device=t.device, dtype=torch.float32) / max(half - 1, 1)
+        freqs = torch.exp(-math.log(10000.0) * exponent)
+        args = t.float()[:, None] * freqs[None]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+def _mlp(d_in: int, width: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, width))
+
+
+class Denoiser(nn.Module):
+    """``forward(noisy (B,H,A), step (B,), context) -> predicted noise (B,H,A)``; ``encode(batch) -> context``."""
+
+    def __init__(self, config: PolicyConfig, action_dim: int, state_dim: int | None,
+                 image_shape: tuple[int, int, int] | None) -> None:
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.obs_encoder = ObsEncoder(config, state_dim, image_shape)
+        self.step_emb = nn.Sequential(SinusoidalEmbedding(w), _mlp(w, w, 4 * w))
+        self.action_proj = _mlp(action_dim, w, w)
+        self.kind_emb = nn.Embedding(3, w)
+        self.offset_emb = nn.Embedding(config.history + 1, w)
+        if config.cond_layers == 0:
+            self.cond_mlp = _mlp(w, w, 4 * w)
+            self.cond_encoder = None
+        else:
+            self.cond_mlp = None
+            enc_layer = nn.TransformerEncoderLayer(
+                w, config.heads, 4 * w, config.dropout, activation="gelu", batch_first=True, norm_first=True
+            )
+            self.cond_encoder = nn.TransformerEncoder(enc_layer, config.cond_layers, enable_nested_tensor=False)
+        self.in_proj = nn.Linear(action_dim, w)
+        self.pos_emb = nn.Parameter(torch.zeros(1, config.horizon, w))
+        dec_layer = nn.TransformerDecoderLayer(
+            w, config.heads, 4 * w, config.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.decoder = nn.TransformerDecoder(dec_layer, config.layers)
+        self.ln_out = nn.LayerNorm(w)
+        self.head = nn.Linear(w, action_dim)
+        if config.causal:
+            mask = nn.Transformer.generate_square_subsequent_mask(config.horizon)
+            self.register_buffer("causal_mask", mask, persistent=False)
+        else:
+            self.causal_mask = None
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, (nn.Linear, nn.Embedding)):
+                nn.init.normal_(m.weight, 0.0, 0.02)
+                if isinstance(m, nn.Linear) and m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.MultiheadAttention):
+                nn.init.normal_(m.in_proj_weight, 0.0, 0.02)
+                nn.init.zeros_(m.in_proj_bias)
+        nn.init.normal_(self.pos_emb, 0.0, 0.02)
+
+    def _tag(self, tokens: torch.Tensor, kind: int, offsets: torch.Tensor) -> torch.Tensor:
+        kinds = torch.full_like(offsets, kind)
+        return tokens + self.kind_emb(kinds) + self.offset_emb(offsets)
+
+    def encode(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Context tokens ``(B, S, W)`` and their padding mask ``(B, S)`` (True = hidden), step token excluded.
+
+        ``batch`` holds normalized ``state`` and/or ``pixels`` (B, obs_steps, ...), ``obs_mask``
+        (B, obs_steps) and normalized ``past_actions`` (B, action_tokens, A) with ``past_action_mask``;
+        masks are True where a slot holds real data. Computed once per chunk and reused at every
+        denoising step.
+        """
+        cfg = self.config
+        obs_tok = self.obs_encoder(batch)
+        n_obs = obs_tok.shape[1]
+        if n_obs != cfg.obs_steps:
+            raise ValueError(f"context has {n_obs} observation steps, the policy expects {cfg.obs_steps}")
+        dev = obs_tok.device
+        # Obs slot j of n_obs lies n_obs-1-j steps back; past action slot j of K lies K-j steps back.
+        obs_off = torch.arange(n_obs - 1, -1, -1, device=dev).expand(obs_tok.shape[0], -1)
+        tokens = [self._tag(obs_tok, KIND_OBS, obs_off)]
+        masks = [batch["obs_mask"]]
+        n_act = cfg.action_tokens
+        if n_act:
+            past = batch["past_actions"]
+            if past.shape[1] != n_act:
+                raise ValueError(f"context has {past.shape[1]} past actions, the policy expects {n_act}")
+            act_off = torch.arange(n_act, 0, -1, device=dev).expand(past.shape[0], -1)
+            tokens.append(self._tag(self.action_proj(past), KIND_ACTION, act_off))
+            masks.append(batch["past_action_mask"])
+        tokens = torch.cat(tokens, dim=1)
+        pad = ~torch.cat(masks, dim=1).bool()
+        if self.cond_mlp is not None:
+            tokens = self.cond_mlp(tokens)
+        return tokens, pad
+
+    def forward(self, noisy: torch.Tensor, step: torch.Tensor,
+                context: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        tokens, pad = context
+        b = noisy.shape[0]
+        step_tok = self.step_emb(step.expand(b) if step.dim() == 0 else step)[:, None]
+        step_tok = self._tag(step_tok, KIND_STEP, torch.zeros(b, 1, dtype=torch.long, device=noisy.device))
+        pad = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=pad.device), pad], dim=1)
+        if self.cond_mlp is not None:
+            memory = torch.cat([self.cond_mlp(step_tok), tokens], dim=1)
+        else:
+            memory = self.cond_encoder(torch.cat([step_tok, tokens], dim=1), src_key_padding_mask=pad)
+        x = self.in_proj(noisy) + self.pos_emb[:, : noisy.shape[1]]
+        x = self.decoder(
+            x, memory, tgt_mask=self.causal_mask, tgt_is_causal=self.causal_mask is not None,
+            memory_key_padding_mask=pad,
+        )
+        return self.head(self.ln_out(x))

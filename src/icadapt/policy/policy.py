@@ -1,0 +1,255 @@
+"""The history-conditioned diffusion policy: training loss, chunk sampling and the runtime API.
+
+Units: everything inside the policy (training targets, past actions, chunks)
+is a *model-space* commanded action, i.e. ``action_scale`` x env units (see
+``icadapt.data.windows``). ``select_action`` alone converts, returning
+``chunk / action_scale`` for the env; its history buffer keeps the model-space
+value of what it commanded, which is what the history tokens were trained on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
+
+from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
+from icadapt.policy.denoiser import Denoiser
+from icadapt.policy.normalizer import Normalizer
+
+Scheduler = DDPMScheduler | DDIMScheduler
+
+# Bound on the samplers' intermediate x0 estimates, in normalized units (the fitted range is [-1, 1]).
+# Diffusion Policy clips at 1, which caps every command at the training range. Near t = T-1 the
+# squaredcos_cap_v2 schedule has alpha_bar ~ 2e-7, so x0 = (x_t - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar)
+# multiplies the noise-prediction error by ~2000 and, unbounded, DDPM's first step throws some chunks
+# far off. Five half-ranges from the centre stops that while leaving room for any command the
+# dynamics could demand (an eps of 0.5 on actions in [-1, 1] needs 1.5, i.e. 1 in these units).
+X0_CLIP = 5.0
+
+
+def make_train_scheduler(config: PolicyConfig) -> DDPMScheduler:
+    """DDPM, squaredcos_cap_v2, epsilon prediction, x0 estimates bounded only at ``X0_CLIP``."""
+    return DDPMScheduler(
+        num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
+        prediction_type="epsilon", clip_sample=True, clip_sample_range=X0_CLIP, variance_type="fixed_small",
+    )
+
+
+def make_sampler(config: PolicyConfig) -> Scheduler:
+    """The inference scheduler: full DDPM, or DDIM (eta 0, "leading" spacing: steps T/n*(n-1), ..., 0).
+
+    DDIM does not start at t = T-1 (see ``X0_CLIP``): an x0 estimate bounded at 5 there would
+    still move x_t by 5 * sqrt(alpha_bar of the next step); starting at t = T - T/n, where
+    alpha_bar is about 0.02, treats pure noise as that step.
+    """
+    if config.sampler == "ddpm":
+        return make_train_scheduler(config)
+    return DDIMScheduler(
+        num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
+        prediction_type="epsilon", clip_sample=True, clip_sample_range=X0_CLIP, set_alpha_to_one=True,
+        timestep_spacing="leading",
+    )
+
+
+def denoise(scheduler: Scheduler, eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+            noise: torch.Tensor, num_steps: int, generator: torch.Generator | None = None,
+            eta: float = 0.0) -> torch.Tensor:
+    """Run the reverse process from ``noise``; ``eps_fn(x_t, t) -> predicted noise``; ``eta`` is DDIM's."""
+    scheduler.set_timesteps(num_steps, device=noise.device)
+    extra = {"eta": eta} if isinstance(scheduler, DDIMScheduler) else {}
+    x = noise
+    for t in scheduler.timesteps:
+        x = scheduler.step(eps_fn(x, t), t, x, generator=generator, **extra).prev_sample
+    return x
+
+
+class _ContextBuffer:
+    """Per-env-slot rolling context: the last observations and the policy's own commanded actions."""
+
+    def __init__(self, n: int, obs: dict[str, torch.Tensor], obs_steps: int, action_tokens: int,
+                 action_dim: int, n_act: int) -> None:
+        dev = next(iter(obs.values())).device
+        self.obs = {k: torch.zeros((n, obs_steps, *v.shape[1:]), dtype=v.dtype, device=dev) for k, v in obs.items()}
+        self.obs_mask = torch.zeros(n, obs_steps, dtype=torch.bool, device=dev)
+        self.actions = torch.zeros(n, action_tokens, action_dim, device=dev)
+        self.action_mask = torch.zeros(n, action_tokens, dtype=torch.bool, device=dev)
+        self.queue = torch.zeros(n, n_act, action_dim, device=dev)
+        self.queue_left = torch.zeros(n, dtype=torch.long, device=dev)
+        self.n = n
+
+    def clear(self, idx: torch.Tensor) -> None:
+        for v in self.obs.values():
+            v[idx] = 0
+        self.obs_mask[idx] = False
+        self.actions[idx] = 0
+        self.action_mask[idx] = False
+        self.queue_left[idx] = 0
+
+    def push_obs(self, obs: dict[str, torch.Tensor]) -> None:
+        if set(obs) != set(self.obs):
+            raise ValueError(f"observation keys changed from {sorted(self.obs)} to {sorted(obs)}; call reset() first")
+        for k, v in obs.items():
+            self.obs[k] = torch.cat([self.obs[k][:, 1:], v[:, None].to(self.obs[k].dtype)], dim=1)
+        self.obs_mask = torch.cat([self.obs_mask[:, 1:], torch.ones_like(self.obs_mask[:, :1])], dim=1)
+
+    def push_action(self, action: torch.Tensor) -> None:
+        if self.actions.shape[1]:
+            self.actions = torch.cat([self.actions[:, 1:], action[:, None]], dim=1)
+            self.action_mask = torch.cat([self.action_mask[:, 1:], torch.ones_like(self.action_mask[:, :1])], dim=1)
+
+    def context(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        ctx = {k: v[idx] for k, v in self.obs.items()}
+        ctx.update(obs_mask=self.obs_mask[idx], past_actions=self.actions[idx], past_action_mask=self.action_mask[idx])
+        return ctx
+
+
+class DiffusionPolicy(nn.Module):
+    """History-conditioned transformer diffusion policy with a lerobot-style runtime API.
+
+    Batches and contexts are dicts of tensors (``icadapt.data.windows`` layout):
+    ``state`` (B, obs_steps, D) and/or ``pixels`` (B, obs_steps, H, W, 3) uint8, ``obs_mask``
+    (B, obs_steps), ``past_actions`` (B, action_tokens, A), ``past_action_mask``, and for
+    training ``actions`` (B, H, A) with ``action_mask`` (B, H). Masks are True on real data.
+    """
+
+    def __init__(self, config: PolicyConfig, normalizer: Normalizer, action_dim: int,
+                 state_dim: int | None = None, image_shape: tuple[int, int, int] | None = None) -> None:
+        super().__init__()
+        if normalizer.stats["action"] != (action_dim,):
+            raise ValueError(
+                f"normalizer has action shape {normalizer.stats['action']}, policy action_dim is {action_dim}"
+            )
+        if config.uses_state and normalizer.stats.get("state") != (state_dim,):
+            raise ValueError(
+                f"normalizer has state shape {normalizer.stats.get('state')}, policy state_dim is {state_dim}"
+            )
+        self._config = config
+        self.action_dim = action_dim
+        self.state_dim = state_dim
+        self.image_shape = None if image_shape is None else tuple(image_shape)
+        self.normalizer = normalizer
+        self.denoiser = Denoiser(config, action_dim, state_dim, self.image_shape)
+        self.train_scheduler = make_train_scheduler(config)
+        self.sampler = make_sampler(config)
+        self._buffer: _ContextBuffer | None = None
+
+    @property
+    def config(self) -> PolicyConfig:
+        return self._config
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def set_inference(self, **changes: object) -> None:
+        """Change how the policy samples and acts (``sampler``, ``num_inference_steps``, ``ddim_eta``,
+        ``n_act``); the context of every env slot is forgotten."""
+        bad = sorted(set(changes) - set(INFERENCE_FIELDS))
+        if bad:
+            raise ValueError(f"set_inference can change only {INFERENCE_FIELDS}, got {bad}")
+        self._config = self._config.replace(**changes)
+        self.sampler = make_sampler(self._config)
+        self._buffer = None
+
+    def prepare_context(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The denoiser's inputs: normalized state and past actions, masks and pixels, on the policy's device."""
+        cfg = self.config
+        dev = self.device
+        inputs = {"obs_mask": batch["obs_mask"].to(dev)}
+        if cfg.uses_state:
+            inputs["state"] = self.normalizer.normalize("state", batch["state"].to(dev, torch.float32))
+        if cfg.uses_pixels:
+            inputs["pixels"] = batch["pixels"].to(dev)
+        if cfg.action_tokens:
+            inputs["past_actions"] = self.normalizer.normalize("action", batch["past_actions"].to(dev, torch.float32))
+            inputs["past_action_mask"] = batch["past_action_mask"].to(dev)
+        return inputs
+
+    def forward(self, batch: dict[str, torch.Tensor],
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Masked epsilon-prediction MSE over the valid steps of the target chunk (detached copy in the dict)."""
+        dev = self.device
+        target = self.normalizer.normalize("action", batch["actions"].to(dev, torch.float32))
+        mask = batch["action_mask"].to(dev, torch.float32)
+        if target.shape[1] != self.config.horizon:
+            raise ValueError(f"target chunk has {target.shape[1]} steps, the policy's horizon is {self.config.horizon}")
+        b = target.shape[0]
+        gdev = generator.device if generator is not None else dev
+        noise = torch.randn(target.shape, generator=generator, device=gdev).to(dev)
+        steps = torch.randint(0, self.config.num_train_timesteps, (b,), generator=generator, device=gdev).to(dev)
+        noisy = self.train_scheduler.add_noise(target, noise, steps)
+        pred = self.denoiser(noisy, steps, self.denoiser.encode(self.prepare_context(batch)))
+        err = ((pred.float() - noise) ** 2).mean(-1)
+        loss = (err * mask).sum() / mask.sum().clamp(min=1.0)
+        return loss, {"loss": loss.detach()}
+
+    @torch.no_grad()
+    def predict_chunk(self, context: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sample a chunk ``(B, H, A)`` of model-space commanded actions for a batch of contexts."""
+        inputs = self.prepare_context(context)
+        b = inputs["obs_mask"].shape[0]
+        ctx = self.denoiser.encode(inputs)
+        gdev = generator.device if generator is not None else self.device
+        noise = torch.randn((b, self.config.horizon, self.action_dim), generator=generator, device=gdev).to(self.device)
+        steps = self.config.num_train_timesteps if self.config.sampler == "ddpm" else self.config.num_inference_steps
+        x = denoise(self.sampler, lambda x_t, t: self.denoiser(x_t, t.to(self.device), ctx), noise, steps,
+                    generator, self.config.ddim_eta)
+        return self.normalizer.unnormalize("action", x.float())
+
+    def reset(self, indices: Sequence[int] | None = None) -> None:
+        """Forget the context and the queued actions of all env slots, or of ``indices`` only."""
+        if indices is None or self._buffer is None:
+            self._buffer = None
+            return
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= self._buffer.n):
+            raise IndexError(f"reset indices {list(indices)} out of range for {self._buffer.n} env slots")
+        self._buffer.clear(idx.to(self._buffer.obs_mask.device))
+
+    def _obs_tensors(self, obs_batch: dict[str, np.ndarray | torch.Tensor]) -> dict[str, torch.Tensor]:
+        keys = (["state"] if self.config.uses_state else []) + (["pixels"] if self.config.uses_pixels else [])
+        missing = [k for k in keys if k not in obs_batch]
+        if missing:
+            raise KeyError(f"observation batch lacks {missing}; it has {sorted(obs_batch)}")
+        out = {k: obs_batch[k] if torch.is_tensor(obs_batch[k]) else torch.as_tensor(np.asarray(obs_batch[k]))
+               for k in keys}
+        n = out[keys[0]].shape[0]
+        if "state" in out:
+            if out["state"].shape != (n, self.state_dim):
+                raise ValueError(f"obs 'state' must have shape (N, {self.state_dim}), got {tuple(out['state'].shape)}")
+            out["state"] = out["state"].float()
+        if "pixels" in out and tuple(out["pixels"].shape) != (n, *self.image_shape):
+            raise ValueError(f"obs 'pixels' must have shape (N, {self.image_shape}), got {tuple(out['pixels'].shape)}")
+        return {k: v.to(self.device) for k, v in out.items()}
+
+    @torch.no_grad()
+    def select_action(self, obs_batch: dict[str, np.ndarray | torch.Tensor],
+                      generator: torch.Generator | None = None) -> np.ndarray:
+        """One env step for N envs: ``{"state": (N, D), ["pixels": (N, H, W, 3)]} -> (N, A)`` commanded actions.
+
+        Env units (the model-space action divided by ``action_scale``). A new chunk is sampled,
+        batched, only for the slots whose queue of ``n_act`` actions has run out.
+        """
+        cfg = self.config
+        obs = self._obs_tensors(obs_batch)
+        n = next(iter(obs.values())).shape[0]
+        if self._buffer is None:
+            self._buffer = _ContextBuffer(n, obs, cfg.obs_steps, cfg.action_tokens, self.action_dim, cfg.n_act)
+        elif self._buffer.n != n:
+            raise ValueError(f"got {n} observations for {self._buffer.n} env slots; call reset() to change the number")
+        buf = self._buffer
+        buf.push_obs(obs)
+        need = torch.nonzero(buf.queue_left == 0).flatten()
+        if need.numel():
+            chunk = self.predict_chunk(buf.context(need), generator)
+            buf.queue[need] = chunk[:, : cfg.n_act]
+            buf.queue_left[need] = cfg.n_act
+        rows = torch.arange(n, device=buf.queue.device)
+        action = buf.queue[rows, cfg.n_act - buf.queue_left]
+        buf.queue_left -= 1
+        buf.push_action(action)
+        return (action / cfg.action_scale).cpu().numpy().astype(np.float32)

@@ -1,0 +1,311 @@
+"""Training of the history-conditioned diffusion policy, the whole loop in one function.
+
+``train(TrainConfig(data=..., out=...))`` reads the demonstrations, draws one
+theta per training window from ``train_dynamics`` (``icadapt.data.windows``),
+fits the normalizer on those commanded actions, and optimizes the diffusion
+loss with AdamW, a cosine schedule with warm-up, gradient clipping and an EMA
+of the weights. It runs through ``accelerate``: one CPU as is, several GPUs
+under ``accelerate launch`` (each process draws its own batches; only the main
+process writes). Every random draw of step ``i`` comes from generators seeded
+by ``(seed, process, i)``, so a resumed run takes the same batches it would
+have taken without the interruption.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from accelerate.utils import set_seed
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from torch import nn
+from tqdm.auto import tqdm
+
+from icadapt.checkpoint import (
+    CONFIG_FILE,
+    CheckpointError,
+    latest_checkpoint,
+    load_training_state,
+    read_normalizer,
+    read_run_config,
+    save_checkpoint,
+    write_run_config,
+)
+from icadapt.data.episodes import read_episodes
+from icadapt.data.windows import WindowDataset
+from icadapt.dynamics import parse_dynamics
+from icadapt.policy.config import OBS_ENCODERS, PRESETS, PolicyConfig
+from icadapt.policy.normalizer import Normalizer
+from icadapt.policy.policy import DiffusionPolicy
+
+# Fields that may differ when a run is resumed: how long and how verbosely it goes on.
+RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard")
+LOG_FILE = "log.jsonl"
+
+
+def _help(default: Any, text: str) -> Any:
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Flat fields, one per command-line flag."""
+
+    data: str = _help("", "episode file (HDF5) with the demonstrations")
+    out: str = _help("runs/policy", "run directory: config.json, log.jsonl, checkpoints/")
+    preset: str = _help("cpu", f"policy shape preset, one of {sorted(PRESETS)}")
+    history: int = _help(1, "K: the context holds K+1 observations and K commanded actions (0 = reactive)")
+    train_dynamics: str = _help("additive:x:U(-0.5,0.5)", "dynamics family theta is drawn from, once per window")
+    obs_encoder: str = _help("auto", f"observation encoder, one of {OBS_ENCODERS} or auto "
+                             "(state when the data has no pixels, else the preset's image encoder)")
+    drop_past_actions: bool = _help(False, "ablation: no past-action tokens")
+    drop_past_obs: bool = _help(False, "ablation: only the current observation")
+    action_scale: float = _help(1.0, "s: train on s x demo actions; the policy returns commands / s (paper §5.4)")
+    steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
+    batch_size: int = _help(64, "windows per optimizer step and process")
+    lr: float = _help(3e-4, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
+    weight_decay: float = _help(1e-3, "AdamW weight decay, on Linear and attention weights only")
+    warmup_steps: int = _help(200, "linear warm-up steps before the cosine decay")
+    grad_clip: float = _help(1.0, "clip the gradient's global norm to this (0 = no clipping)")
+    ema: bool = _help(True, "keep an exponential moving average of the weights (used for evaluation)")
+    ema_power: float = _help(0.75, "EMA warm-up power: decay at update n is 1 - n^-power")
+    ema_max: float = _help(0.9999, "EMA maximum decay")
+    bf16: bool = _help(False, "bfloat16 autocast for the forward pass")
+    seed: int = _help(0, "seed of every random draw of the run")
+    normalizer_windows: int = _help(20000, "windows sampled to fit the normalizer")
+    checkpoint_every: int = _help(1000, "save a checkpoint every this many steps (and at the end)")
+    log_every: int = _help(50, "write a log.jsonl line every this many steps")
+    resume: bool = _help(False, "continue the run in out from its last checkpoint")
+    tensorboard: bool = _help(False, "also log to TensorBoard (needs the tensorboard package)")
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, name: str, expected: str) -> None:
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} must be {expected}, got {getattr(self, name)!r}")
+
+        need(bool(self.data), "data", "the path of an episode file")
+        need(bool(self.out), "out", "a directory path")
+        need(self.preset in PRESETS, "preset", f"one of {sorted(PRESETS)}")
+        need(self.history >= 0, "history", ">= 0")
+        need(self.obs_encoder in (*OBS_ENCODERS, "auto"), "obs_encoder", f"one of {(*OBS_ENCODERS, 'auto')}")
+        need(self.action_scale > 0, "action_scale", "> 0")
+        need(self.steps >= 1, "steps", ">= 1")
+        need(self.batch_size >= 1, "batch_size", ">= 1")
+        need(self.lr > 0, "lr", "> 0")
+        need(self.weight_decay >= 0, "weight_decay", ">= 0")
+        need(self.warmup_steps >= 0, "warmup_steps", ">= 0")
+        need(self.grad_clip >= 0, "grad_clip", ">= 0")
+        need(0 < self.ema_power, "ema_power", "> 0")
+        need(0 < self.ema_max < 1, "ema_max", "in (0, 1)")
+        need(self.normalizer_windows >= 1, "normalizer_windows", ">= 1")
+        need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
+        need(self.log_every >= 1, "log_every", ">= 1")
+        parse_dynamics(self.train_dynamics)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig | None = None) -> PolicyConfig:
+    """The preset (or ``base``) with the run's history, ablations, action scale and observation encoder."""
+    preset = PRESETS[cfg.preset] if base is None else base
+    encoder = cfg.obs_encoder
+    if encoder == "auto":
+        encoder = preset.obs_encoder if has_pixels else "state"
+    return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
+                          drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale)
+
+
+def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:
+    """Fit on what is trained on: the commanded actions (past and target) and states of sampled windows."""
+    keys = [k for k in ("state",) if k in dataset.obs_keys]
+    actions, states = [], []
+    for start in range(0, num_windows, 4096):  # in pieces, to bound memory
+        batch = dataset.sample_batch(generator, min(4096, num_windows - start), keys)
+        actions += [batch["actions"][batch["action_mask"]], batch["past_actions"][batch["past_action_mask"]]]
+        if keys:
+            states.append(batch["state"][batch["obs_mask"]])
+    return Normalizer.fit(torch.cat(actions), torch.cat(states) if keys else None)
+
+
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """Diffusion Policy's grouping: weight decay on Linear and attention weights, none elsewhere."""
+    decay = set()
+    for module in model.modules():
+        if isinstance(module, nn.Linear):
+            decay.add(id(module.weight))
+        elif isinstance(module, nn.MultiheadAttention):
+            decay.add(id(module.in_proj_weight))
+    params = [p for p in model.parameters() if p.requires_grad]
+    return [
+        {"params": [p for p in params if id(p) in decay], "weight_decay": weight_decay},
+        {"params": [p for p in params if id(p) not in decay], "weight_decay": 0.0},
+    ]
+
+
+class EMA:
+    """Exponential moving average of a model's state; decay ``min(max, 1 - n^-power)`` at update n.
+
+    The warm-up (``n^-power``, Diffusion Policy's power 0.75) lets early updates move the average
+    fast; buffers are copied, not averaged.
+    """
+
+    def __init__(self, model: nn.Module, power: float, max_decay: float,
+                 state: dict[str, torch.Tensor] | None = None, updates: int = 0) -> None:
+        self.power, self.max_decay, self.updates = power, max_decay, updates
+        source = state if state is not None else model.state_dict()
+        self.state = {k: v.detach().clone().float() if v.is_floating_point() else v.detach().clone()
+                      for k, v in source.items()}
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.updates += 1
+        decay = min(self.max_decay, 1.0 - self.updates ** -self.power)
+        params = dict(model.named_parameters())
+        for name, value in model.state_dict().items():
+            shadow = self.state[name]
+            if name in params and shadow.is_floating_point():
+                shadow.lerp_(value.detach().to(shadow.device, shadow.dtype), 1.0 - decay)
+            else:
+                shadow.copy_(value)
+
+
+def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> None:
+    saved = read_run_config(run_dir)
+    pairs = [(saved["train"], cfg.to_dict(), RESUMABLE_CHANGES), (saved["policy"], policy_cfg.to_dict(), ())]
+    diff = [f"{k}: saved {old.get(k)!r}, now {new.get(k)!r}"
+            for old, new, free in pairs for k in sorted(set(old) | set(new))
+            if k not in free and old.get(k) != new.get(k)]
+    if diff:
+        raise CheckpointError(f"{run_dir / CONFIG_FILE}: cannot resume with a different config ({'; '.join(diff)})")
+
+
+def _trim_log(path: Path, step: int) -> None:
+    """Drop log lines past ``step``: a resumed run redoes those steps and logs them again."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(line + "\n" for line in kept))
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
+    """Train a policy as ``cfg`` says; returns the run directory (see ``icadapt.checkpoint``).
+
+    ``base_policy`` replaces the preset ``cfg.preset`` names (programmatic use, e.g. a tiny model in
+    tests); ``cfg``'s history, ablation, action-scale and encoder fields apply to it all the same.
+    """
+    # Mixed precision stays out of the Accelerator: its state is one per process and would refuse
+    # a second train() call in the same process with another setting; bf16 is an autocast below.
+    accelerator = Accelerator(mixed_precision="no")
+    main = accelerator.is_main_process
+    run_dir = Path(cfg.out)
+    resume_from = latest_checkpoint(run_dir) if (run_dir / CONFIG_FILE).exists() else None
+    if cfg.resume and resume_from is None:
+        raise FileNotFoundError(f"{run_dir}: nothing to resume (no {CONFIG_FILE} with a checkpoint)")
+    if not cfg.resume and (run_dir / CONFIG_FILE).exists():
+        raise FileExistsError(f"{run_dir} already holds a run; pass resume=True to continue it or choose another out")
+    accelerator.wait_for_everyone()  # every process has looked before the main one writes config.json
+    set_seed(cfg.seed)
+
+    # Data: windows re-expressed under one theta each, drawn from the training dynamics.
+    episodes = read_episodes(cfg.data)
+    has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
+    policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy)
+    if resume_from is not None:
+        _check_resumable(run_dir, cfg, policy_cfg)
+    obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
+    dataset = WindowDataset(episodes, parse_dynamics(cfg.train_dynamics), policy_cfg.history, policy_cfg.horizon,
+                            obs_keys, policy_cfg.drop_past_actions, policy_cfg.drop_past_obs, policy_cfg.action_scale)
+    obs_shapes = dataset.obs_shapes
+    shapes = {"action_dim": dataset.action_dim, "state_dim": obs_shapes["state"][0] if "state" in obs_shapes else None,
+              "image_shape": obs_shapes.get("pixels"), "obs_keys": obs_keys}
+    if resume_from is not None:
+        normalizer = read_normalizer(resume_from)
+    else:
+        normalizer = fit_normalizer(dataset, np.random.default_rng([cfg.seed, 1]), cfg.normalizer_windows)
+
+    # Model, optimizer, schedule, EMA; restored from the last checkpoint when resuming.
+    policy = DiffusionPolicy(policy_cfg, normalizer, shapes["action_dim"], shapes["state_dim"], shapes["image_shape"])
+    optimizer = torch.optim.AdamW(param_groups(policy, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95),
+                                  foreach=True)
+    schedule = get_cosine_schedule_with_warmup(optimizer, cfg.warmup_steps, cfg.steps)
+    start, ema_state = 0, None
+    if resume_from is not None:
+        start, ema_state = load_training_state(resume_from, policy, optimizer, schedule)
+    ema = EMA(policy, cfg.ema_power, cfg.ema_max, ema_state, updates=start) if cfg.ema else None
+    model, optimizer = accelerator.prepare(policy, optimizer)
+    unwrapped: DiffusionPolicy = accelerator.unwrap_model(model)
+
+    # Logging, on the main process only; a resumed run forgets what it logged after its checkpoint.
+    stack = contextlib.ExitStack()
+    log_file = writer = None
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_run_config(run_dir, cfg.to_dict(), policy_cfg, shapes)
+        _trim_log(run_dir / LOG_FILE, start)
+        log_file = stack.enter_context(open(run_dir / LOG_FILE, "a"))
+        if cfg.tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise ImportError(
+                    "tensorboard=True needs the tensorboard package (pip install icadapt[tensorboard])"
+                ) from None
+            writer = stack.enter_context(SummaryWriter(str(run_dir / "tensorboard")))
+    bar = stack.enter_context(tqdm(total=cfg.steps, initial=start, disable=not main, desc="train"))
+    samples_per_step = cfg.batch_size * accelerator.num_processes
+    tick, tick_step, losses = time.perf_counter(), start, []
+
+    def checkpoint(step: int) -> None:
+        accelerator.wait_for_everyone()
+        if main:
+            save_checkpoint(run_dir, step, unwrapped, ema.state if ema else None, optimizer, schedule)
+
+    model.train()
+    with stack:
+        for step in range(start, cfg.steps):
+            rng = np.random.default_rng([cfg.seed, accelerator.process_index, step])
+            noise_gen = torch.Generator(accelerator.device).manual_seed(int(rng.integers(2**62)))
+            batch = dataset.sample_batch(rng, cfg.batch_size)
+            with torch.autocast(accelerator.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+                loss, _ = model(batch, generator=noise_gen)
+            accelerator.backward(loss)
+            grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip else None
+            optimizer.step()
+            schedule.step()
+            optimizer.zero_grad(set_to_none=True)
+            if ema is not None:
+                ema.update(unwrapped)
+            losses.append(loss.detach())
+
+            done = step + 1
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                now = time.perf_counter()
+                mean_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean")
+                record = {"step": done, "loss": float(mean_loss), "lr": schedule.get_last_lr()[0],
+                          "samples_per_s": samples_per_step * (done - tick_step) / max(now - tick, 1e-9),
+                          "grad_norm": None if grad_norm is None else float(grad_norm)}
+                tick, tick_step, losses = now, done, []
+                bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{record['samples_per_s']:.0f}")
+                if main:
+                    log_file.write(json.dumps(record) + "\n")
+                    log_file.flush()
+                    if writer is not None:
+                        for key in ("loss", "lr", "samples_per_s"):
+                            writer.add_scalar(f"train/{key}", record[key], done)
+            bar.update(1)
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                checkpoint(done)
+    accelerator.wait_for_everyone()
+    return run_dir

@@ -1,0 +1,220 @@
+"""Training loop and checkpoints: it learns, resumes exactly, and refuses what it cannot trust."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from diffusers import DDPMScheduler
+
+import icadapt.train
+from icadapt.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    load_policy,
+    read_run_config,
+    save_checkpoint,
+    write_run_config,
+)
+from icadapt.data.episodes import Episode, EpisodeWriter
+from icadapt.data.windows import WindowDataset
+from icadapt.dynamics import parse_dynamics
+from icadapt.policy import DiffusionPolicy, PolicyConfig
+from icadapt.train import TrainConfig, fit_normalizer, param_groups, train
+
+TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
+
+
+def episodes(n: int = 2, T: int = 10, seed: int = 0) -> list[Episode]:
+    rng = np.random.default_rng(seed)
+    return [Episode(actions=rng.uniform(-1, 1, (T, 2)).astype(np.float32),
+                    obs={"state": rng.normal(size=(T, 3)).astype(np.float32)},
+                    rewards=np.zeros(T, np.float32), dones=np.eye(T, dtype=np.uint8)[-1]) for _ in range(n)]
+
+
+@pytest.fixture()
+def data(tmp_path) -> Path:
+    path = tmp_path / "demos.hdf5"
+    with EpisodeWriter(path, task="toy", settings={}) as writer:
+        for ep in episodes():
+            writer.add(ep)
+    return path
+
+
+def config(data: Path, out: Path, **changes) -> TrainConfig:
+    base = dict(data=str(data), out=str(out), steps=20, batch_size=16, lr=1e-3, warmup_steps=2,
+                checkpoint_every=10, log_every=5, normalizer_windows=500)
+    return TrainConfig(**(base | changes))
+
+
+def log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow
+def test_overfits_two_episodes_and_samples_their_chunks(data, tmp_path):
+    cfg = config(data, tmp_path / "run", train_dynamics="none", steps=800, batch_size=64, lr=3e-3,
+                 warmup_steps=20, checkpoint_every=800, log_every=1, ema_power=0.9)
+    run = train(cfg, TINY.replace(dropout=0.0, width=64, cond_layers=1))
+    losses = [r["loss"] for r in log(run)]
+    assert np.mean(losses[-20:]) < losses[0] / 10, (losses[0], losses[-20:])
+    policy = load_policy(run, use_ema=False)  # the EMA still lags this fast a descent
+    ds = WindowDataset(episodes(), parse_dynamics("none"), 1, 4)
+    batch = ds.windows(np.arange(len(ds)), np.zeros((len(ds), 0)))
+    chunk = policy.predict_chunk(batch, torch.Generator().manual_seed(0))
+    mask = batch["action_mask"]
+    err = (chunk - batch["actions"]).abs()[mask]
+    assert float(err.mean()) < 0.1, float(err.mean())  # actions span [-1, 1]
+
+
+def test_save_then_load_gives_identical_predictions(tmp_path):
+    eps = episodes()
+    ds = WindowDataset(eps, parse_dynamics("additive:x:U(-0.5,0.5)"), 1, 4)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(TINY, fit_normalizer(ds, np.random.default_rng(0), 500), 2, 3).eval()
+    opt = torch.optim.AdamW(param_groups(policy, 1e-3), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    write_run_config(tmp_path, {"note": "hand-made"}, TINY, {"action_dim": 2, "state_dim": 3, "image_shape": None})
+    save_checkpoint(tmp_path, 7, policy, None, opt, sched)
+    loaded = load_policy(tmp_path)
+    batch = ds.sample_batch(np.random.default_rng(1), 8)
+    a = policy.predict_chunk(batch, torch.Generator().manual_seed(3))
+    b = loaded.predict_chunk(batch, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+    assert torch.equal(loaded.normalizer.action_min, policy.normalizer.action_min)
+    ddpm = load_policy(tmp_path, sampler="ddpm")
+    assert isinstance(ddpm.sampler, DDPMScheduler) and not ddpm.training
+    with pytest.raises(ValueError, match="can change only"):
+        load_policy(tmp_path, width=64)
+
+
+class Crash(Exception):
+    """Stands for the process dying."""
+
+
+class Evil:
+    """Not a tensor, number or container: a pickle of it must never be loaded."""
+
+
+def test_resume_continues_the_same_run_from_its_last_step(data, tmp_path, monkeypatch):
+    straight = train(config(data, tmp_path / "a"))
+    real_save = icadapt.train.save_checkpoint
+    saves = []
+
+    def die_at_the_second_checkpoint(*args, **kwargs):
+        saves.append(args[1])
+        if len(saves) == 2:
+            raise Crash
+        real_save(*args, **kwargs)
+
+    monkeypatch.setattr(icadapt.train, "save_checkpoint", die_at_the_second_checkpoint)
+    with pytest.raises(Crash):
+        train(config(data, tmp_path / "b"))
+    monkeypatch.setattr(icadapt.train, "save_checkpoint", real_save)
+    assert saves == [10, 20] and latest_checkpoint(tmp_path / "b").name == "step_00000010"
+    assert [r["step"] for r in log(tmp_path / "b")] == [5, 10, 15, 20]  # logged, then died unsaved
+    resumed = train(config(data, tmp_path / "b", resume=True))
+    assert latest_checkpoint(resumed).name == "step_00000020"
+    assert [r["step"] for r in log(resumed)] == [5, 10, 15, 20]
+    assert log(resumed)[-1]["loss"] == pytest.approx(log(straight)[-1]["loss"], rel=1e-5)
+    for use_ema in (True, False):
+        a, b = load_policy(straight, use_ema=use_ema), load_policy(resumed, use_ema=use_ema)
+        for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+            assert torch.allclose(x, y, atol=1e-6), name
+    ema, raw = load_policy(straight), load_policy(straight, use_ema=False)
+    assert not torch.equal(ema.denoiser.head.weight, raw.denoiser.head.weight)
+    longer = train(config(data, tmp_path / "b", steps=30, resume=True))  # raising steps goes on from 20
+    assert [r["step"] for r in log(longer)][-2:] == [25, 30]
+    assert read_run_config(longer)["train"]["steps"] == 30
+
+
+def test_refuses_runs_it_cannot_continue(data, tmp_path):
+    run = train(config(data, tmp_path / "run", steps=10))
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train(config(data, run, steps=10))
+    with pytest.raises(CheckpointError, match=r"config.json.*lr: saved 0.001, now 0.01"):
+        train(config(data, run, steps=20, lr=1e-2, resume=True))
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train(config(data, tmp_path / "empty", resume=True))
+
+
+@pytest.fixture()
+def run(data, tmp_path) -> Path:
+    return train(config(data, tmp_path / "run", steps=10))
+
+
+def test_truncated_weights_are_refused_naming_the_file(run):
+    path = latest_checkpoint(run) / "model.safetensors"
+    path.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match=f"{path}: corrupted or truncated"):
+        load_policy(run)
+
+
+def test_flipped_byte_is_refused(run):
+    path = latest_checkpoint(run) / "ema.safetensors"
+    raw = bytearray(path.read_bytes())
+    raw[-5] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match=f"{path}: corrupted"):
+        load_policy(run)
+
+
+def test_weights_of_another_shape_are_refused(run):
+    cfg_path = run / "config.json"
+    saved = json.loads(cfg_path.read_text())
+    saved["policy"]["width"] = 64
+    cfg_path.write_text(json.dumps(saved))
+    with pytest.raises(CheckpointError, match=r"model.safetensors: does not match.*shape mismatches"):
+        load_policy(run, use_ema=False)
+
+
+def test_pickled_objects_in_the_training_state_are_never_loaded(run, data):
+    ckpt = latest_checkpoint(run)
+    path = ckpt / "training_state.pt"
+    torch.save({"optimizer": Evil()}, path)
+    meta = json.loads((ckpt / "meta.json").read_text())
+    meta["sha256"][path.name] = hashlib.sha256(path.read_bytes()).hexdigest()  # a "valid" malicious file
+    (ckpt / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=f"{path}: cannot restore"):
+        train(config(data, run, steps=20, resume=True))
+
+
+def test_run_directory_records_both_configs_and_bf16_runs(data, tmp_path):
+    run = train(config(data, tmp_path / "bf16", steps=3, bf16=True, checkpoint_every=3, log_every=1))
+    saved = read_run_config(run)
+    assert saved["train"]["bf16"] is True and saved["policy"]["width"] == 128  # the cpu preset
+    assert saved["shapes"] == {"action_dim": 2, "state_dim": 3, "image_shape": None, "obs_keys": ["state"]}
+    assert all(np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in log(run))
+    assert load_policy(run).config.obs_encoder == "state"  # "auto" without pixels
+
+
+def test_every_train_flag_has_help_and_bad_values_are_named():
+    for f in dataclasses.fields(TrainConfig):
+        assert f.metadata.get("help"), f.name
+    with pytest.raises(ValueError, match="TrainConfig.preset must be one of"):
+        TrainConfig(data="x", preset="huge")
+    with pytest.raises(ValueError, match="dynamics spec 'additive:q:U"):
+        TrainConfig(data="x", train_dynamics="additive:q:U(-1,1)")
+    with pytest.raises(ValueError, match="TrainConfig.data"):
+        TrainConfig()
+
+
+def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "pixels.hdf5"
+    with EpisodeWriter(path, task="toy", settings={}) as writer:
+        for _ in range(2):
+            writer.add(Episode(actions=rng.uniform(-1, 1, (8, 2)).astype(np.float32),
+                               obs={"pixels": rng.integers(0, 256, (8, 24, 24, 3), dtype=np.uint8),
+                                    "state": rng.normal(size=(8, 3)).astype(np.float32)},
+                               rewards=np.zeros(8, np.float32), dones=np.zeros(8, np.uint8)))
+    run = train(config(path, tmp_path / "run", steps=2, batch_size=4, checkpoint_every=2, log_every=1))
+    policy = load_policy(run)
+    assert policy.config.obs_encoder == "conv" and read_run_config(run)["shapes"]["obs_keys"] == ["pixels"]
+    action = policy.select_action({"pixels": rng.integers(0, 256, (2, 24, 24, 3), dtype=np.uint8)})
+    assert action.shape == (2, 2) and np.isfinite(action).all()
