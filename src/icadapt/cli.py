@@ -77,15 +77,23 @@ def _train(cfg: Any) -> None:
     print(f"run directory: {train(cfg)}")
 
 
+def _probe(cfg: Any) -> None:
+    from icadapt.probe import run_probe
+
+    print(run_probe(cfg).summary())
+
+
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
     from icadapt.sweep import EvalConfig
+    from icadapt.probe import ProbeConfig
     from icadapt.train import TrainConfig
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
         "train": (TrainConfig, _train, "train a history-conditioned diffusion policy under randomized dynamics"),
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
+        "probe": (ProbeConfig, _probe, "self-delusion diagnostic: eps read-out teacher-forced vs closed loop"),
     }
 
 

@@ -70,6 +70,9 @@ class TrainConfig:
     drop_past_actions: bool = _help(False, "ablation: no past-action tokens")
     drop_past_obs: bool = _help(False, "ablation: only the current observation")
     action_scale: float = _help(1.0, "s: train on s x demo actions; the policy returns commands / s (paper §5.4)")
+    history_encoding: str = _help("actions", "how the past reaches the denoiser: actions (the paper), transitions, or estimator")
+    theta_loss_weight: float = _help(1.0, "weight of the estimator's auxiliary dynamics-prediction loss")
+    history_dropout: float = _help(0.0, "probability of hiding each history token in training")
     steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
     batch_size: int = _help(64, "windows per optimizer step and process")
     lr: float = _help(3e-4, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
@@ -122,19 +125,25 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
     if encoder == "auto":
         encoder = preset.obs_encoder if has_pixels else "state"
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
-                          drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale)
+                          drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
+                          history_encoding=cfg.history_encoding, theta_loss_weight=cfg.theta_loss_weight,
+                          history_dropout=cfg.history_dropout)
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:
     """Fit on what is trained on: the commanded actions (past and target) and states of sampled windows."""
     keys = [k for k in ("state",) if k in dataset.obs_keys]
-    actions, states = [], []
+    actions, states, deltas = [], [], []
     for start in range(0, num_windows, 4096):  # in pieces, to bound memory
         batch = dataset.sample_batch(generator, min(4096, num_windows - start), keys)
         actions += [batch["actions"][batch["action_mask"]], batch["past_actions"][batch["past_action_mask"]]]
         if keys:
             states.append(batch["state"][batch["obs_mask"]])
-    return Normalizer.fit(torch.cat(actions), torch.cat(states) if keys else None)
+            if dataset.obs_steps > 1:
+                both = batch["obs_mask"][:, 1:] & batch["obs_mask"][:, :-1]
+                deltas.append((batch["state"][:, 1:] - batch["state"][:, :-1])[both])
+    return Normalizer.fit(torch.cat(actions), torch.cat(states) if keys else None,
+                          torch.cat(deltas) if deltas else None)
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -265,7 +274,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
             writer = stack.enter_context(SummaryWriter(str(run_dir / "tensorboard")))
     bar = stack.enter_context(tqdm(total=cfg.steps, initial=start, disable=not main, desc="train"))
     samples_per_step = cfg.batch_size * accelerator.num_processes
-    tick, tick_step, losses = time.perf_counter(), start, []
+    tick, tick_step, losses = time.perf_counter(), start, {}
 
     def checkpoint(step: int) -> None:
         accelerator.wait_for_everyone()
@@ -279,7 +288,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
             noise_gen = torch.Generator(accelerator.device).manual_seed(int(rng.integers(2**62)))
             batch = dataset.sample_batch(rng, cfg.batch_size)
             with torch.autocast(accelerator.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-                loss, _ = model(batch, generator=noise_gen)
+                loss, parts = model(batch, generator=noise_gen)
             accelerator.backward(loss)
             grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip else None
             optimizer.step()
@@ -287,22 +296,23 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
             optimizer.zero_grad(set_to_none=True)
             if ema is not None:
                 ema.update(unwrapped)
-            losses.append(loss.detach())
+            for key, value in parts.items():  # "loss", plus each part of a composite loss
+                losses.setdefault(key, []).append(value)
 
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.steps:
                 now = time.perf_counter()
-                mean_loss = accelerator.reduce(torch.stack(losses).mean(), reduction="mean")
-                record = {"step": done, "loss": float(mean_loss), "lr": schedule.get_last_lr()[0],
+                means = {k: float(accelerator.reduce(torch.stack(v).mean(), reduction="mean")) for k, v in losses.items()}
+                record = {"step": done, **means, "lr": schedule.get_last_lr()[0],
                           "samples_per_s": samples_per_step * (done - tick_step) / max(now - tick, 1e-9),
                           "grad_norm": None if grad_norm is None else float(grad_norm)}
-                tick, tick_step, losses = now, done, []
+                tick, tick_step, losses = now, done, {}
                 bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{record['samples_per_s']:.0f}")
                 if main:
                     log_file.write(json.dumps(record) + "\n")
                     log_file.flush()
                     if writer is not None:
-                        for key in ("loss", "lr", "samples_per_s"):
+                        for key in (*means, "lr", "samples_per_s"):
                             writer.add_scalar(f"train/{key}", record[key], done)
             bar.update(1)
             if done % cfg.checkpoint_every == 0 or done == cfg.steps:

@@ -47,7 +47,8 @@ class WindowDataset:
 
     Batches are dicts of tensors: ``<obs key>`` (B, obs_steps, ...), ``obs_mask`` (B, obs_steps),
     ``past_actions`` (B, action_tokens, A), ``past_action_mask`` (B, action_tokens), ``actions``
-    (B, H, A), ``action_mask`` (B, H), ``theta`` (B, P), ``episode`` (B,) and ``step`` (B,).
+    (B, H, A), ``action_mask`` (B, H), ``theta`` (B, P), ``coefficients`` (B, 2A) (see
+    `coefficients`), ``episode`` (B,) and ``step`` (B,).
     ``obs_steps`` is 1 with ``drop_past_obs`` else K+1; ``action_tokens`` is 0 with
     ``drop_past_actions`` else K. Masks are True on real data.
     """
@@ -99,9 +100,29 @@ class WindowDataset:
         self._episode_of = np.repeat(np.arange(len(eps)), self.lengths)
         self._step_of = np.concatenate([np.arange(n) for n in self.lengths])
 
+    def coefficients(self, theta: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """``(B, 2A)`` float32: the dynamics at step ``t`` as a per-dimension affine map ``[k..., b...]``.
+
+        ``executed = k * commanded + b`` on every action dimension (k = 1, b = 0 where the family
+        does not act), in model units. This is what the ``estimator`` history encoding learns to read.
+        """
+        n = len(t)
+        k = np.ones((n, self.action_dim))
+        b = np.zeros((n, self.action_dim))
+        dims = list(self.dynamics.dims)
+        if dims:
+            kd, bd = self.dynamics.coefficients(theta, np.asarray(t), lead_ndim=1)
+            k[:, dims], b[:, dims] = kd, bd
+        return np.concatenate([k, b], axis=1).astype(np.float32)
+
     def __len__(self) -> int:
         """Number of distinct windows: one per step of every episode."""
         return len(self._episode_of)
+
+    @property
+    def window_steps(self) -> np.ndarray:
+        """``(len(self),)``: the step t within its episode of every window (flat index order)."""
+        return self._step_of
 
     @property
     def obs_shapes(self) -> dict[str, tuple[int, ...]]:
@@ -156,6 +177,7 @@ class WindowDataset:
             actions=torch.from_numpy(commanded[:, ka:].astype(np.float32)),
             action_mask=torch.from_numpy(target_valid),
             theta=torch.from_numpy(theta.astype(np.float32)),
+            coefficients=torch.from_numpy(self.coefficients(theta, t)),
             episode=torch.from_numpy(ep),
             step=torch.from_numpy(t),
         )

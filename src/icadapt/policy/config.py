@@ -8,6 +8,7 @@ from typing import Any
 
 OBS_ENCODERS = ("state", "conv", "resnet18")
 SAMPLERS = ("ddim", "ddpm")
+HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
 # Settings that change only how a trained policy samples and acts, never its weights.
 INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act")
 
@@ -27,6 +28,16 @@ class PolicyConfig:
     twenty off by up to 2 (actions in [-1, 1]) where eta 1 stayed within 0.15.
     ``action_scale`` s: the policy works in units of s x the env's action units
     (see ``icadapt.data.windows`` for the exact semantics).
+
+    ``history_encoding`` says how the past reaches the denoiser (docs/self-delusion.md):
+    ``actions`` is the paper's recipe, one token per past commanded action;
+    ``transitions`` pairs each past command c[t-k] with the state change it
+    produced, o[t-k+1] - o[t-k], in one token; ``estimator`` reads the
+    transitions with a small permutation-invariant network that predicts the
+    dynamics as a per-dimension affine map (trained by an auxiliary loss of
+    weight ``theta_loss_weight``) and gives the denoiser only that estimate, so
+    the denoiser never sees a raw past command it could copy.
+    ``history_dropout`` hides each history token with that probability in training.
     """
 
     history: int = 1
@@ -48,6 +59,9 @@ class PolicyConfig:
     drop_past_actions: bool = False
     drop_past_obs: bool = False
     action_scale: float = 1.0
+    history_encoding: str = "actions"
+    theta_loss_weight: float = 1.0
+    history_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -76,6 +90,13 @@ class PolicyConfig:
         need(self.sampler in SAMPLERS, "sampler", f"one of {SAMPLERS}")
         need(0.0 <= self.ddim_eta <= 1.0, "ddim_eta", "in [0, 1]")
         need(self.action_scale > 0.0, "action_scale", "> 0")
+        need(self.history_encoding in HISTORY_ENCODINGS, "history_encoding", f"one of {HISTORY_ENCODINGS}")
+        need(self.theta_loss_weight >= 0.0, "theta_loss_weight", ">= 0")
+        need(0.0 <= self.history_dropout < 1.0, "history_dropout", "in [0, 1)")
+        if self.history_encoding != "actions":
+            need(self.history >= 1 and not self.drop_past_obs and not self.drop_past_actions, "history_encoding",
+                 "'actions' when history is 0 or past observations/actions are dropped (a transition needs both)")
+            need(self.uses_state, "history_encoding", "'actions' for pixel-only policies (transitions are state changes)")
 
     @property
     def obs_steps(self) -> int:

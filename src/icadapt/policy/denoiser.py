@@ -23,6 +23,7 @@ no row of attention is ever empty.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -31,6 +32,15 @@ from icadapt.policy.config import PolicyConfig
 from icadapt.policy.encoders import ObsEncoder
 
 KIND_STEP, KIND_OBS, KIND_ACTION = 0, 1, 2
+
+
+class Context(NamedTuple):
+    """The encoded context: tokens ``(B, S, W)``, padding mask ``(B, S)`` (True = hidden), and, for the
+    ``estimator`` history encoding, the predicted dynamics ``(B, 2A)`` as ``[k - 1, b]`` (else None)."""
+
+    tokens: torch.Tensor
+    pad: torch.Tensor
+    estimate: torch.Tensor | None = None
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -60,7 +70,20 @@ class Denoiser(nn.Module):
         w = config.width
         self.obs_encoder = ObsEncoder(config, state_dim, image_shape)
         self.step_emb = nn.Sequential(SinusoidalEmbedding(w), _mlp(w, w, 4 * w))
-        self.action_proj = _mlp(action_dim, w, w)
+        enc = config.history_encoding
+        if enc == "actions":
+            self.action_proj = _mlp(action_dim, w, w)
+        elif enc == "transitions":
+            self.transition_proj = _mlp(action_dim + state_dim, w, w)
+        else:
+            # DeepSets over transitions: per-transition features, a masked mean with a learned prior
+            # that counts as one pseudo-transition (so no transition at all gives a defined estimate),
+            # then a head to the per-dimension affine map. The denoiser sees only that estimate and the
+            # fraction of history that backed it.
+            self.estimator_in = _mlp(action_dim + state_dim, w, w)
+            self.estimator_prior = nn.Parameter(torch.zeros(w))
+            self.estimator_head = _mlp(w, 2 * action_dim, w)
+            self.estimate_proj = _mlp(2 * action_dim + 1, w, w)
         self.kind_emb = nn.Embedding(3, w)
         self.offset_emb = nn.Embedding(config.history + 1, w)
         if config.cond_layers == 0:
@@ -102,13 +125,14 @@ class Denoiser(nn.Module):
         kinds = torch.full_like(offsets, kind)
         return tokens + self.kind_emb(kinds) + self.offset_emb(offsets)
 
-    def encode(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode(self, batch: dict[str, torch.Tensor]) -> Context:
         """Context tokens ``(B, S, W)`` and their padding mask ``(B, S)`` (True = hidden), step token excluded.
 
         ``batch`` holds normalized ``state`` and/or ``pixels`` (B, obs_steps, ...), ``obs_mask``
         (B, obs_steps) and normalized ``past_actions`` (B, action_tokens, A) with ``past_action_mask``;
-        masks are True where a slot holds real data. Computed once per chunk and reused at every
-        denoising step.
+        for the ``transitions`` and ``estimator`` encodings also ``state_delta`` (B, K, D), the
+        normalized change o[t-K+j+1] - o[t-K+j] that past action j produced. Masks are True where a
+        slot holds real data. Computed once per chunk and reused at every denoising step.
         """
         cfg = self.config
         obs_tok = self.obs_encoder(batch)
@@ -121,22 +145,40 @@ class Denoiser(nn.Module):
         tokens = [self._tag(obs_tok, KIND_OBS, obs_off)]
         masks = [batch["obs_mask"]]
         n_act = cfg.action_tokens
+        estimate = None
         if n_act:
             past = batch["past_actions"]
             if past.shape[1] != n_act:
                 raise ValueError(f"context has {past.shape[1]} past actions, the policy expects {n_act}")
             act_off = torch.arange(n_act, 0, -1, device=dev).expand(past.shape[0], -1)
-            tokens.append(self._tag(self.action_proj(past), KIND_ACTION, act_off))
-            masks.append(batch["past_action_mask"])
+            if cfg.history_encoding == "actions":
+                tokens.append(self._tag(self.action_proj(past), KIND_ACTION, act_off))
+                masks.append(batch["past_action_mask"])
+            else:
+                obs_mask = batch["obs_mask"].bool()
+                valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
+                pairs = torch.cat([past, batch["state_delta"]], dim=-1)
+                if cfg.history_encoding == "transitions":
+                    tokens.append(self._tag(self.transition_proj(pairs), KIND_ACTION, act_off))
+                    masks.append(valid)
+                else:
+                    weight = valid.float()[..., None]
+                    pooled = ((self.estimator_in(pairs) * weight).sum(1) + self.estimator_prior) / (weight.sum(1) + 1)
+                    estimate = self.estimator_head(pooled)
+                    # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
+                    support = weight.sum(1) / n_act
+                    tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
+                    tokens.append(self._tag(tok, KIND_ACTION, torch.ones_like(act_off[:, :1])))
+                    masks.append(torch.ones_like(valid[:, :1]))
         tokens = torch.cat(tokens, dim=1)
         pad = ~torch.cat(masks, dim=1).bool()
         if self.cond_mlp is not None:
             tokens = self.cond_mlp(tokens)
-        return tokens, pad
+        return Context(tokens, pad, estimate)
 
     def forward(self, noisy: torch.Tensor, step: torch.Tensor,
-                context: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        tokens, pad = context
+                context: Context) -> torch.Tensor:
+        tokens, pad = context.tokens, context.pad
         b = noisy.shape[0]
         step_tok = self.step_emb(step.expand(b) if step.dim() == 0 else step)[:, None]
         step_tok = self._tag(step_tok, KIND_STEP, torch.zeros(b, 1, dtype=torch.long, device=noisy.device))

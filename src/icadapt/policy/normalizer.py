@@ -17,21 +17,23 @@ from torch import nn
 
 # A dimension whose fitted range is narrower than this is centred but not stretched.
 _MIN_RANGE = 1e-4
-_KEYS = ("action", "state")
+_KEYS = ("action", "state", "delta")
 
 
 class Normalizer(nn.Module):
     """Per-dimension ``x -> (x - centre) / half_range`` for actions and (optionally) states."""
 
     def __init__(self, action_min: torch.Tensor, action_max: torch.Tensor,
-                 state_min: torch.Tensor | None = None, state_max: torch.Tensor | None = None) -> None:
+                 state_min: torch.Tensor | None = None, state_max: torch.Tensor | None = None,
+                 delta_min: torch.Tensor | None = None, delta_max: torch.Tensor | None = None) -> None:
         super().__init__()
         self.stats: dict[str, tuple[int, ...]] = {}
         self._register("action", action_min, action_max)
-        if (state_min is None) != (state_max is None):
-            raise ValueError("Normalizer needs both state_min and state_max, or neither")
-        if state_min is not None:
-            self._register("state", state_min, state_max)
+        for key, lo, hi in (("state", state_min, state_max), ("delta", delta_min, delta_max)):
+            if (lo is None) != (hi is None):
+                raise ValueError(f"Normalizer needs both {key}_min and {key}_max, or neither")
+            if lo is not None:
+                self._register(key, lo, hi)
 
     def _register(self, key: str, lo: torch.Tensor, hi: torch.Tensor) -> None:
         lo = torch.as_tensor(lo, dtype=torch.float32).flatten()
@@ -51,15 +53,26 @@ class Normalizer(nn.Module):
         self.stats[key] = tuple(lo.shape)
 
     @classmethod
-    def fit(cls, actions: torch.Tensor, states: torch.Tensor | None = None) -> Normalizer:
-        """Fit on samples ``actions (N, A)`` and ``states (N, D)`` (rows are samples)."""
+    def fit(cls, actions: torch.Tensor, states: torch.Tensor | None = None,
+            deltas: torch.Tensor | None = None) -> Normalizer:
+        """Fit on samples ``actions (N, A)``, ``states (N, D)`` and per-step state changes ``deltas (M, D)``.
+
+        State changes get their own range: a step moves the hand about 1 cm where the state spans
+        tens of cm, so in state units a transition would be a whisper next to the commanded action.
+        """
         actions = torch.as_tensor(actions, dtype=torch.float32).reshape(-1, actions.shape[-1])
         if actions.shape[0] == 0:
             raise ValueError("Normalizer.fit: no action samples")
-        if states is None:
-            return cls(actions.amin(0), actions.amax(0))
-        states = torch.as_tensor(states, dtype=torch.float32).reshape(-1, states.shape[-1])
-        return cls(actions.amin(0), actions.amax(0), states.amin(0), states.amax(0))
+        ranges = []
+        for name, x in (("states", states), ("deltas", deltas)):
+            if x is None:
+                ranges += [None, None]
+                continue
+            x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, x.shape[-1])
+            if x.shape[0] == 0:
+                raise ValueError(f"Normalizer.fit: no {name} samples")
+            ranges += [x.amin(0), x.amax(0)]
+        return cls(actions.amin(0), actions.amax(0), *ranges)
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
         return (x - getattr(self, f"{key}_centre")) / getattr(self, f"{key}_half")
@@ -81,6 +94,8 @@ class Normalizer(nn.Module):
         unknown = sorted(set(tensors) - allowed)
         if unknown or "action_min" not in tensors or "action_max" not in tensors:
             raise ValueError(
-                f"{source}: expected keys action_min, action_max[, state_min, state_max], got {sorted(tensors)}"
+                f"{source}: expected keys action_min, action_max[, state_min, state_max][, delta_min, delta_max], "
+                f"got {sorted(tensors)}"
             )
-        return cls(tensors["action_min"], tensors["action_max"], tensors.get("state_min"), tensors.get("state_max"))
+        return cls(tensors["action_min"], tensors["action_max"], tensors.get("state_min"), tensors.get("state_max"),
+                   tensors.get("delta_min"), tensors.get("delta_max"))

@@ -127,6 +127,11 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(
                 f"normalizer has state shape {normalizer.stats.get('state')}, policy state_dim is {state_dim}"
             )
+        if config.history_encoding != "actions" and normalizer.stats.get("delta") != (state_dim,):
+            raise ValueError(
+                f"history_encoding {config.history_encoding!r} needs state-change statistics of shape ({state_dim},) "
+                f"in the normalizer, got {normalizer.stats.get('delta')}"
+            )
         self._config = config
         self.action_dim = action_dim
         self.state_dim = state_dim
@@ -167,6 +172,9 @@ class DiffusionPolicy(nn.Module):
         if cfg.action_tokens:
             inputs["past_actions"] = self.normalizer.normalize("action", batch["past_actions"].to(dev, torch.float32))
             inputs["past_action_mask"] = batch["past_action_mask"].to(dev)
+        if cfg.history_encoding != "actions":
+            state = batch["state"].to(dev, torch.float32)
+            inputs["state_delta"] = self.normalizer.normalize("delta", state[:, 1:] - state[:, :-1])
         return inputs
 
     def forward(self, batch: dict[str, torch.Tensor],
@@ -182,10 +190,28 @@ class DiffusionPolicy(nn.Module):
         noise = torch.randn(target.shape, generator=generator, device=gdev).to(dev)
         steps = torch.randint(0, self.config.num_train_timesteps, (b,), generator=generator, device=gdev).to(dev)
         noisy = self.train_scheduler.add_noise(target, noise, steps)
-        pred = self.denoiser(noisy, steps, self.denoiser.encode(self.prepare_context(batch)))
+        inputs = self.prepare_context(batch)
+        if self.training and self.config.history_dropout > 0 and self.config.action_tokens:
+            keep = torch.rand(inputs["past_action_mask"].shape, generator=generator, device=gdev).to(dev)
+            inputs["past_action_mask"] = inputs["past_action_mask"] & (keep >= self.config.history_dropout)
+        context = self.denoiser.encode(inputs)
+        pred = self.denoiser(noisy, steps, context)
         err = ((pred.float() - noise) ** 2).mean(-1)
-        loss = (err * mask).sum() / mask.sum().clamp(min=1.0)
-        return loss, {"loss": loss.detach()}
+        diffusion = (err * mask).sum() / mask.sum().clamp(min=1.0)
+        if context.estimate is None:
+            return diffusion, {"loss": diffusion.detach()}
+        coef = batch["coefficients"].to(dev, torch.float32)
+        target_coef = torch.cat([coef[:, : self.action_dim] - 1.0, coef[:, self.action_dim :]], dim=-1)
+        theta_loss = ((context.estimate.float() - target_coef) ** 2).mean()
+        loss = diffusion + self.config.theta_loss_weight * theta_loss
+        return loss, {"loss": loss.detach(), "diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
+
+    @torch.no_grad()
+    def estimate_dynamics(self, context: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The ``estimator`` encoding's read-out of the dynamics, ``(B, 2A)`` as ``[k - 1, b]`` in model units."""
+        if self.config.history_encoding != "estimator":
+            raise ValueError(f"estimate_dynamics needs history_encoding='estimator', not {self.config.history_encoding!r}")
+        return self.denoiser.encode(self.prepare_context(context)).estimate
 
     @torch.no_grad()
     def predict_chunk(self, context: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:

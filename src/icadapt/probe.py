@@ -1,0 +1,255 @@
+"""How well does a policy read the dynamics from its context? Teacher-forced vs closed loop.
+
+For the additive family a policy that has inferred ``eps`` commands the expert's
+action plus ``eps``, so its *implied* eps at a step is
+
+    eps_hat = commanded[d] - expert(o)[d]
+
+on the perturbed dimension ``d``, with ``expert(o)`` the scripted expert's clean
+action at the same observation. It needs nothing of the policy's internals.
+
+* **Teacher-forced:** the context is a demonstration window re-expressed under a
+  sampled eps (exactly what training sees); ``commanded`` is the first action of
+  the predicted chunk and ``expert(o)`` the demonstration's own label.
+* **Closed loop:** the policy acts in the simulator under a fixed eps; its
+  history holds its own commands, and the expert is queried on the same
+  observations.
+
+Per step since episode start, across episodes with different eps, we report
+the slope of eps_hat on eps, the bias mean(eps_hat - eps), and
+R² = 1 - Σ(eps_hat - eps)² / Σ(eps - mean eps)², the share of the variance of
+eps that eps_hat predicts (1 is perfect, 0 is no better than a constant, and it
+can be negative). A model that reads eps from the causal evidence scores alike
+in both modes; a model that learnt a shortcut through its past commands
+scores well teacher-forced and badly in closed loop: the gap between the two is
+the measure of self-delusion (docs/self-delusion.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from icadapt.data.windows import WindowDataset
+from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_sweep
+from icadapt.envs import ScriptedExpert, Task, make_task
+from icadapt.envs.wrappers import DynamicsWrapper
+
+# The gap (teacher-forced R² minus closed-loop R², averaged over the first steps) above which a
+# policy is called self-deluded: it reads eps from demonstrations but not from its own history.
+DELUSION_GAP = 0.3
+
+
+class ProbedPolicy(Protocol):
+    def reset(self, indices: Sequence[int] | None = None) -> None: ...
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+    def predict_chunk(self, context: dict[str, torch.Tensor]) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class Readout:
+    """Per-step statistics of implied vs true eps over ``episodes`` episodes (or windows) per step."""
+
+    steps: tuple[int, ...]
+    slope: tuple[float, ...]
+    bias: tuple[float, ...]
+    r2: tuple[float, ...]
+    count: tuple[int, ...]
+
+    def r2_within(self, steps: int) -> float:
+        """Mean R² over the steps ``1 .. steps`` (step 0 has no history to read)."""
+        values = [r for s, r in zip(self.steps, self.r2) if 1 <= s <= steps]
+        return float(np.mean(values)) if values else float("nan")
+
+    def r2_at(self, step: int) -> float:
+        return dict(zip(self.steps, self.r2)).get(step, float("nan"))
+
+
+def readout_stats(true: np.ndarray, implied: np.ndarray) -> tuple[float, float, float]:
+    """``(slope, bias, r2)`` of ``implied`` as a prediction of ``true`` (see the module docstring)."""
+    true = np.asarray(true, dtype=np.float64)
+    implied = np.asarray(implied, dtype=np.float64)
+    spread = np.sum((true - true.mean()) ** 2)
+    if len(true) < 2 or spread == 0:
+        raise ValueError("readout statistics need at least two distinct true values")
+    slope = float(np.sum((true - true.mean()) * (implied - implied.mean())) / spread)
+    bias = float(np.mean(implied - true))
+    r2 = float(1.0 - np.sum((implied - true) ** 2) / spread)
+    return slope, bias, r2
+
+
+def _readout(step: np.ndarray, true: np.ndarray, implied: np.ndarray, max_steps: int) -> Readout:
+    rows = []
+    for s in range(max_steps):
+        sel = step == s
+        if sel.sum() >= 2 and np.ptp(true[sel]) > 0:
+            rows.append((s, *readout_stats(true[sel], implied[sel]), int(sel.sum())))
+    if not rows:
+        raise ValueError("no step had enough samples to compute a read-out")
+    return Readout(*(tuple(c) for c in zip(*rows)))
+
+
+def _additive_dim(spec: str) -> int:
+    dyn = parse_dynamics(spec)
+    if not isinstance(dyn, (Additive, AdditiveFixed)) or len(dyn.dims) != 1:
+        raise ValueError(f"the probe reads one additive dimension; got dynamics {spec!r}")
+    return dyn.dims[0]
+
+
+def teacher_forced(policy: ProbedPolicy, dataset: WindowDataset, windows_per_step: int, max_steps: int,
+                   seed: int = 0) -> Readout:
+    """Read-out on demonstration windows under eps drawn from the dataset's (additive) dynamics."""
+    (dim,) = dataset.dynamics.dims
+    rng = np.random.default_rng(seed)
+    steps_of = dataset.window_steps
+    index = np.concatenate([
+        rng.choice(np.flatnonzero(steps_of == s), size=windows_per_step) for s in range(max_steps)
+        if np.any(steps_of == s)
+    ])
+    theta = dataset.dynamics.sample(rng, size=len(index))
+    batch = dataset.windows(index, theta)
+    with torch.no_grad():
+        chunk = policy.predict_chunk(batch)
+    eps = theta[:, 0]
+    label = batch["actions"][:, 0, dim].numpy() - eps  # the target is label + eps
+    implied = chunk[:, 0, dim].cpu().numpy() - label
+    return _readout(batch["step"].numpy(), eps, implied, max_steps)
+
+
+def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: str, episodes: int,
+                max_steps: int, seed: int = 0) -> Readout:
+    """Read-out on the policy's own rollouts: ``episodes`` per eps of ``grid`` (fixed additive values).
+
+    All episodes run in lockstep in this process for ``max_steps`` steps (the read-out concerns the
+    start of an episode); episode k of every cell uses env seed ``seed + k``.
+    """
+    cells = parse_sweep(grid)
+    dim = _additive_dim(cells[0].spec)
+    jobs = [(cell, seed + k) for cell in cells for k in range(episodes)]
+    envs = [DynamicsWrapper(task.make_env(), cell) for cell, _ in jobs]
+    try:
+        obs = [env.reset(seed=s)[0] for env, (_, s) in zip(envs, jobs)]
+        eps = np.array([env.theta[0] for env in envs])
+        policy.reset()
+        steps, true, implied = [], [], []
+        for t in range(max_steps):
+            batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+            commanded = policy.select_action(batch)
+            reference = expert.clean_action(batch)
+            steps.append(np.full(len(envs), t))
+            true.append(eps)
+            implied.append(commanded[:, dim] - reference[:, dim])
+            obs = [env.step(a)[0] for env, a in zip(envs, commanded)]
+    finally:
+        for env in envs:
+            env.close()
+    return _readout(np.concatenate(steps), np.concatenate(true), np.concatenate(implied), max_steps)
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """``icadapt probe``: the self-delusion diagnostic of a trained run."""
+
+    run: Path = field(metadata={"help": "training run directory", "positional": True})
+    task: str = field(metadata={"help": "task to roll out in, e.g. metaworld/pick-place-v3"})
+    out: Path | None = field(default=None, metadata={"help": "directory for probe.json and probe.png (default RUN/probe)"})
+    data: Path | None = field(default=None, metadata={"help": "demonstrations for teacher forcing (default: the run's training data)"})
+    grid: str = field(default="additive:x:-0.5..0.5:5", metadata={"help": "fixed eps values for the closed-loop rollouts"})
+    episodes: int = field(default=8, metadata={"help": "closed-loop episodes per eps value"})
+    windows: int = field(default=64, metadata={"help": "teacher-forced windows per step"})
+    steps: int = field(default=30, metadata={"help": "steps since episode start to report"})
+    seed: int = field(default=0, metadata={"help": "seed of windows, eps draws and episodes"})
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.windows < 2 or self.steps < 2:
+            raise ValueError("--episodes must be >= 1, --windows >= 2 and --steps >= 2")
+        _additive_dim(parse_sweep(self.grid)[0].spec)
+
+
+@dataclass(frozen=True)
+class ProbeReport:
+    teacher_forced: Readout
+    closed_loop: Readout
+    horizon: int = 10
+
+    @property
+    def gap(self) -> float:
+        """Teacher-forced minus closed-loop R², averaged over the first ``horizon`` steps."""
+        return self.teacher_forced.r2_within(self.horizon) - self.closed_loop.r2_within(self.horizon)
+
+    @property
+    def self_deluded(self) -> bool:
+        return self.gap > DELUSION_GAP
+
+    def summary(self) -> str:
+        tf, cl = self.teacher_forced.r2_within(self.horizon), self.closed_loop.r2_within(self.horizon)
+        verdict = "SELF-DELUDED" if self.self_deluded else "consistent"
+        at = self.closed_loop.r2_at(self.horizon)
+        return (f"eps read-out R² over steps 1-{self.horizon}: teacher-forced {tf:.2f}, closed loop {cl:.2f} "
+                f"(step {self.horizon}: {at:.2f}), gap {self.gap:.2f} -> {verdict} (threshold {DELUSION_GAP})")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"teacher_forced": asdict(self.teacher_forced), "closed_loop": asdict(self.closed_loop),
+                "horizon": self.horizon, "gap": self.gap, "self_deluded": self.self_deluded,
+                "closed_loop_r2_at_horizon": self.closed_loop.r2_at(self.horizon)}
+
+
+def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
+    """R² and slope of the eps read-out against steps since episode start, both modes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9, 3.6), dpi=110)
+    FigureCanvasAgg(fig)
+    for ax, key, label in ((fig.add_subplot(1, 2, 1), "r2", "R² of eps read-out"),
+                           (fig.add_subplot(1, 2, 2), "slope", "slope of implied on true eps")):
+        for readout, name, style in ((report.teacher_forced, "teacher-forced", "--"), (report.closed_loop, "closed loop", "-")):
+            ax.plot(readout.steps, getattr(readout, key), style, marker="o", ms=3, label=name)
+        ax.axhline(1.0 if key == "slope" else 0.8, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("steps since episode start")
+        ax.set_ylabel(label)
+        lowest = min(min(getattr(r, key)) for r in (report.teacher_forced, report.closed_loop))
+        ax.set_ylim(max(-3.0, min(-1.0, lowest - 0.1)), 1.2)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title or report.summary(), fontsize=9)
+    fig.tight_layout()
+    tmp = out_png.with_name(f".{out_png.name}.tmp")
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, out_png)
+    return out_png
+
+
+def run_probe(cfg: ProbeConfig) -> ProbeReport:
+    from icadapt.checkpoint import load_policy, read_run_config
+    from icadapt.data.episodes import read_episodes
+
+    run_cfg = read_run_config(cfg.run)
+    train_cfg = run_cfg["train"]
+    policy = load_policy(cfg.run)
+    data = cfg.data or Path(train_cfg["data"])
+    dynamics = parse_dynamics(train_cfg["train_dynamics"])
+    _additive_dim(dynamics.spec)
+    pc = policy.config
+    dataset = WindowDataset(read_episodes(data, obs_keys=["state"]), dynamics, pc.history, pc.horizon,
+                            drop_past_actions=pc.drop_past_actions, drop_past_obs=pc.drop_past_obs,
+                            action_scale=pc.action_scale)
+    task = make_task(cfg.task)
+    tf = teacher_forced(policy, dataset, cfg.windows, cfg.steps, cfg.seed)
+    cl = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
+    report = ProbeReport(tf, cl)
+    out = Path(cfg.out) if cfg.out is not None else Path(cfg.run) / "probe"
+    out.mkdir(parents=True, exist_ok=True)
+    record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "grid": cfg.grid,
+              "episodes": cfg.episodes, "windows": cfg.windows, "seed": cfg.seed}
+    tmp = out / ".probe.json.tmp"
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, out / "probe.json")
+    plot_probe(report, out / "probe.png", title=f"{Path(cfg.run).name}: {report.summary()}")
+    return report
