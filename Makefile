@@ -7,6 +7,8 @@ EXTRAS ?= test,ray,libero
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
+DEMO_PROFILE ?= default
+
 .PHONY: install test bench demo clean
 
 install: $(STAMP)
@@ -18,6 +20,9 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(VENV)/bin/icadapt demo --profile $(DEMO_PROFILE) $(if $(FRESH),--fresh,)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_policy.py

@@ -83,16 +83,24 @@ def _probe(cfg: Any) -> None:
     print(run_probe(cfg).summary())
 
 
+def _demo(cfg: Any) -> None:
+    from icadapt.demo import run_demo
+
+    run_demo(cfg)
+
+
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
-    from icadapt.sweep import EvalConfig
+    from icadapt.demo import DemoConfig
     from icadapt.probe import ProbeConfig
+    from icadapt.sweep import EvalConfig
     from icadapt.train import TrainConfig
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
         "train": (TrainConfig, _train, "train a history-conditioned diffusion policy under randomized dynamics"),
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
+        "demo": (DemoConfig, _demo, "collect, train an in-context and a reactive policy, sweep both, write a report"),
         "probe": (ProbeConfig, _probe, "self-delusion diagnostic: eps read-out teacher-forced vs closed loop"),
     }
 
