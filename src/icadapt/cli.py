@@ -89,8 +89,15 @@ def _demo(cfg: Any) -> None:
     run_demo(cfg)
 
 
+def _import_libero(cfg: Any) -> None:
+    from icadapt.data.libero_import import run_import
+
+    print(run_import(cfg))
+
+
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
+    from icadapt.data.libero_import import ImportConfig
     from icadapt.demo import DemoConfig
     from icadapt.probe import ProbeConfig
     from icadapt.sweep import EvalConfig
@@ -101,6 +108,7 @@ def _commands() -> dict[str, Command]:
         "train": (TrainConfig, _train, "train a history-conditioned diffusion policy under randomized dynamics"),
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
         "demo": (DemoConfig, _demo, "collect, train an in-context and a reactive policy, sweep both, write a report"),
+        "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
         "probe": (ProbeConfig, _probe, "self-delusion diagnostic: eps read-out teacher-forced vs closed loop"),
     }
 
