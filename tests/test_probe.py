@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.data.episodes import read_episodes
@@ -57,32 +56,3 @@ def test_a_copycat_is_flagged_as_self_deluded(tmp_path):
     assert cl.r2_within(10) < 0.1, "in closed loop the copycat's implied eps ignores the true one"
     assert probe.gap > DELUSION_GAP and probe.self_deluded
     assert "SELF-DELUDED" in probe.summary()
-
-
-def test_the_estimator_encoding_reads_eps_from_transitions_alone(tmp_path):
-    """The estimator sees only (command, state change) pairs; on toy transitions it learns eps."""
-    from icadapt.data.episodes import Episode
-    from icadapt.policy import DiffusionPolicy, PolicyConfig
-    from icadapt.train import fit_normalizer
-
-    rng = np.random.default_rng(0)
-    episodes = []
-    for _ in range(8):
-        a = rng.uniform(-1, 1, size=(30, 2)).astype(np.float32)
-        pos = np.concatenate([np.zeros((1, 2)), np.cumsum(a, 0)[:-1] * 0.01]).astype(np.float32)
-        episodes.append(Episode(actions=a, obs={"state": pos}, rewards=np.zeros(30, np.float32), dones=np.arange(30) == 29))
-    dataset = WindowDataset(episodes, parse_dynamics("additive:x:U(-0.5,0.5)"), history=3, horizon=2)
-    cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
-                       history_encoding="estimator", dropout=0.0)
-    policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 2000), action_dim=2, state_dim=2)
-    optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(300):
-        loss, parts = policy(dataset.sample_batch(rng, 128))
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-    batch = dataset.windows(np.arange(5, 240, 8)[:30], np.linspace(-0.5, 0.5, 30)[:, None])
-    estimate = policy.eval().estimate_dynamics(batch)
-    b_x = estimate[:, 2].numpy()  # [k-1 (2 dims), b (2 dims)]: executed = commanded - eps, so b = -eps
-    assert np.corrcoef(b_x, -np.linspace(-0.5, 0.5, 30))[0, 1] > 0.95
-    assert float(parts["theta_loss"]) < 0.01

@@ -47,7 +47,7 @@ class WindowDataset:
 
     Batches are dicts of tensors: ``<obs key>`` (B, obs_steps, ...), ``obs_mask`` (B, obs_steps),
     ``past_actions`` (B, action_tokens, A), ``past_action_mask`` (B, action_tokens), ``actions``
-    (B, H, A), ``action_mask`` (B, H), ``theta`` (B, P), ``coefficients`` (B, 2A) (see
+    (B, H, A), ``nominal`` (B, H, A) (the target chunk before the dynamics re-expressed it), ``action_mask`` (B, H), ``theta`` (B, P), ``coefficients`` (B, 2A) (see
     `coefficients`), ``episode`` (B,) and ``step`` (B,).
     ``obs_steps`` is 1 with ``drop_past_obs`` else K+1; ``action_tokens`` is 0 with
     ``drop_past_actions`` else K. Masks are True on real data.
@@ -175,6 +175,7 @@ class WindowDataset:
             past_actions=torch.from_numpy(past.astype(np.float32)),
             past_action_mask=torch.from_numpy(past_valid),
             actions=torch.from_numpy(commanded[:, ka:].astype(np.float32)),
+            nominal=torch.from_numpy(expert[:, ka:].astype(np.float32)),
             action_mask=torch.from_numpy(target_valid),
             theta=torch.from_numpy(theta.astype(np.float32)),
             coefficients=torch.from_numpy(self.coefficients(theta, t)),

@@ -9,6 +9,7 @@ from typing import Any
 OBS_ENCODERS = ("state", "conv", "resnet18")
 SAMPLERS = ("ddim", "ddpm")
 HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
+COMPENSATIONS = ("learned", "inverse")
 # Settings that change only how a trained policy samples and acts, never its weights.
 INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act")
 
@@ -38,6 +39,11 @@ class PolicyConfig:
     weight ``theta_loss_weight``) and gives the denoiser only that estimate, so
     the denoiser never sees a raw past command it could copy.
     ``history_dropout`` hides each history token with that probability in training.
+    ``compensation="inverse"`` (estimator only) makes the denoiser model the
+    *nominal* chunk, the expert's own actions, which no theta disturbs, and
+    turns it into commands by inverting the estimated dynamics,
+    ``c = (a - b) / k``; ``learned`` has the denoiser output compensated
+    commands, as in the paper.
     """
 
     history: int = 1
@@ -62,6 +68,7 @@ class PolicyConfig:
     history_encoding: str = "actions"
     theta_loss_weight: float = 1.0
     history_dropout: float = 0.0
+    compensation: str = "learned"
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -93,6 +100,9 @@ class PolicyConfig:
         need(self.history_encoding in HISTORY_ENCODINGS, "history_encoding", f"one of {HISTORY_ENCODINGS}")
         need(self.theta_loss_weight >= 0.0, "theta_loss_weight", ">= 0")
         need(0.0 <= self.history_dropout < 1.0, "history_dropout", "in [0, 1)")
+        need(self.compensation in COMPENSATIONS, "compensation", f"one of {COMPENSATIONS}")
+        if self.compensation == "inverse":
+            need(self.history_encoding == "estimator", "compensation", "'learned' unless history_encoding is 'estimator'")
         if self.history_encoding != "actions":
             need(self.history >= 1 and not self.drop_past_obs and not self.drop_past_actions, "history_encoding",
                  "'actions' when history is 0 or past observations/actions are dropped (a transition needs both)")

@@ -83,7 +83,8 @@ class Denoiser(nn.Module):
             self.estimator_in = _mlp(action_dim + state_dim, w, w)
             self.estimator_prior = nn.Parameter(torch.zeros(w))
             self.estimator_head = _mlp(w, 2 * action_dim, w)
-            self.estimate_proj = _mlp(2 * action_dim + 1, w, w)
+            if config.compensation == "learned":
+                self.estimate_proj = _mlp(2 * action_dim + 1, w, w)
         self.kind_emb = nn.Embedding(3, w)
         self.offset_emb = nn.Embedding(config.history + 1, w)
         if config.cond_layers == 0:
@@ -165,11 +166,12 @@ class Denoiser(nn.Module):
                     weight = valid.float()[..., None]
                     pooled = ((self.estimator_in(pairs) * weight).sum(1) + self.estimator_prior) / (weight.sum(1) + 1)
                     estimate = self.estimator_head(pooled)
-                    # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
-                    support = weight.sum(1) / n_act
-                    tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
-                    tokens.append(self._tag(tok, KIND_ACTION, torch.ones_like(act_off[:, :1])))
-                    masks.append(torch.ones_like(valid[:, :1]))
+                    if cfg.compensation == "learned":
+                        # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
+                        support = weight.sum(1) / n_act
+                        tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
+                        tokens.append(self._tag(tok, KIND_ACTION, torch.ones_like(act_off[:, :1])))
+                        masks.append(torch.ones_like(valid[:, :1]))
         tokens = torch.cat(tokens, dim=1)
         pad = ~torch.cat(masks, dim=1).bool()
         if self.cond_mlp is not None:

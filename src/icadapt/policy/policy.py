@@ -30,6 +30,10 @@ Scheduler = DDPMScheduler | DDIMScheduler
 # dynamics could demand (an eps of 0.5 on actions in [-1, 1] needs 1.5, i.e. 1 in these units).
 X0_CLIP = 5.0
 
+# Smallest estimated gain k the inverse compensation divides by: a near-zero estimate early in an
+# episode must not turn into an enormous command.
+MIN_GAIN = 0.2
+
 
 def make_train_scheduler(config: PolicyConfig) -> DDPMScheduler:
     """DDPM, squaredcos_cap_v2, epsilon prediction, x0 estimates bounded only at ``X0_CLIP``."""
@@ -181,7 +185,8 @@ class DiffusionPolicy(nn.Module):
                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Masked epsilon-prediction MSE over the valid steps of the target chunk (detached copy in the dict)."""
         dev = self.device
-        target = self.normalizer.normalize("action", batch["actions"].to(dev, torch.float32))
+        chunk = batch["nominal"] if self.config.compensation == "inverse" else batch["actions"]
+        target = self.normalizer.normalize("action", chunk.to(dev, torch.float32))
         mask = batch["action_mask"].to(dev, torch.float32)
         if target.shape[1] != self.config.horizon:
             raise ValueError(f"target chunk has {target.shape[1]} steps, the policy's horizon is {self.config.horizon}")
@@ -224,7 +229,13 @@ class DiffusionPolicy(nn.Module):
         steps = self.config.num_train_timesteps if self.config.sampler == "ddpm" else self.config.num_inference_steps
         x = denoise(self.sampler, lambda x_t, t: self.denoiser(x_t, t.to(self.device), ctx), noise, steps,
                     generator, self.config.ddim_eta)
-        return self.normalizer.unnormalize("action", x.float())
+        chunk = self.normalizer.unnormalize("action", x.float())
+        if self.config.compensation == "learned":
+            return chunk
+        # Certainty equivalence: the command whose estimated execution is the nominal action.
+        k = 1.0 + ctx.estimate[:, None, : self.action_dim]
+        b = ctx.estimate[:, None, self.action_dim :]
+        return (chunk - b) / k.clamp(min=MIN_GAIN)
 
     def reset(self, indices: Sequence[int] | None = None) -> None:
         """Forget the context and the queued actions of all env slots, or of ``indices`` only."""

@@ -1,0 +1,70 @@
+"""The history encodings that keep a policy from deluding itself (docs/self-delusion.md)."""
+
+import numpy as np
+import pytest
+import torch
+
+from icadapt.data.episodes import Episode
+from icadapt.data.windows import WindowDataset
+from icadapt.dynamics import parse_dynamics
+from icadapt.policy import DiffusionPolicy, PolicyConfig
+from icadapt.train import fit_normalizer
+
+
+def toy_dataset(history: int = 3) -> WindowDataset:
+    """Point-mass episodes: the state is the position, each action moves it by 1 cm per unit."""
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(8):
+        a = rng.uniform(-1, 1, size=(30, 2)).astype(np.float32)
+        pos = np.concatenate([np.zeros((1, 2)), np.cumsum(a, 0)[:-1] * 0.01]).astype(np.float32)
+        episodes.append(Episode(actions=a, obs={"state": pos}, rewards=np.zeros(30, np.float32), dones=np.arange(30) == 29))
+    return WindowDataset(episodes, parse_dynamics("additive:x:U(-0.5,0.5)"), history=history, horizon=2)
+
+
+def test_the_estimator_encoding_reads_eps_from_transitions_alone():
+    """The estimator sees only (command, state change) pairs; on toy transitions it learns eps."""
+    rng = np.random.default_rng(0)
+    dataset = toy_dataset()
+    cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
+                       history_encoding="estimator", dropout=0.0)
+    policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 2000), action_dim=2, state_dim=2)
+    optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss, parts = policy(dataset.sample_batch(rng, 128))
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    batch = dataset.windows(np.arange(5, 240, 8)[:30], np.linspace(-0.5, 0.5, 30)[:, None])
+    estimate = policy.eval().estimate_dynamics(batch)
+    b_x = estimate[:, 2].numpy()  # [k-1 (2 dims), b (2 dims)]: executed = commanded - eps, so b = -eps
+    assert np.corrcoef(b_x, -np.linspace(-0.5, 0.5, 30))[0, 1] > 0.95
+    assert float(parts["theta_loss"]) < 0.01
+
+
+
+def test_inverse_compensation_inverts_the_estimated_dynamics():
+    dataset = toy_dataset()
+    rng = np.random.default_rng(1)
+    cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
+                       history_encoding="estimator", compensation="inverse")
+    policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 500), action_dim=2, state_dim=2).eval()
+    head = policy.denoiser.estimator_head[-1]
+    batch = dataset.windows(np.arange(10, 20), np.zeros((10, 1)))
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.zero_()
+        nominal = policy.predict_chunk(batch, torch.Generator().manual_seed(0))
+        head.bias.copy_(torch.tensor([0.5, 0.0, -0.3, 0.0]))  # k_x = 1.5, b_x = -0.3
+        compensated = policy.predict_chunk(batch, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(compensated[..., 0], (nominal[..., 0] + 0.3) / 1.5)
+    torch.testing.assert_close(compensated[..., 1], nominal[..., 1])
+
+
+def test_history_encodings_are_validated():
+    with pytest.raises(ValueError, match="history_encoding"):
+        PolicyConfig(history=0, obs_encoder="state", history_encoding="estimator")
+    with pytest.raises(ValueError, match="history_encoding"):
+        PolicyConfig(history=2, obs_encoder="state", history_encoding="transitions", drop_past_obs=True)
+    with pytest.raises(ValueError, match="compensation"):
+        PolicyConfig(history=2, obs_encoder="state", compensation="inverse")
