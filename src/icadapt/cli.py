@@ -95,11 +95,18 @@ def _import_libero(cfg: Any) -> None:
     print(run_import(cfg))
 
 
+def _report(cfg: Any) -> None:
+    from icadapt.report import write_report
+
+    print(f"report: {write_report(cfg)}")
+
+
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
     from icadapt.data.libero_import import ImportConfig
     from icadapt.demo import DemoConfig
     from icadapt.probe import ProbeConfig
+    from icadapt.report import ReportConfig
     from icadapt.sweep import EvalConfig
     from icadapt.train import TrainConfig
 
@@ -109,6 +116,7 @@ def _commands() -> dict[str, Command]:
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
         "demo": (DemoConfig, _demo, "collect, train an in-context and a reactive policy, sweep both, write a report"),
         "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
+        "report": (ReportConfig, _report, "one markdown report (plot, tables with CIs, RED, probes) over a directory of sweeps"),
         "probe": (ProbeConfig, _probe, "self-delusion diagnostic: eps read-out teacher-forced vs closed loop"),
     }
 
