@@ -76,13 +76,12 @@ class Denoiser(nn.Module):
         elif enc == "transitions":
             self.transition_proj = _mlp(action_dim + state_dim, w, w)
         else:
-            # DeepSets over transitions: per-transition features, a masked mean with a learned prior
-            # that counts as one pseudo-transition (so no transition at all gives a defined estimate),
-            # then a head to the per-dimension affine map. The denoiser sees only that estimate and the
-            # fraction of history that backed it.
+            # DeepSets over transitions: per-transition features, their masked mean (a learned prior
+            # when there is no transition yet), then a head to the per-dimension affine map, told how
+            # much of the history backed it. The denoiser sees only that estimate.
             self.estimator_in = _mlp(action_dim + state_dim, w, w)
             self.estimator_prior = nn.Parameter(torch.zeros(w))
-            self.estimator_head = _mlp(w, 2 * action_dim, w)
+            self.estimator_head = _mlp(w + 1, 2 * action_dim, w)
             if config.compensation == "learned":
                 self.estimate_proj = _mlp(2 * action_dim + 1, w, w)
         self.kind_emb = nn.Embedding(3, w)
@@ -164,11 +163,15 @@ class Denoiser(nn.Module):
                     masks.append(valid)
                 else:
                     weight = valid.float()[..., None]
-                    pooled = ((self.estimator_in(pairs) * weight).sum(1) + self.estimator_prior) / (weight.sum(1) + 1)
-                    estimate = self.estimator_head(pooled)
+                    count = weight.sum(1)
+                    # The mean over real transitions; the learned prior stands in only when there is none,
+                    # so it does not shrink an estimate that has evidence behind it.
+                    pooled = torch.where(count > 0, (self.estimator_in(pairs) * weight).sum(1) / count.clamp(min=1),
+                                         self.estimator_prior.expand(count.shape[0], -1))
+                    support = count / n_act
+                    estimate = self.estimator_head(torch.cat([pooled, support], dim=-1))
                     if cfg.compensation == "learned":
                         # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
-                        support = weight.sum(1) / n_act
                         tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
                         tokens.append(self._tag(tok, KIND_ACTION, torch.ones_like(act_off[:, :1])))
                         masks.append(torch.ones_like(valid[:, :1]))
