@@ -50,7 +50,8 @@ def test_a_copycat_is_flagged_as_self_deluded(tmp_path):
     dataset = WindowDataset(read_episodes(report.path), parse_dynamics("additive:x:U(-0.5,0.5)"), history=1, horizon=4)
     copycat = CopyLastAction(task.make_expert())
     tf = teacher_forced(copycat, dataset, windows_per_step=16, max_steps=12)
-    cl = closed_loop(task, copycat, task.make_expert(), "additive:x:-0.5..0.5:3", episodes=2, max_steps=12)
+    cl, estimator = closed_loop(task, copycat, task.make_expert(), "additive:x:-0.5..0.5:3", episodes=2, max_steps=12)
+    assert estimator is None, "a policy without an explicit estimator has no internal read-out"
     probe = ProbeReport(tf, cl)
     assert tf.r2_within(10) > 0.5, "teacher-forced, copying the last command reads eps"
     assert cl.r2_within(10) < 0.1, "in closed loop the copycat's implied eps ignores the true one"

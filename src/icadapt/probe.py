@@ -123,11 +123,13 @@ def teacher_forced(policy: ProbedPolicy, dataset: WindowDataset, windows_per_ste
 
 
 def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: str, episodes: int,
-                max_steps: int, seed: int = 0) -> Readout:
+                max_steps: int, seed: int = 0) -> tuple[Readout, Readout | None]:
     """Read-out on the policy's own rollouts: ``episodes`` per eps of ``grid`` (fixed additive values).
 
     All episodes run in lockstep in this process for ``max_steps`` steps (the read-out concerns the
-    start of an episode); episode k of every cell uses env seed ``seed + k``.
+    start of an episode); episode k of every cell uses env seed ``seed + k``. Returns the read-out
+    implied by the commands and, for policies with an explicit estimator (``current_estimate``),
+    the estimator's own read-out of eps (-b on the perturbed dimension), else None.
     """
     cells = parse_sweep(grid)
     dim = _additive_dim(cells[0].spec)
@@ -137,7 +139,8 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
         obs = [env.reset(seed=s)[0] for env, (_, s) in zip(envs, jobs)]
         eps = np.array([env.theta[0] for env in envs])
         policy.reset()
-        steps, true, implied = [], [], []
+        has_estimator = getattr(getattr(policy, "config", None), "history_encoding", None) == "estimator"
+        steps, true, implied, internal = [], [], [], []
         for t in range(max_steps):
             batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
             commanded = policy.select_action(batch)
@@ -145,11 +148,16 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
             steps.append(np.full(len(envs), t))
             true.append(eps)
             implied.append(commanded[:, dim] - reference[:, dim])
+            if has_estimator:
+                action_dim = commanded.shape[1]
+                internal.append(-policy.current_estimate()[:, action_dim + dim] / policy.config.action_scale)
             obs = [env.step(a)[0] for env, a in zip(envs, commanded)]
     finally:
         for env in envs:
             env.close()
-    return _readout(np.concatenate(steps), np.concatenate(true), np.concatenate(implied), max_steps)
+    steps, true = np.concatenate(steps), np.concatenate(true)
+    estimator = _readout(steps, true, np.concatenate(internal), max_steps) if internal else None
+    return _readout(steps, true, np.concatenate(implied), max_steps), estimator
 
 
 @dataclass(frozen=True)
@@ -176,6 +184,7 @@ class ProbeConfig:
 class ProbeReport:
     teacher_forced: Readout
     closed_loop: Readout
+    estimator: Readout | None = None
     horizon: int = 10
 
     @property
@@ -191,11 +200,15 @@ class ProbeReport:
         tf, cl = self.teacher_forced.r2_within(self.horizon), self.closed_loop.r2_within(self.horizon)
         verdict = "SELF-DELUDED" if self.self_deluded else "consistent"
         at = self.closed_loop.r2_at(self.horizon)
+        internal = "" if self.estimator is None else (
+            f"; estimator's own read-out in closed loop {self.estimator.r2_within(self.horizon):.2f}")
         return (f"eps read-out R² over steps 1-{self.horizon}: teacher-forced {tf:.2f}, closed loop {cl:.2f} "
-                f"(step {self.horizon}: {at:.2f}), gap {self.gap:.2f} -> {verdict} (threshold {DELUSION_GAP})")
+                f"(step {self.horizon}: {at:.2f}), gap {self.gap:.2f} -> {verdict} (threshold {DELUSION_GAP})"
+                + internal)
 
     def to_dict(self) -> dict[str, Any]:
         return {"teacher_forced": asdict(self.teacher_forced), "closed_loop": asdict(self.closed_loop),
+                "estimator": None if self.estimator is None else asdict(self.estimator),
                 "horizon": self.horizon, "gap": self.gap, "self_deluded": self.self_deluded,
                 "closed_loop_r2_at_horizon": self.closed_loop.r2_at(self.horizon)}
 
@@ -209,12 +222,15 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
     FigureCanvasAgg(fig)
     for ax, key, label in ((fig.add_subplot(1, 2, 1), "r2", "R² of eps read-out"),
                            (fig.add_subplot(1, 2, 2), "slope", "slope of implied on true eps")):
-        for readout, name, style in ((report.teacher_forced, "teacher-forced", "--"), (report.closed_loop, "closed loop", "-")):
+        curves = [(report.teacher_forced, "teacher-forced", "--"), (report.closed_loop, "closed loop", "-")]
+        if report.estimator is not None:
+            curves.append((report.estimator, "estimator, closed loop", ":"))
+        for readout, name, style in curves:
             ax.plot(readout.steps, getattr(readout, key), style, marker="o", ms=3, label=name)
         ax.axhline(1.0 if key == "slope" else 0.8, color="grey", lw=0.8, ls=":")
         ax.set_xlabel("steps since episode start")
         ax.set_ylabel(label)
-        lowest = min(min(getattr(r, key)) for r in (report.teacher_forced, report.closed_loop))
+        lowest = min(min(getattr(r, key)) for r, _, _ in curves)
         ax.set_ylim(max(-3.0, min(-1.0, lowest - 0.1)), 1.2)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -242,8 +258,8 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
                             action_scale=pc.action_scale)
     task = make_task(cfg.task)
     tf = teacher_forced(policy, dataset, cfg.windows, cfg.steps, cfg.seed)
-    cl = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
-    report = ProbeReport(tf, cl)
+    cl, estimator = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
+    report = ProbeReport(tf, cl, estimator)
     out = Path(cfg.out) if cfg.out is not None else Path(cfg.run) / "probe"
     out.mkdir(parents=True, exist_ok=True)
     record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "grid": cfg.grid,

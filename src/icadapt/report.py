@@ -103,14 +103,15 @@ def write_report(cfg: ReportConfig) -> Path:
     probed = [s for s in sweeps if s.probe is not None]
     if probed:
         lines += ["## Self-delusion probe (eps read-out R², steps 1-10)", "",
-                  "| policy | teacher-forced | closed loop | closed loop at step 10 | gap | verdict |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| policy | teacher-forced | closed loop | closed loop at step 10 | gap | verdict | estimator's own, closed loop |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for s in probed:
             p = s.probe
             tf, cl = (_mean_r2(p[mode], p["horizon"]) for mode in ("teacher_forced", "closed_loop"))
             verdict = "self-deluded" if p["self_deluded"] else "consistent"
+            own = "—" if not p.get("estimator") else f"{_mean_r2(p['estimator'], p['horizon']):.2f}"
             lines.append(f"| {s.name} | {tf:.2f} | {cl:.2f} | {p['closed_loop_r2_at_horizon']:.2f} | "
-                         f"{p['gap']:.2f} | {verdict} |")
+                         f"{p['gap']:.2f} | {verdict} | {own} |")
         lines.append("")
     lines += ["## Provenance", "", "| policy | task | episodes per cell | commit |", "| --- | --- | --- | --- |"]
     for s in sweeps:

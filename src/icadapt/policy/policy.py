@@ -212,6 +212,14 @@ class DiffusionPolicy(nn.Module):
         return loss, {"loss": loss.detach(), "diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
 
     @torch.no_grad()
+    def current_estimate(self) -> np.ndarray:
+        """``(N, 2A)``: the estimator's read-out of each env slot's dynamics from its context right now."""
+        if self._buffer is None:
+            raise RuntimeError("current_estimate needs a context: call select_action first")
+        context = self._buffer.context(torch.arange(self._buffer.n, device=self._buffer.obs_mask.device))
+        return self.estimate_dynamics(context).cpu().numpy()
+
+    @torch.no_grad()
     def estimate_dynamics(self, context: dict[str, torch.Tensor]) -> torch.Tensor:
         """The ``estimator`` encoding's read-out of the dynamics, ``(B, 2A)`` as ``[k - 1, b]`` in model units."""
         if self.config.history_encoding != "estimator":
