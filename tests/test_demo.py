@@ -9,7 +9,7 @@ from icadapt.demo import DemoConfig, run_demo
 def test_demo_smoke_writes_report_plot_and_table(tmp_path, capsys):
     report = run_demo(DemoConfig(out=tmp_path / "demo", profile="smoke", progress=False))
     text = report.read_text()
-    assert "in-context (K=4, estimator)" in text and "reactive (K=0)" in text
+    assert "in-context (K=8, estimator + inverse)" in text and "reactive (K=0)" in text
     assert "| eps | success | 95% CI |" in text
     png = tmp_path / "demo" / "success_curve.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

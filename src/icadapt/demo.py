@@ -37,7 +37,7 @@ class DemoProfile:
 
 
 PROFILES = {
-    "default": DemoProfile(episodes=60, steps=2500, grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
+    "default": DemoProfile(episodes=60, steps=2000, grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
     # CI: the same code path on a budget of seconds; its numbers mean nothing.
     "smoke": DemoProfile(episodes=4, steps=20, grid="additive:x:-0.5..0.5:3", eval_episodes=1, video_eps=None),
 }
@@ -59,8 +59,8 @@ def _policies(out: Path, data: Path, steps: int) -> dict[str, TrainConfig]:
     common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS, steps=steps,
                          obs_encoder="state", checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1))
     return {
-        "in-context (K=4, estimator)": replace(common, out=str(out / "runs" / "in-context"), history=4,
-                                               history_encoding="estimator"),
+        "in-context (K=8, estimator + inverse)": replace(common, out=str(out / "runs" / "in-context"), history=8,
+                                                         history_encoding="estimator", compensation="inverse"),
         "reactive (K=0)": replace(common, out=str(out / "runs" / "reactive"), history=0),
     }
 
