@@ -136,13 +136,13 @@ def run_demo(cfg: DemoConfig) -> Path:
     tmp.replace(report)
 
     print(f"\nsummary ({TASK}, {profile.eval_episodes} episodes per cell):")
-    header = "eps".rjust(7) + "".join(label.rjust(30) for label in results)
-    print(header)
+    widths = [len(label) + 4 for label in results]
+    print("eps".rjust(7) + "".join(label.rjust(w) for label, w in zip(results, widths)))
     for i, cell in enumerate(next(iter(results.values())).cells):
         row = f"{cell.value:+7.2f}"
-        for r in results.values():
+        for r, w in zip(results.values(), widths):
             rate = r.cells[i].success
-            row += f"{rate.successes}/{rate.episodes} ({100 * rate.rate:.0f}%)".rjust(30)
+            row += f"{rate.successes}/{rate.episodes} ({100 * rate.rate:.0f}%)".rjust(w)
         print(row)
     print(f"report: {report}")
     return report
