@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from icadapt.data.episodes import Episode, EpisodeWriter
+from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import Task, make_task
 
@@ -87,17 +87,9 @@ def rollout_expert(task: Task, env, expert, seed: int) -> tuple[Episode, bool]:
         success = bool(info.get("success", False))
         if terminated or truncated:
             break
-    steps = len(actions)
-    dones = np.zeros(steps, dtype=bool)
-    dones[-1] = True
-    episode = Episode(
-        actions=np.asarray(actions, dtype=np.float32),
-        obs={k: np.stack(v) for k, v in frames.items()},
-        rewards=np.asarray(rewards, dtype=np.float32),
-        dones=dones,
-        labels=np.asarray(labels, dtype=np.float32) if expert.noise > 0 else None,
-        attrs={**attrs, "success": success},
-        states=np.asarray(states, dtype=np.float64) if states else None,
+    episode = episode_from_steps(
+        actions, frames, rewards, labels=labels if expert.noise > 0 else None,
+        states=states or None, attrs={**attrs, "success": success},
     )
     return episode, success
 

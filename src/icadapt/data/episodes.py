@@ -82,6 +82,23 @@ class Episode:
         return int(self.actions.shape[0])
 
 
+def episode_from_steps(actions: Sequence[np.ndarray], frames: Mapping[str, Sequence[np.ndarray]],
+                       rewards: Sequence[float], *, labels: Sequence[np.ndarray] | None = None,
+                       states: Sequence[np.ndarray] | None = None, attrs: dict[str, Any] | None = None) -> Episode:
+    """An `Episode` from per-step lists as a rollout collects them; the last step is the only done one."""
+    dones = np.zeros(len(actions), dtype=bool)
+    dones[-1] = True
+    return Episode(
+        actions=np.asarray(actions, dtype=np.float32),
+        obs={k: np.stack(v) for k, v in frames.items()},
+        rewards=np.asarray(rewards, dtype=np.float32),
+        dones=dones,
+        labels=None if labels is None else np.asarray(labels, dtype=np.float32),
+        attrs=dict(attrs or {}),
+        states=None if states is None else np.asarray(states, dtype=np.float64),
+    )
+
+
 @dataclass
 class EpisodeFile:
     """The contents of one episode file."""

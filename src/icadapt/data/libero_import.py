@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from icadapt.data.episodes import Episode, EpisodeFile, EpisodeWriter, read_episodes
+from icadapt.data.episodes import Episode, EpisodeFile, EpisodeWriter, episode_from_steps, read_episodes
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import make_task
 from icadapt.envs.libero import LiberoEnv, LiberoFiles, LiberoTask, task_files
@@ -94,14 +94,8 @@ def _replay(env: LiberoEnv, task: LiberoTask, demo: Episode, name: str) -> Episo
             break
     if not success:
         return None
-    dones = np.zeros(len(actions), dtype=bool)
-    dones[-1] = True
-    episode = Episode(
-        actions=np.asarray(actions, dtype=np.float32),
-        obs={k: np.stack(v) for k, v in frames.items()},
-        rewards=np.asarray(rewards, dtype=np.float32),
-        dones=dones,
-        states=np.asarray(states, dtype=np.float64),
+    episode = episode_from_steps(
+        actions, frames, rewards, states=states,
         attrs={
             "source_demo": name,
             # The state before the settle steps, as LIBERO's own demos keep it: replaying starts here.
