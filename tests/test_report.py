@@ -15,7 +15,9 @@ def test_report_tables_every_cell_with_its_interval(tmp_path):
     for name, grid in (("expert-a", "additive:x:-0.2..0.2:3"), ("expert-b", "additive:x:-0.2..0.2:3")):
         spec = SweepSpec(task=task, policy=PolicySpec("expert"), grid=grid, episodes=2)
         run_sweep(spec, tmp_path / name, executor=LocalExecutor(workers=0, slots=2), progress=False, print_results=False)
-    probe = {"teacher_forced": {"steps": [1, 2], "r2": [0.9, 0.8]}, "closed_loop": {"steps": [1, 2], "r2": [0.1, 0.0]},
+    readout = {"slope": [1.0, 1.0], "bias": [0.0, 0.0], "count": [8, 8]}
+    probe = {"teacher_forced": {"steps": [1, 2], "r2": [0.9, 0.8], **readout},
+             "closed_loop": {"steps": [1, 2], "r2": [0.1, 0.0], **readout},
              "horizon": 10, "gap": 0.8, "self_deluded": True, "closed_loop_r2_at_horizon": 0.0}
     (tmp_path / "expert-a" / "probe").mkdir()
     (tmp_path / "expert-a" / "probe" / "probe.json").write_text(json.dumps(probe))

@@ -20,6 +20,7 @@ from typing import Any
 from icadapt.evaluate import PolicySpec
 from icadapt.metrics import relative_extrapolation_distance
 from icadapt.plots import Curve, plot_success_curves
+from icadapt.probe import Readout
 from icadapt.sweep import training_delta
 
 
@@ -47,11 +48,6 @@ def _load(sub: Path) -> _Sweep:
     policy = PolicySpec.from_dict(description["policy"])
     delta = training_delta(policy) if not policy.is_expert and Path(policy.source).exists() else None
     return _Sweep(sub.name, description, rows, probe, delta)
-
-
-def _mean_r2(readout: dict[str, list[float]], horizon: int) -> float:
-    values = [r for step, r in zip(readout["steps"], readout["r2"]) if 1 <= step <= horizon]
-    return sum(values) / len(values) if values else float("nan")
 
 
 def _cell(row: dict[str, str]) -> str:
@@ -107,9 +103,9 @@ def write_report(cfg: ReportConfig) -> Path:
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         for s in probed:
             p = s.probe
-            tf, cl = (_mean_r2(p[mode], p["horizon"]) for mode in ("teacher_forced", "closed_loop"))
+            tf, cl = (Readout(**p[mode]).r2_within(p["horizon"]) for mode in ("teacher_forced", "closed_loop"))
             verdict = "self-deluded" if p["self_deluded"] else "consistent"
-            own = "—" if not p.get("estimator") else f"{_mean_r2(p['estimator'], p['horizon']):.2f}"
+            own = "—" if not p.get("estimator") else f"{Readout(**p['estimator']).r2_within(p['horizon']):.2f}"
             lines.append(f"| {s.name} | {tf:.2f} | {cl:.2f} | {p['closed_loop_r2_at_horizon']:.2f} | "
                          f"{p['gap']:.2f} | {verdict} | {own} |")
         lines.append("")
