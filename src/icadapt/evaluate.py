@@ -34,10 +34,11 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from icadapt.dynamics import Dynamics
-from icadapt.envs import Policy, Task
+from icadapt.envs import DynamicsAware, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
 
 EXPERT = "expert"
+ADAPTERS = ("none", "oracle", "explicit")
 _READY = "ready"  # a worker's first message: it started and can unpickle tasks
 # Seconds a worker gets to exit after being asked before it is terminated.
 _JOIN_TIMEOUT = 5.0
@@ -50,11 +51,17 @@ class PolicySpec:
     ``source`` is ``"expert"`` (the task's scripted expert) or a training run
     directory (loaded with `icadapt.checkpoint.load_policy`). ``noise`` and
     ``seed`` set the expert's Gaussian action noise; they do not apply to a run.
+    ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`):
+    ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
+    online least-squares estimate read through an inverse-dynamics model fitted
+    on ``data`` (by default the run's training demonstrations).
     """
 
     source: str = EXPERT
     noise: float = 0.0
     seed: int = 0
+    adapter: str = "none"
+    data: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
@@ -63,6 +70,11 @@ class PolicySpec:
             raise ValueError(f"policy noise must be >= 0, got {self.noise}")
         if self.noise and not self.is_expert:
             raise ValueError(f"policy noise applies to the scripted expert only, not to run {self.source!r}")
+        if self.adapter not in ADAPTERS:
+            raise ValueError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
+        if self.adapter == "explicit" and self.is_expert and not self.data:
+            raise ValueError("the explicit estimator around the scripted expert needs demonstrations (data) "
+                             "to fit its inverse-dynamics model")
 
     @property
     def is_expert(self) -> bool:
@@ -72,25 +84,44 @@ class PolicySpec:
     def label(self) -> str:
         """A short name for tables and plot legends."""
         if self.is_expert:
-            return EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
-        return Path(self.source).name
+            base = EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
+        else:
+            base = Path(self.source).name
+        return base if self.adapter == "none" else f"{base} + {self.adapter}"
 
     def build(self, task: Task) -> Policy:
         if self.is_expert:
-            return task.make_expert(noise=self.noise, seed=self.seed)
-        from icadapt.checkpoint import load_policy
+            nominal: Policy = task.make_expert(noise=self.noise, seed=self.seed)
+        else:
+            from icadapt.checkpoint import load_policy
 
-        run = Path(self.source)
-        if not run.is_dir():
-            raise FileNotFoundError(f"policy run directory {str(run)!r} does not exist")
-        return load_policy(run)
+            run = Path(self.source)
+            if not run.is_dir():
+                raise FileNotFoundError(f"policy run directory {str(run)!r} does not exist")
+            nominal = load_policy(run)
+        if self.adapter == "none":
+            return nominal
+        from icadapt.adapters import ExplicitEstimator, InverseDynamics, OracleAdapter
+
+        if self.adapter == "oracle":
+            return OracleAdapter(nominal)
+        from icadapt.data.episodes import read_episodes
+
+        data = self.data
+        if not data:
+            from icadapt.checkpoint import read_run_config
+
+            data = read_run_config(Path(self.source))["train"]["data"]
+        return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"source": self.source, "noise": self.noise, "seed": self.seed}
+        return {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
+                "data": self.data}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
-        return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]))
+        return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
+                   adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")))
 
 
 @dataclass(frozen=True)
@@ -548,6 +579,8 @@ def rollout(
                     continue
                 if isinstance(sent[slot], _Reset):
                     policy.reset([slot])  # a fresh episode on this slot: forget the previous one
+                    if isinstance(policy, DynamicsAware):
+                        policy.set_dynamics(slot, run.job.dynamics, np.asarray(run.theta))
                 last_obs[slot] = reply.obs
                 stepping.append(slot)
             if stepping:

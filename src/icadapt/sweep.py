@@ -355,6 +355,9 @@ def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
         have = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: not valid JSON ({err}); it should describe the sweep in {out}") from None
+    if isinstance(have.get("policy"), dict):
+        # Written before PolicySpec grew a field: compare it with that field at its default.
+        have["policy"] = PolicySpec.from_dict(have["policy"]).to_dict()
     differ = [key for key in want if have.get(key) != want[key]]
     if differ:
         details = "; ".join(f"{k}: {have.get(k)!r} there, {want[k]!r} now" for k in differ)
@@ -593,6 +596,10 @@ class EvalConfig:
     policy: str = field(metadata={"help": "'expert' or a training run directory"})
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3"})
     out: Path = field(metadata={"help": "output directory (resumed when it holds the same sweep)"})
+    adapter: str = field(default="none", metadata={"help": "wrap the policy as a nominal one: none, oracle (inverts the "
+                                                          "true dynamics) or explicit (online least-squares estimate)"})
+    adapter_data: str = field(default="", metadata={"help": "demonstrations for the explicit estimator's "
+                                                            "inverse-dynamics model (default: the run's training data)"})
     sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})
     schedules: tuple[str, ...] = field(default=(), metadata={"help": "dynamics specs, e.g. 'gaussian:x:0.3' 'powerlaw:x:-0.2,0.25'"})
     episodes: int = field(default=20, metadata={"help": "episodes per cell; episode k uses seed seed+k in every cell"})
@@ -617,7 +624,7 @@ class EvalConfig:
 def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
     spec = SweepSpec(
-        task=task, policy=PolicySpec(cfg.policy), grid=cfg.sweep, schedules=cfg.schedules,
+        task=task, policy=PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data), grid=cfg.sweep, schedules=cfg.schedules,
         episodes=cfg.episodes, seed=cfg.seed, traces=cfg.traces,
     )
     executor: Executor = (

@@ -73,6 +73,7 @@ class TrainConfig:
     history_encoding: str = _help("actions", "how the past reaches the denoiser: actions (the paper), transitions, or estimator")
     theta_loss_weight: float = _help(1.0, "weight of the estimator's auxiliary dynamics-prediction loss")
     history_dropout: float = _help(0.0, "probability of hiding each history token in training")
+    transition_steps: int = _help(1, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     compensation: str = _help("learned", "learned (the denoiser outputs compensated commands) or inverse (estimator only: "
                               "the denoiser models nominal actions, commands invert the estimated dynamics)")
     steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
@@ -129,7 +130,8 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
                           drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
                           history_encoding=cfg.history_encoding, theta_loss_weight=cfg.theta_loss_weight,
-                          history_dropout=cfg.history_dropout, compensation=cfg.compensation)
+                          history_dropout=cfg.history_dropout, compensation=cfg.compensation,
+                          transition_steps=cfg.transition_steps)
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:

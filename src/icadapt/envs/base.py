@@ -9,10 +9,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Protocol, Sequence, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
+
+if TYPE_CHECKING:
+    from icadapt.dynamics import Dynamics
 
 OBS_MODES = ("state", "pixels")
 
@@ -25,6 +28,14 @@ class Policy(Protocol):
 
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Map a batch of N observations (dict of (N, ...) arrays) to (N, A) commanded actions."""
+
+
+@runtime_checkable
+class DynamicsAware(Protocol):
+    """A policy that is told the true dynamics of each episode (an oracle baseline, never a learner)."""
+
+    def set_dynamics(self, slot: int, dynamics: Dynamics, theta: np.ndarray) -> None:
+        """Called after ``reset([slot])`` when an episode under ``dynamics`` with parameters ``theta`` starts."""
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,11 @@ class PolicyConfig:
     dynamics as a per-dimension affine map (trained by an auxiliary loss of
     weight ``theta_loss_weight``) and gives the denoiser only that estimate, so
     the denoiser never sees a raw past command it could copy.
+    ``transition_steps`` m: each transition token also sees the next m - 1 state changes after the one
+    its command produced, o[t-k+1] - o[t-k], ..., o[t-k+m] - o[t-k+m-1] (masked where not yet
+    observed). A position-controlled arm follows its target with a lag: on Meta-World a command's
+    motion shows mostly one step later, and a linear read-out of the executed x action from one
+    state change explains 42% of its variance, from two consecutive changes 70%.
     ``history_dropout`` hides each history token with that probability in training.
     ``compensation="inverse"`` (estimator only) makes the denoiser model the
     *nominal* chunk, the expert's own actions, which no theta disturbs, and
@@ -69,6 +74,7 @@ class PolicyConfig:
     theta_loss_weight: float = 1.0
     history_dropout: float = 0.0
     compensation: str = "learned"
+    transition_steps: int = 1
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -101,6 +107,7 @@ class PolicyConfig:
         need(self.theta_loss_weight >= 0.0, "theta_loss_weight", ">= 0")
         need(0.0 <= self.history_dropout < 1.0, "history_dropout", "in [0, 1)")
         need(self.compensation in COMPENSATIONS, "compensation", f"one of {COMPENSATIONS}")
+        need(isinstance(self.transition_steps, int) and self.transition_steps >= 1, "transition_steps", "an int >= 1")
         if self.compensation == "inverse":
             need(self.history_encoding == "estimator", "compensation", "'learned' unless history_encoding is 'estimator'")
         if self.history_encoding != "actions":

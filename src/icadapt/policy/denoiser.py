@@ -73,13 +73,19 @@ class Denoiser(nn.Module):
         enc = config.history_encoding
         if enc == "actions":
             self.action_proj = _mlp(action_dim, w, w)
-        elif enc == "transitions":
-            self.transition_proj = _mlp(action_dim + state_dim, w, w)
         else:
-            # DeepSets over transitions: per-transition features, their masked mean (a learned prior
-            # when there is no transition yet), then a head to the per-dimension affine map, told how
-            # much of the history backed it. The denoiser sees only that estimate.
-            self.estimator_in = _mlp(action_dim + state_dim, w, w)
+            m = config.transition_steps
+            transition_dim = action_dim + m * state_dim + (m - 1)  # command, m state changes, m - 1 "seen" flags
+        if enc == "transitions":
+            self.transition_proj = _mlp(transition_dim, w, w)
+        elif enc == "estimator":
+            # DeepSets over transitions: per-transition features, their weighted mean (learned weights,
+            # so a transition that says little about the dynamics, such as a blocked or motionless step,
+            # can count less; a learned prior when there is no transition yet), then a head to the
+            # per-dimension affine map, told how much of the history backed it. The denoiser sees only
+            # that estimate.
+            self.estimator_in = _mlp(transition_dim, w, w)
+            self.estimator_weight = nn.Linear(w, 1)
             self.estimator_prior = nn.Parameter(torch.zeros(w))
             self.estimator_head = _mlp(w + 1, 2 * action_dim, w)
             if config.compensation == "learned":
@@ -157,16 +163,18 @@ class Denoiser(nn.Module):
             else:
                 obs_mask = batch["obs_mask"].bool()
                 valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
-                pairs = torch.cat([past, batch["state_delta"]], dim=-1)
+                pairs = self._transitions(past, batch["state_delta"], valid)
                 if cfg.history_encoding == "transitions":
                     tokens.append(self._tag(self.transition_proj(pairs), KIND_ACTION, act_off))
                     masks.append(valid)
                 else:
-                    weight = valid.float()[..., None]
-                    count = weight.sum(1)
-                    # The mean over real transitions; the learned prior stands in only when there is none,
-                    # so it does not shrink an estimate that has evidence behind it.
-                    pooled = torch.where(count > 0, (self.estimator_in(pairs) * weight).sum(1) / count.clamp(min=1),
+                    feats = self.estimator_in(pairs)
+                    logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))
+                    count = valid.float().sum(1, keepdim=True)
+                    weight = torch.softmax(torch.where(count > 0, logits, torch.zeros_like(logits)), dim=1)
+                    # The learned prior stands in only when there is no transition, so it does not
+                    # shrink an estimate that has evidence behind it.
+                    pooled = torch.where(count > 0, (feats * weight[..., None].to(feats.dtype)).sum(1),
                                          self.estimator_prior.expand(count.shape[0], -1))
                     support = count / n_act
                     estimate = self.estimator_head(torch.cat([pooled, support], dim=-1))
@@ -180,6 +188,18 @@ class Denoiser(nn.Module):
         if self.cond_mlp is not None:
             tokens = self.cond_mlp(tokens)
         return Context(tokens, pad, estimate)
+
+    def _transitions(self, past: torch.Tensor, delta: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``(B, K, A + m*D + m-1)``: past command j, the state change it produced, the next m - 1 changes
+        (zero where not observed yet, which the flags say) — see ``PolicyConfig.transition_steps``."""
+        parts, flags = [past, delta], []
+        for s in range(1, self.config.transition_steps):
+            later = torch.zeros_like(delta)
+            seen = torch.zeros_like(valid)
+            later[:, :-s], seen[:, :-s] = delta[:, s:], valid[:, :-s] & valid[:, s:]
+            parts.append(later * seen[..., None])
+            flags.append(seen[..., None].to(delta.dtype))
+        return torch.cat(parts + flags, dim=-1)
 
     def forward(self, noisy: torch.Tensor, step: torch.Tensor,
                 context: Context) -> torch.Tensor:

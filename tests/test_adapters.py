@@ -1,0 +1,93 @@
+"""The oracle and explicit-estimator baselines, on the real Meta-World simulator."""
+
+import numpy as np
+import pytest
+
+from icadapt.adapters import ExplicitEstimator, InverseDynamics, OracleAdapter
+from icadapt.data.collect import CollectConfig, collect
+from icadapt.data.episodes import Episode, read_episodes
+from icadapt.dynamics import parse_dynamics
+from icadapt.envs import make_task
+from icadapt.evaluate import PolicySpec, evaluate
+
+TASK = "metaworld/pick-place-v3"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("adapters") / "dart.hdf5"
+    collect(CollectConfig(task=TASK, out=out, episodes=6, noise=0.3, seed=100, drop_noops=False, progress=False))
+    return out
+
+
+def _lagged_episode(rng, n=80):
+    """A point that moves by 1 cm per action unit one step after the command, plus a constant feature."""
+    actions = rng.uniform(-1, 1, size=(n, 2)).astype(np.float32)
+    pos, previous, states = np.zeros(2), np.zeros(2), []
+    for a in actions:
+        states.append(np.concatenate([pos, [1.0]]))
+        pos, previous = pos + 0.01 * previous, a
+    obs = {"state": np.asarray(states, dtype=np.float32)}
+    return Episode(obs=obs, actions=actions, rewards=np.zeros(n, np.float32), dones=np.eye(1, n, n - 1, dtype=bool)[0])
+
+
+def test_inverse_dynamics_reads_a_lagged_action_from_two_state_changes():
+    rng = np.random.default_rng(0)
+    episodes = [_lagged_episode(rng) for _ in range(4)]
+    one, two = InverseDynamics.fit(episodes, steps=1), InverseDynamics.fit(episodes, steps=2)
+    assert min(two.r2) > 0.99 and max(one.r2) < 0.1
+    ep = episodes[0]
+    windows = np.stack([ep.obs["state"][t:t + 3] for t in range(len(ep) - 2)]).astype(np.float64)
+    np.testing.assert_allclose(two.executed(windows), ep.actions[: len(windows)], atol=0.02)
+
+
+def test_inverse_dynamics_is_calibrated_not_shrunk(demos):
+    """E[â | a] = a on the fitting data: the slope of the read-out on the truth is 1."""
+    episodes = read_episodes(demos).episodes
+    model = InverseDynamics.fit(episodes)
+    pred, true = [], []
+    for ep in episodes:
+        s = ep.obs["state"].astype(np.float64)
+        pred.append(model.executed(np.stack([s[t:t + 3] for t in range(len(ep) - 2)])))
+        true.append(ep.actions[: len(ep) - 2])
+    pred, true = np.concatenate(pred)[:, 0], np.concatenate(true)[:, 0]
+    slope = np.cov(pred, true)[0, 1] / true.var(ddof=1)
+    assert slope == pytest.approx(1.0, abs=0.02)
+    assert model.r2[0] > 0.5  # x is read far better than chance from two state changes
+
+
+def test_explicit_estimator_recovers_the_bias_and_rescues_the_expert(demos):
+    task = make_task(TASK)
+    model = InverseDynamics.fit(read_episodes(demos).episodes)
+    bias = parse_dynamics("additive:x:=0.4")
+    bare = evaluate(task, task.make_expert(), bias, 3, workers=0, slots=3)
+    estimator = ExplicitEstimator(task.make_expert(), model, task.motion_dims)
+    adapted = evaluate(task, estimator, bias, 3, workers=0, slots=3)
+    assert sum(r.success for r in bare) == 0
+    assert sum(r.success for r in adapted) == 3
+    # executed = commanded - 0.4 is k = 1, b = -0.4 on x; the other motion dims stay nominal.
+    estimate = estimator.current_estimate()
+    assert np.all(np.abs(estimate[:, 4] + 0.4) < 0.15)
+    assert np.all(np.abs(estimate[:, 5:7]) < 0.15)
+
+
+def test_oracle_inverts_the_true_dynamics_through_the_engine():
+    task = make_task(TASK)
+    results = evaluate(task, PolicySpec("expert", adapter="oracle"), parse_dynamics("additive:x:=-0.8"), 2,
+                       workers=0, slots=2)
+    assert all(r.success for r in results)
+    with pytest.raises(RuntimeError, match="set_dynamics"):
+        OracleAdapter(task.make_expert()).select_action(
+            {k: v[None] for k, v in task.make_env().reset(seed=0)[0].items()})
+
+
+def test_policy_spec_carries_the_adapter():
+    spec = PolicySpec("runs/nominal", adapter="explicit", data="demos.hdf5")
+    assert PolicySpec.from_dict(spec.to_dict()) == spec
+    assert spec.label == "nominal + explicit"
+    old = {"source": "runs/a", "noise": 0.0, "seed": 0}  # a sweep.json written before adapters existed
+    assert PolicySpec.from_dict(old).adapter == "none"
+    with pytest.raises(ValueError, match="adapter must be one of"):
+        PolicySpec("runs/a", adapter="kalman")
+    with pytest.raises(ValueError, match="needs demonstrations"):
+        PolicySpec("expert", adapter="explicit")
