@@ -8,7 +8,7 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.probe import DELUSION_GAP, ProbeReport, closed_loop, readout_stats, teacher_forced
+from icadapt.probe import DELUSION_GAP, ProbeReport, closed_loop, linear_probe, readout_stats, teacher_forced
 
 
 def test_readout_statistics_on_known_lines():
@@ -50,10 +50,29 @@ def test_a_copycat_is_flagged_as_self_deluded(tmp_path):
     dataset = WindowDataset(read_episodes(report.path), parse_dynamics("additive:x:U(-0.5,0.5)"), history=1, horizon=4)
     copycat = CopyLastAction(task.make_expert())
     tf = teacher_forced(copycat, dataset, windows_per_step=16, max_steps=12)
-    cl, estimator = closed_loop(task, copycat, task.make_expert(), "additive:x:-0.5..0.5:3", episodes=2, max_steps=12)
-    assert estimator is None, "a policy without an explicit estimator has no internal read-out"
+    loop = closed_loop(task, copycat, task.make_expert(), "additive:x:-0.5..0.5:3", episodes=2, max_steps=12)
+    assert loop.estimator is None and loop.embedding is None, "the copycat has no estimator and no embedding"
+    cl = loop.implied
     probe = ProbeReport(tf, cl)
     assert tf.r2_within(10) > 0.5, "teacher-forced, copying the last command reads eps"
     assert cl.r2_within(10) < 0.1, "in closed loop the copycat's implied eps ignores the true one"
     assert probe.gap > DELUSION_GAP and probe.self_deluded
     assert "SELF-DELUDED" in probe.summary()
+
+
+def test_linear_probe_scores_out_of_sample():
+    """Eps mixed into many correlated features (as in a network's embedding) is read back out of sample,
+    from the step it enters on; features without it are not."""
+    rng = np.random.default_rng(0)
+    episodes, steps, width = 40, 6, 300
+    eps = np.tile(rng.uniform(-0.5, 0.5, episodes), steps)
+    step = np.repeat(np.arange(steps), episodes)
+    fit = np.tile(np.arange(episodes) % 2 == 0, steps)
+    latent = rng.normal(size=(len(eps), 8))
+    mixing = rng.normal(size=(8, width))
+    blind = latent @ mixing + 0.1 * rng.normal(size=(len(eps), width))
+    latent[:, 0] = np.where(step >= 2, eps / eps.std(), 0.0)  # before step 2 the embedding holds the prior
+    readable = latent @ mixing + 0.1 * rng.normal(size=(len(eps), width))
+    probe = linear_probe(readable, eps, step, fit, steps)
+    assert min(probe.r2[2:]) > 0.8 and max(probe.r2[:2]) < 0.3
+    assert max(linear_probe(blind, eps, step, fit, steps).r2) < 0.3

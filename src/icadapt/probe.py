@@ -95,6 +95,37 @@ def _readout(step: np.ndarray, true: np.ndarray, implied: np.ndarray, max_steps:
     return Readout(*(tuple(c) for c in zip(*rows)))
 
 
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Ridge regression on standardized features, in its dual form (there are more features than samples)."""
+    mean, scale = x.mean(0), x.std(0)
+    scale[scale == 0] = 1.0
+    xs = (x - mean) / scale
+    alpha = np.linalg.solve(xs @ xs.T + lam * len(xs) * np.eye(len(xs)), y - y.mean())
+    return mean, scale, xs.T @ alpha, float(y.mean())
+
+
+def linear_probe(features: np.ndarray, true: np.ndarray, step: np.ndarray, fit: np.ndarray,
+                 max_steps: int) -> Readout:
+    """How linearly readable eps is from a representation, per step since episode start.
+
+    One ridge map from ``features`` (N, F) to ``true`` (N,) is fitted on the rows where ``fit`` is
+    True (whole episodes, all steps pooled; its penalty chosen on a held-out half of those
+    episodes' rows) and scored on the other rows only, so the R² is out of sample.
+    """
+    train, test = np.flatnonzero(fit), np.flatnonzero(~fit)
+    if len(train) < 4 or len(test) < 2:
+        raise ValueError("a linear probe needs fitting and held-out episodes")
+    inner_fit, inner_val = train[::2], train[1::2]
+
+    def predict(rows: np.ndarray, on: np.ndarray, lam: float) -> np.ndarray:
+        mean, scale, w, bias = _ridge(features[rows], true[rows], lam)
+        return ((features[on] - mean) / scale) @ w + bias
+
+    lams = (1e-3, 1e-2, 1e-1, 1.0, 10.0)
+    lam = min(lams, key=lambda l: float(np.mean((predict(inner_fit, inner_val, l) - true[inner_val]) ** 2)))
+    return _readout(step[test], true[test], predict(train, test, lam), max_steps)
+
+
 def _additive_dim(spec: str) -> int:
     dyn = parse_dynamics(spec)
     if not isinstance(dyn, (Additive, AdditiveFixed)) or len(dyn.dims) != 1:
@@ -122,14 +153,24 @@ def teacher_forced(policy: ProbedPolicy, dataset: WindowDataset, windows_per_ste
     return _readout(batch["step"].numpy(), eps, implied, max_steps)
 
 
+@dataclass(frozen=True)
+class ClosedLoop:
+    """Closed-loop read-outs of eps: implied by the commands, the estimator's own (``current_estimate``:
+    -b on the perturbed dimension), and a linear probe of the context embedding (``context_embedding``);
+    the last two only for policies that have them."""
+
+    implied: Readout
+    estimator: Readout | None = None
+    embedding: Readout | None = None
+
+
 def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: str, episodes: int,
-                max_steps: int, seed: int = 0) -> tuple[Readout, Readout | None]:
-    """Read-out on the policy's own rollouts: ``episodes`` per eps of ``grid`` (fixed additive values).
+                max_steps: int, seed: int = 0) -> ClosedLoop:
+    """Read-outs on the policy's own rollouts: ``episodes`` per eps of ``grid`` (fixed additive values).
 
     All episodes run in lockstep in this process for ``max_steps`` steps (the read-out concerns the
-    start of an episode); episode k of every cell uses env seed ``seed + k``. Returns the read-out
-    implied by the commands and, for policies with an explicit estimator (``current_estimate``),
-    the estimator's own read-out of eps (-b on the perturbed dimension), else None.
+    start of an episode); episode k of every cell uses env seed ``seed + k``. The linear probe is
+    fitted on the even-numbered episodes of every cell and scored on the odd ones.
     """
     cells = parse_sweep(grid)
     dim = _additive_dim(cells[0].spec)
@@ -139,8 +180,12 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
         obs = [env.reset(seed=s)[0] for env, (_, s) in zip(envs, jobs)]
         eps = np.array([env.theta[0] for env in envs])
         policy.reset()
-        has_estimator = getattr(getattr(policy, "config", None), "history_encoding", None) == "estimator"
-        steps, true, implied, internal = [], [], [], []
+        config = getattr(policy, "config", None)
+        has_estimator = (hasattr(policy, "current_estimate")
+                         and getattr(config, "history_encoding", "estimator") == "estimator")
+        has_embedding = hasattr(policy, "context_embedding") and getattr(config, "history", 0) > 0
+        scale = getattr(config, "action_scale", 1.0)
+        steps, true, implied, internal, embedded = [], [], [], [], []
         for t in range(max_steps):
             batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
             commanded = policy.select_action(batch)
@@ -149,15 +194,20 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
             true.append(eps)
             implied.append(commanded[:, dim] - reference[:, dim])
             if has_estimator:
-                action_dim = commanded.shape[1]
-                internal.append(-policy.current_estimate()[:, action_dim + dim] / policy.config.action_scale)
+                internal.append(-policy.current_estimate()[:, commanded.shape[1] + dim] / scale)
+            if has_embedding:
+                embedded.append(policy.context_embedding())
             obs = [env.step(a)[0] for env, a in zip(envs, commanded)]
     finally:
         for env in envs:
             env.close()
     steps, true = np.concatenate(steps), np.concatenate(true)
     estimator = _readout(steps, true, np.concatenate(internal), max_steps) if internal else None
-    return _readout(steps, true, np.concatenate(implied), max_steps), estimator
+    embedding = None
+    if embedded and episodes >= 2:
+        even = np.tile(np.arange(len(jobs)) % episodes % 2 == 0, max_steps)  # rows run step-major over jobs
+        embedding = linear_probe(np.concatenate(embedded), true, steps, even, max_steps)
+    return ClosedLoop(_readout(steps, true, np.concatenate(implied), max_steps), estimator, embedding)
 
 
 @dataclass(frozen=True)
@@ -185,6 +235,7 @@ class ProbeReport:
     teacher_forced: Readout
     closed_loop: Readout
     estimator: Readout | None = None
+    embedding: Readout | None = None
     horizon: int = 10
 
     @property
@@ -202,6 +253,8 @@ class ProbeReport:
         at = self.closed_loop.r2_at(self.horizon)
         internal = "" if self.estimator is None else (
             f"; estimator's own read-out in closed loop {self.estimator.r2_within(self.horizon):.2f}")
+        if self.embedding is not None:
+            internal += f"; linear probe of the context, closed loop {self.embedding.r2_within(self.horizon):.2f}"
         return (f"eps read-out R² over steps 1-{self.horizon}: teacher-forced {tf:.2f}, closed loop {cl:.2f} "
                 f"(step {self.horizon}: {at:.2f}), gap {self.gap:.2f} -> {verdict} (threshold {DELUSION_GAP})"
                 + internal)
@@ -209,6 +262,7 @@ class ProbeReport:
     def to_dict(self) -> dict[str, Any]:
         return {"teacher_forced": asdict(self.teacher_forced), "closed_loop": asdict(self.closed_loop),
                 "estimator": None if self.estimator is None else asdict(self.estimator),
+                "embedding": None if self.embedding is None else asdict(self.embedding),
                 "horizon": self.horizon, "gap": self.gap, "self_deluded": self.self_deluded,
                 "closed_loop_r2_at_horizon": self.closed_loop.r2_at(self.horizon)}
 
@@ -225,6 +279,8 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
         curves = [(report.teacher_forced, "teacher-forced", "--"), (report.closed_loop, "closed loop", "-")]
         if report.estimator is not None:
             curves.append((report.estimator, "estimator, closed loop", ":"))
+        if report.embedding is not None:
+            curves.append((report.embedding, "linear probe of context, closed loop", "-."))
         for readout, name, style in curves:
             ax.plot(readout.steps, getattr(readout, key), style, marker="o", ms=3, label=name)
         ax.axhline(1.0 if key == "slope" else 0.8, color="grey", lw=0.8, ls=":")
@@ -258,8 +314,8 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
                             action_scale=pc.action_scale)
     task = make_task(cfg.task)
     tf = teacher_forced(policy, dataset, cfg.windows, cfg.steps, cfg.seed)
-    cl, estimator = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
-    report = ProbeReport(tf, cl, estimator)
+    cl = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
+    report = ProbeReport(tf, cl.implied, cl.estimator, cl.embedding)
     out = Path(cfg.out) if cfg.out is not None else Path(cfg.run) / "probe"
     out.mkdir(parents=True, exist_ok=True)
     record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "grid": cfg.grid,

@@ -201,17 +201,20 @@ class Denoiser(nn.Module):
             flags.append(seen[..., None].to(delta.dtype))
         return torch.cat(parts + flags, dim=-1)
 
-    def forward(self, noisy: torch.Tensor, step: torch.Tensor,
-                context: Context) -> torch.Tensor:
+    def memory(self, step: torch.Tensor, context: Context) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the action tokens attend to at diffusion step ``step``: ``(B, 1 + S, W)`` and its padding mask."""
         tokens, pad = context.tokens, context.pad
-        b = noisy.shape[0]
+        b = tokens.shape[0]
         step_tok = self.step_emb(step.expand(b) if step.dim() == 0 else step)[:, None]
-        step_tok = self._tag(step_tok, KIND_STEP, torch.zeros(b, 1, dtype=torch.long, device=noisy.device))
+        step_tok = self._tag(step_tok, KIND_STEP, torch.zeros(b, 1, dtype=torch.long, device=tokens.device))
         pad = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=pad.device), pad], dim=1)
         if self.cond_mlp is not None:
-            memory = torch.cat([self.cond_mlp(step_tok), tokens], dim=1)
-        else:
-            memory = self.cond_encoder(torch.cat([step_tok, tokens], dim=1), src_key_padding_mask=pad)
+            return torch.cat([self.cond_mlp(step_tok), tokens], dim=1), pad
+        return self.cond_encoder(torch.cat([step_tok, tokens], dim=1), src_key_padding_mask=pad), pad
+
+    def forward(self, noisy: torch.Tensor, step: torch.Tensor,
+                context: Context) -> torch.Tensor:
+        memory, pad = self.memory(step, context)
         x = self.in_proj(noisy) + self.pos_emb[:, : noisy.shape[1]]
         x = self.decoder(
             x, memory, tgt_mask=self.causal_mask, tgt_is_causal=self.causal_mask is not None,

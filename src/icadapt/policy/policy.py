@@ -220,6 +220,17 @@ class DiffusionPolicy(nn.Module):
         return self.estimate_dynamics(context).cpu().numpy()
 
     @torch.no_grad()
+    def context_embedding(self) -> np.ndarray:
+        """``(N, (1 + S) * W)``: each env slot's context as the denoiser's action tokens see it (the memory at
+        the last denoising step, hidden slots zeroed), flattened, for a linear probe of what it holds."""
+        if self._buffer is None:
+            raise RuntimeError("context_embedding needs a context: call select_action first")
+        context = self._buffer.context(torch.arange(self._buffer.n, device=self._buffer.obs_mask.device))
+        encoded = self.denoiser.encode(self.prepare_context(context))
+        memory, pad = self.denoiser.memory(torch.zeros((), dtype=torch.long, device=self.device), encoded)
+        return memory.masked_fill(pad[..., None], 0.0).flatten(1).float().cpu().numpy()
+
+    @torch.no_grad()
     def estimate_dynamics(self, context: dict[str, torch.Tensor]) -> torch.Tensor:
         """The ``estimator`` encoding's read-out of the dynamics, ``(B, 2A)`` as ``[k - 1, b]`` in model units."""
         if self.config.history_encoding != "estimator":
