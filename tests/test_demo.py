@@ -1,5 +1,7 @@
 """`make demo` runs end to end at the smoke budget through the same code path."""
 
+import re
+
 import pytest
 
 from icadapt.demo import DemoConfig, run_demo
@@ -7,16 +9,26 @@ from icadapt.demo import DemoConfig, run_demo
 
 @pytest.mark.slow
 def test_demo_smoke_writes_report_plot_and_table(tmp_path, capsys):
-    report = run_demo(DemoConfig(out=tmp_path / "demo", profile="smoke", progress=False))
+    out = tmp_path / "demo"
+    report = run_demo(DemoConfig(out=out, profile="smoke", progress=False))
+    assert report == out / "report.md"
     text = report.read_text()
-    assert "in-context (K=8, estimator + inverse)" in text and "reactive (K=0)" in text
-    assert "| eps | success | 95% CI |" in text
-    png = tmp_path / "demo" / "success_curve.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (tmp_path / "demo" / "success_curve.csv").exists()
-    out = capsys.readouterr().out
-    assert "summary (metaworld/pick-place-v3" in out and "+0.50" in out
+    assert text.startswith("# icadapt demo: metaworld/pick-place-v3")
+    assert "Profile `smoke`: 4 noisy-execution demonstrations, 20 training steps" in text
+    assert "- `in-context`: K=8, estimator + inverse" in text and "- `reactive`: K=0" in text
+    # The shared report's table: every cell with its Wilson interval, then RED and the in-distribution mean.
+    assert "RED (neg / pos; in-distribution mean) |" in text
+    for name in ("in-context", "reactive"):
+        row = re.search(rf"^\| {name} \|(.*)\|$", text, flags=re.MULTILINE)
+        assert row is not None, f"no table row for {name}"
+        assert len(re.findall(r"\d+/1 \(\d+%\) \[\d+, \d+\]", row.group(1))) == 3  # the smoke grid's 3 cells
+    assert "![success curves](success_curves.png)" in text
+    assert (out / "success_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "success_curves.csv").read_text().startswith("label,eps,successes,episodes")
+    printed = capsys.readouterr().out
+    assert "summary (metaworld/pick-place-v3" in printed and "+0.50" in printed
+    assert "in-context (K=8, estimator + inverse)" in printed
     # A rerun reuses every stage: the runs are finished and the sweeps complete.
-    mtime = (tmp_path / "demo" / "demos.hdf5").stat().st_mtime
-    run_demo(DemoConfig(out=tmp_path / "demo", profile="smoke", progress=False))
-    assert (tmp_path / "demo" / "demos.hdf5").stat().st_mtime == mtime
+    mtime = (out / "demos.hdf5").stat().st_mtime
+    run_demo(DemoConfig(out=out, profile="smoke", progress=False))
+    assert (out / "demos.hdf5").stat().st_mtime == mtime

@@ -8,7 +8,7 @@ from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import DiffusionPolicy, PolicyConfig
-from icadapt.train import fit_normalizer
+from icadapt.train import calibration_windows, fit_normalizer
 
 
 def toy_dataset(history: int = 3) -> WindowDataset:
@@ -40,6 +40,37 @@ def test_the_estimator_encoding_reads_eps_from_transitions_alone():
     b_x = estimate[:, 2].numpy()  # [k-1 (2 dims), b (2 dims)]: executed = commanded - eps, so b = -eps
     assert np.corrcoef(b_x, -np.linspace(-0.5, 0.5, 30))[0, 1] > 0.95
     assert float(parts["theta_loss"]) < 0.01
+
+    # Calibrated on windows, the run-time estimate follows theta with slope 1, is bounded at twice the
+    # training range, and is exactly nominal on every dimension training never perturbed.
+    with torch.no_grad():
+        policy.calibrate_estimator(calibration_windows(dataset, rng, 1024))
+    check = calibration_windows(dataset, np.random.default_rng(7), 1024)
+    estimate = policy.estimate_dynamics(check).numpy()
+    truth = check["coefficients"][:, 2].numpy()
+    assert np.polyfit(truth, estimate[:, 2], 1)[0] == pytest.approx(1.0, abs=0.1)
+    assert policy.estimate_bound[2].item() == pytest.approx(1.0, abs=0.01)
+    assert np.all(estimate[:, [0, 1, 3]] == 0.0)
+    far = check["past_actions"].clone()
+    far[..., 0] += 50.0  # commands nothing in training came near
+    assert np.abs(policy.estimate_dynamics({**check, "past_actions": far}).numpy()[:, 2]).max() <= 1.0 + 1e-6
+
+
+def test_transition_tokens_show_only_the_chosen_state_entries():
+    dataset = toy_dataset()
+    rng = np.random.default_rng(2)
+    cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
+                       history_encoding="estimator", transition_steps=2, transition_dims=(0,))
+    policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 500), action_dim=2, state_dim=2).eval()
+    batch = dataset.windows(np.arange(10, 20), np.zeros((10, 1)))
+    moved = batch["state"].clone()
+    moved[..., 1] += torch.linspace(0, 1, moved.shape[1])  # changes of state entry 1 only
+    with torch.no_grad():
+        torch.testing.assert_close(policy.estimate_dynamics({**batch, "state": moved}), policy.estimate_dynamics(batch))
+    with pytest.raises(ValueError, match="transition_dims"):
+        PolicyConfig(history=3, obs_encoder="state", history_encoding="estimator", transition_dims=(0, 0))
+    with pytest.raises(ValueError, match="index past"):
+        DiffusionPolicy(cfg.replace(transition_dims=(5,)), fit_normalizer(dataset, rng, 500), action_dim=2, state_dim=2)
 
 
 

@@ -95,6 +95,12 @@ def _import_libero(cfg: Any) -> None:
     print(run_import(cfg))
 
 
+def _reproduce(cfg: Any) -> None:
+    from icadapt.reproduce import run_reproduce
+
+    print(f"report: {run_reproduce(cfg)}")
+
+
 def _report(cfg: Any) -> None:
     from icadapt.report import write_report
 
@@ -107,6 +113,7 @@ def _commands() -> dict[str, Command]:
     from icadapt.demo import DemoConfig
     from icadapt.probe import ProbeConfig
     from icadapt.report import ReportConfig
+    from icadapt.reproduce import ReproduceConfig
     from icadapt.sweep import EvalConfig
     from icadapt.train import TrainConfig
 
@@ -116,6 +123,8 @@ def _commands() -> dict[str, Command]:
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
         "demo": (DemoConfig, _demo, "collect, train an in-context and a reactive policy, sweep both, write a report"),
         "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
+        "reproduce": (ReproduceConfig, _reproduce, "run one of the paper's studies (a recipe in configs/) end to end: "
+                      "collect, train, sweep, report; reruns resume"),
         "report": (ReportConfig, _report, "one markdown report (plot, tables with CIs, RED, probes) over a directory of sweeps"),
         "probe": (ProbeConfig, _probe, "self-delusion diagnostic: eps read-out teacher-forced vs closed loop"),
     }

@@ -5,7 +5,8 @@ Stages, each reused when rerun (``fresh=True`` starts over):
 1. collect scripted pick-place demonstrations, executed with action noise (DART-style, labels clean);
 2. train the in-context policy and the reactive baseline (K = 0) under the same randomization;
 3. sweep both over fixed additive x biases;
-4. write ``report.md``: the paper-style plot, a table per policy, RED, and rollout videos.
+4. write ``report.md`` with `icadapt.report` over the sweeps (the paper-style plot, every cell with its
+   interval, RED), headed by the demo's budget and followed by rollout videos.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.evaluate import PolicySpec, record_videos
-from icadapt.plots import Curve, plot_success_curves
+from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
 from icadapt.train import TrainConfig, train
 
@@ -56,13 +57,19 @@ class DemoConfig:
 
 
 def _policies(out: Path, data: Path, steps: int) -> dict[str, TrainConfig]:
+    """The two runs by name, which also names their run and sweep directories and the report's rows."""
     common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS, steps=steps,
                          obs_encoder="state", checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1))
     return {
-        "in-context (K=8, estimator + inverse)": replace(common, out=str(out / "runs" / "in-context"), history=8,
-                                                         history_encoding="estimator", compensation="inverse"),
-        "reactive (K=0)": replace(common, out=str(out / "runs" / "reactive"), history=0),
+        "in-context": replace(common, out=str(out / "runs" / "in-context"), history=8,
+                              history_encoding="estimator", compensation="inverse"),
+        "reactive": replace(common, out=str(out / "runs" / "reactive"), history=0),
     }
+
+
+def _design(cfg: TrainConfig) -> str:
+    """``K=8, estimator + inverse``: what sets a run's policy apart (with K = 0 there is no history to encode)."""
+    return f"K={cfg.history}, {cfg.history_encoding} + {cfg.compensation}" if cfg.history else "K=0"
 
 
 def _train_or_reuse(cfg: TrainConfig) -> Path:
@@ -73,16 +80,6 @@ def _train_or_reuse(cfg: TrainConfig) -> Path:
     if last is not None and last.name == f"step_{cfg.steps:08d}":
         return run
     return train(replace(cfg, resume=run.exists()))
-
-
-def _markdown_table(result: SweepResult) -> list[str]:
-    lines = ["| eps | success | 95% CI |", "| --- | --- | --- |"]
-    for cell in result.cells:
-        rate = cell.success
-        lo, hi = rate.interval
-        lines.append(f"| {cell.value:+.2f} | {rate.successes}/{rate.episodes} ({100 * rate.rate:.0f}%) "
-                     f"| [{100 * lo:.0f}, {100 * hi:.0f}] |")
-    return lines
 
 
 def run_demo(cfg: DemoConfig) -> Path:
@@ -99,45 +96,33 @@ def run_demo(cfg: DemoConfig) -> Path:
                                     drop_noops=False, progress=cfg.progress)))
 
     task = make_task(TASK)
+    policies = _policies(out, data, profile.steps)
     results: dict[str, SweepResult] = {}
-    for label, train_cfg in _policies(out, data, profile.steps).items():
+    for name, train_cfg in policies.items():
         run = _train_or_reuse(train_cfg)
         spec = SweepSpec(task=task, policy=PolicySpec(str(run)), grid=profile.grid, episodes=profile.eval_episodes)
-        results[label] = run_sweep(spec, out / "sweeps" / run.name, executor=LocalExecutor(workers=0, slots=4),
-                                   progress=cfg.progress, print_results=False)
+        results[name] = run_sweep(spec, out / "sweeps" / name, executor=LocalExecutor(workers=0, slots=4),
+                                  progress=cfg.progress, print_results=False)
 
-    delta = parse_dynamics(TRAIN_DYNAMICS).high
-    curves = [Curve(label, tuple(c.value for c in r.cells), tuple(c.success.successes for c in r.cells),
-                    tuple(c.success.episodes for c in r.cells), delta) for label, r in results.items()]
-    plot = plot_success_curves(curves, out / "success_curve.png", title=f"{TASK}: in-context vs reactive",
-                               shade_delta=delta)
-
-    videos: list[Path] = []
+    sections: list[str] = []
     if profile.video_eps is not None:
         bias = parse_dynamics(f"additive:x:={profile.video_eps}")
-        for label, r in results.items():
-            videos += record_videos(task, r.spec.policy, bias, 1, out / "videos" / Path(r.spec.policy.source).name,
-                                    workers=0)
+        videos = [video for name, r in results.items()
+                  for video in record_videos(task, r.spec.policy, bias, 1, out / "videos" / name, workers=0)]
+        sections.append(f"## Videos at eps = {profile.video_eps:+.1f}\n\n"
+                        + "\n".join(f"- [{v.parent.name}]({v.relative_to(out)})" for v in videos))
 
-    lines = [f"# icadapt demo: {TASK}", "",
-             f"Profile `{cfg.profile}`: {profile.episodes} noisy-execution demonstrations, {profile.steps} training "
-             f"steps per policy, training dynamics `{TRAIN_DYNAMICS}`, {profile.eval_episodes} episodes per cell "
-             f"(episode k uses seed k in every cell). Wall time {time.perf_counter() - start:.0f} s.", "",
-             f"![success vs eps]({plot.name})", ""]
-    for label, r in results.items():
-        red = "n/a" if r.red is None else (f"{100 * r.red.negative.red:.0f}% / {100 * r.red.positive.red:.0f}% "
-                                           f"(in-distribution mean {100 * r.red.s_in:.0f}%)")
-        lines += [f"## {label}", "", f"RED (negative / positive side): {red}", "", *_markdown_table(r), ""]
-    if videos:
-        lines += ["## Videos at eps = %+.1f" % profile.video_eps, ""] + [f"- [{v.parent.name}]({v.relative_to(out)})" for v in videos]
-    report = out / "report.md"
-    tmp = report.with_name(".report.md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(report)
+    budget = (f"Profile `{cfg.profile}`: {profile.episodes} noisy-execution demonstrations, {profile.steps} training "
+              f"steps per policy, training dynamics `{TRAIN_DYNAMICS}`, {profile.eval_episodes} episodes per cell. "
+              f"Wall time {time.perf_counter() - start:.0f} s.")
+    designs = "\n".join(f"- `{name}`: {_design(c)}" for name, c in policies.items())
+    report = write_report(ReportConfig(dir=out / "sweeps", title=f"icadapt demo: {TASK}, in-context vs reactive",
+                                       out=out / "report.md", preamble=(budget, designs), sections=tuple(sections)))
 
     print(f"\nsummary ({TASK}, {profile.eval_episodes} episodes per cell):")
-    widths = [len(label) + 4 for label in results]
-    print("eps".rjust(7) + "".join(label.rjust(w) for label, w in zip(results, widths)))
+    labels = [f"{name} ({_design(policies[name])})" for name in results]
+    widths = [len(label) + 4 for label in labels]
+    print("eps".rjust(7) + "".join(label.rjust(w) for label, w in zip(labels, widths)))
     for i, cell in enumerate(next(iter(results.values())).cells):
         row = f"{cell.value:+7.2f}"
         for r, w in zip(results.values(), widths):

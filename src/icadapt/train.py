@@ -14,6 +14,7 @@ have taken without the interruption.
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import json
 import os
@@ -43,6 +44,7 @@ from icadapt.checkpoint import (
 from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
+from icadapt.envs import make_task
 from icadapt.policy.config import OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
@@ -74,6 +76,7 @@ class TrainConfig:
     theta_loss_weight: float = _help(1.0, "weight of the estimator's auxiliary dynamics-prediction loss")
     history_dropout: float = _help(0.0, "probability of hiding each history token in training")
     transition_steps: int = _help(1, "consecutive state changes each transition token sees (2 covers a one-step lag)")
+    transition_state: str = _help("all", "state entries a transition token shows: all, or proprio (the robot's own)")
     compensation: str = _help("learned", "learned (the denoiser outputs compensated commands) or inverse (estimator only: "
                               "the denoiser models nominal actions, commands invert the estimated dynamics)")
     steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
@@ -115,14 +118,21 @@ class TrainConfig:
         need(self.normalizer_windows >= 1, "normalizer_windows", ">= 1")
         need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
         need(self.log_every >= 1, "log_every", ">= 1")
+        need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
         parse_dynamics(self.train_dynamics)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig | None = None) -> PolicyConfig:
-    """The preset (or ``base``) with the run's history, ablations, action scale and observation encoder."""
+# Demonstration windows the estimator is calibrated on at every checkpoint (`calibrate`).
+CALIBRATION_WINDOWS = 2048
+
+
+def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig | None = None,
+                          proprio_dims: tuple[int, ...] = ()) -> PolicyConfig:
+    """The preset (or ``base``) with the run's history, ablations, action scale and observation encoder;
+    ``proprio_dims`` are the data's task's (`Task.proprio_dims`), for ``transition_state="proprio"``."""
     preset = PRESETS[cfg.preset] if base is None else base
     encoder = cfg.obs_encoder
     if encoder == "auto":
@@ -131,7 +141,8 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
                           drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
                           history_encoding=cfg.history_encoding, theta_loss_weight=cfg.theta_loss_weight,
                           history_dropout=cfg.history_dropout, compensation=cfg.compensation,
-                          transition_steps=cfg.transition_steps)
+                          transition_steps=cfg.transition_steps,
+                          transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:
@@ -192,12 +203,45 @@ class EMA:
                 shadow.copy_(value)
 
 
+def calibration_windows(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> dict[str, torch.Tensor]:
+    """Windows whose history is full (every past command and the change after it observed), with fresh theta."""
+    full = np.flatnonzero(dataset.window_steps > dataset.history)
+    if not len(full):
+        raise ValueError(f"no demonstration is longer than the history ({dataset.history} steps): nothing to calibrate on")
+    index = generator.choice(full, size=num_windows)
+    return dataset.windows(index, dataset.dynamics.sample(generator, size=num_windows))
+
+
+@torch.no_grad()
+def calibrate(policy: DiffusionPolicy, ema: EMA | None, windows: dict[str, torch.Tensor]) -> None:
+    """`DiffusionPolicy.calibrate_estimator` on the weights used at run time (the EMA's when there is one)."""
+    target = policy
+    if ema is not None:
+        target = copy.deepcopy(policy)
+        target.load_state_dict(ema.state)
+    was_training = policy.training
+    target.eval()
+    target.calibrate_estimator(windows)
+    for name in ("estimate_gain", "estimate_offset", "estimate_bound"):
+        value = getattr(target, name)
+        getattr(policy, name).copy_(value)
+        if ema is not None:
+            ema.state[name].copy_(value)
+    policy.train(was_training)
+
+
+def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> list[str]:
+    """How a run's saved config (``config.json``) differs from ``cfg`` and ``policy_cfg``, resumable changes aside."""
+    # Through JSON, as config.json holds them (a tuple reads back as a list).
+    now = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
+    pairs = [("train", RESUMABLE_CHANGES), ("policy", ())]
+    return [f"{part}.{k}: saved {saved[part].get(k)!r}, now {now[part].get(k)!r}"
+            for part, free in pairs for k in sorted(set(saved[part]) | set(now[part]))
+            if k not in free and saved[part].get(k) != now[part].get(k)]
+
+
 def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> None:
-    saved = read_run_config(run_dir)
-    pairs = [(saved["train"], cfg.to_dict(), RESUMABLE_CHANGES), (saved["policy"], policy_cfg.to_dict(), ())]
-    diff = [f"{k}: saved {old.get(k)!r}, now {new.get(k)!r}"
-            for old, new, free in pairs for k in sorted(set(old) | set(new))
-            if k not in free and old.get(k) != new.get(k)]
+    diff = config_differences(read_run_config(run_dir), cfg, policy_cfg)
     if diff:
         raise CheckpointError(f"{run_dir / CONFIG_FILE}: cannot resume with a different config ({'; '.join(diff)})")
 
@@ -234,7 +278,8 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     # Data: windows re-expressed under one theta each, drawn from the training dynamics.
     episodes = read_episodes(cfg.data)
     has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
-    policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy)
+    proprio = make_task(episodes.task).proprio_dims if cfg.transition_state == "proprio" else ()
+    policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, proprio)
     if resume_from is not None:
         _check_resumable(run_dir, cfg, policy_cfg)
     obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
@@ -280,9 +325,15 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     samples_per_step = cfg.batch_size * accelerator.num_processes
     tick, tick_step, losses = time.perf_counter(), start, {}
 
+    windows = None
+    if policy_cfg.history_encoding == "estimator":
+        windows = calibration_windows(dataset, np.random.default_rng([cfg.seed, 2]), CALIBRATION_WINDOWS)
+
     def checkpoint(step: int) -> None:
         accelerator.wait_for_everyone()
         if main:
+            if windows is not None:
+                calibrate(unwrapped, ema, windows)
             save_checkpoint(run_dir, step, unwrapped, ema.state if ema else None, optimizer, schedule)
 
     model.train()

@@ -70,6 +70,11 @@ class Task(ABC):
 
     @property
     @abstractmethod
+    def proprio_dims(self) -> tuple[int, ...]:
+        """Entries of the ``state`` observation that describe the robot itself (not the objects)."""
+
+    @property
+    @abstractmethod
     def gripper_dims(self) -> tuple[int, ...]:
         """Action dimensions that command the gripper."""
 

@@ -533,6 +533,10 @@ class LiberoTask(Task):
         return (0, 1, 2, 3, 4, 5)
 
     @property
+    def proprio_dims(self) -> tuple[int, ...]:
+        return tuple(range(PROPRIO_DIM))
+
+    @property
     def gripper_dims(self) -> tuple[int, ...]:
         return (6,)
 

@@ -167,6 +167,10 @@ class MetaWorldTask(Task):
         return (0, 1, 2)
 
     @property
+    def proprio_dims(self) -> tuple[int, ...]:
+        return tuple(range(PROPRIO.stop))
+
+    @property
     def gripper_dims(self) -> tuple[int, ...]:
         return (3,)
 

@@ -43,6 +43,10 @@ class PolicyConfig:
     observed). A position-controlled arm follows its target with a lag: on Meta-World a command's
     motion shows mostly one step later, and a linear read-out of the executed x action from one
     state change explains 42% of its variance, from two consecutive changes 70%.
+    ``transition_dims`` are the state entries a transition token shows (empty: all of them); the
+    robot's own (``Task.proprio_dims``) are where a command's effect lies, while an object's change
+    (a slip, a drop, a push) is evidence of contact, not of the dynamics, and in closed loop takes
+    values no demonstration showed.
     ``history_dropout`` hides each history token with that probability in training.
     ``compensation="inverse"`` (estimator only) makes the denoiser model the
     *nominal* chunk, the expert's own actions, which no theta disturbs, and
@@ -75,6 +79,7 @@ class PolicyConfig:
     history_dropout: float = 0.0
     compensation: str = "learned"
     transition_steps: int = 1
+    transition_dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -108,6 +113,10 @@ class PolicyConfig:
         need(0.0 <= self.history_dropout < 1.0, "history_dropout", "in [0, 1)")
         need(self.compensation in COMPENSATIONS, "compensation", f"one of {COMPENSATIONS}")
         need(isinstance(self.transition_steps, int) and self.transition_steps >= 1, "transition_steps", "an int >= 1")
+        object.__setattr__(self, "transition_dims", tuple(self.transition_dims))  # JSON gives a list
+        need(all(isinstance(d, int) and d >= 0 for d in self.transition_dims)
+             and len(set(self.transition_dims)) == len(self.transition_dims), "transition_dims",
+             "distinct state indices >= 0")
         if self.compensation == "inverse":
             need(self.history_encoding == "estimator", "compensation", "'learned' unless history_encoding is 'estimator'")
         if self.history_encoding != "actions":

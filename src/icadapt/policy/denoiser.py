@@ -74,8 +74,10 @@ class Denoiser(nn.Module):
         if enc == "actions":
             self.action_proj = _mlp(action_dim, w, w)
         else:
-            m = config.transition_steps
-            transition_dim = action_dim + m * state_dim + (m - 1)  # command, m state changes, m - 1 "seen" flags
+            if any(d >= state_dim for d in config.transition_dims):
+                raise ValueError(f"transition_dims {config.transition_dims} index past the state's {state_dim} entries")
+            m, shown = config.transition_steps, len(config.transition_dims) or state_dim
+            transition_dim = action_dim + m * shown + (m - 1)  # command, m state changes, m - 1 "seen" flags
         if enc == "transitions":
             self.transition_proj = _mlp(transition_dim, w, w)
         elif enc == "estimator":
@@ -190,8 +192,10 @@ class Denoiser(nn.Module):
         return Context(tokens, pad, estimate)
 
     def _transitions(self, past: torch.Tensor, delta: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """``(B, K, A + m*D + m-1)``: past command j, the state change it produced, the next m - 1 changes
-        (zero where not observed yet, which the flags say) — see ``PolicyConfig.transition_steps``."""
+        """``(B, K, A + m*D + m-1)``: past command j, the change it produced in the shown state entries, the next
+        m - 1 changes (zero where not observed yet, which the flags say): ``PolicyConfig.transition_steps``/``_dims``."""
+        if self.config.transition_dims:
+            delta = delta[..., list(self.config.transition_dims)]
         parts, flags = [past, delta], []
         for s in range(1, self.config.transition_steps):
             later = torch.zeros_like(delta)

@@ -145,6 +145,11 @@ class DiffusionPolicy(nn.Module):
         self.train_scheduler = make_train_scheduler(config)
         self.sampler = make_sampler(config)
         self._buffer: _ContextBuffer | None = None
+        if config.history_encoding == "estimator":
+            # How the estimator's read-out is used at run time (`calibrate_estimator`); identity until calibrated.
+            self.register_buffer("estimate_gain", torch.ones(2 * action_dim))
+            self.register_buffer("estimate_offset", torch.zeros(2 * action_dim))
+            self.register_buffer("estimate_bound", torch.full((2 * action_dim,), float("inf")))
 
     @property
     def config(self) -> PolicyConfig:
@@ -212,6 +217,40 @@ class DiffusionPolicy(nn.Module):
         return loss, {"loss": loss.detach(), "diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
 
     @torch.no_grad()
+    def calibrate_estimator(self, batch: dict[str, torch.Tensor], extrapolation: float = 2.0) -> None:
+        """Fit how the estimator's read-out is turned into the estimate used at run time, on windows ``batch``.
+
+        Trained by squared error, the estimator predicts the posterior mean of theta, which is pulled
+        toward the middle of the training range, most at its edges (slope about 0.88 on Meta-World
+        pick-place); certainty-equivalent compensation then leaves a residual bias that pick-place
+        does not tolerate. Per dimension, the read-out is regressed on the truth and the fit inverted,
+        so that E[estimate | theta] = theta on these windows, and the estimate is bounded at
+        ``extrapolation`` times the largest coefficient seen in training (zero on a dimension
+        training never perturbed), so that a transition unlike any in training (a dropped object, a
+        collision) cannot turn into an enormous command.
+        """
+        if self.config.history_encoding != "estimator":
+            raise ValueError("calibrate_estimator needs history_encoding='estimator'")
+        raw = self.denoiser.encode(self.prepare_context(batch)).estimate.double()
+        coef = batch["coefficients"].to(raw.device, torch.float64)
+        a = self.action_dim
+        truth = torch.cat([coef[:, :a] - 1.0, coef[:, a:]], dim=-1)
+        centred = truth - truth.mean(0)
+        spread = (centred ** 2).mean(0)
+        slope = (centred * (raw - raw.mean(0))).mean(0) / spread.clamp(min=1e-12)
+        # A read-out that barely follows theta is not amplified more than 2x: that would be noise.
+        gain = torch.where(spread > 1e-8, slope.clamp(min=0.5), torch.ones_like(slope))
+        offset = raw.mean(0) - gain * truth.mean(0)
+        self.estimate_gain.copy_(gain.float())
+        self.estimate_offset.copy_(offset.float())
+        self.estimate_bound.copy_((extrapolation * truth.abs().amax(0)).float())
+
+    def _runtime_estimate(self, raw: torch.Tensor) -> torch.Tensor:
+        """The calibrated, bounded estimate ``[k - 1, b]`` that compensation uses (see `calibrate_estimator`)."""
+        estimate = (raw - self.estimate_offset) / self.estimate_gain
+        return torch.maximum(torch.minimum(estimate, self.estimate_bound), -self.estimate_bound)
+
+    @torch.no_grad()
     def current_estimate(self) -> np.ndarray:
         """``(N, 2A)``: the estimator's read-out of each env slot's dynamics from its context right now."""
         if self._buffer is None:
@@ -232,10 +271,11 @@ class DiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def estimate_dynamics(self, context: dict[str, torch.Tensor]) -> torch.Tensor:
-        """The ``estimator`` encoding's read-out of the dynamics, ``(B, 2A)`` as ``[k - 1, b]`` in model units."""
+        """The ``estimator`` encoding's run-time estimate of the dynamics, ``(B, 2A)`` as ``[k - 1, b]`` in model
+        units (calibrated and bounded, `calibrate_estimator`)."""
         if self.config.history_encoding != "estimator":
             raise ValueError(f"estimate_dynamics needs history_encoding='estimator', not {self.config.history_encoding!r}")
-        return self.denoiser.encode(self.prepare_context(context)).estimate
+        return self._runtime_estimate(self.denoiser.encode(self.prepare_context(context)).estimate)
 
     @torch.no_grad()
     def predict_chunk(self, context: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
@@ -252,8 +292,9 @@ class DiffusionPolicy(nn.Module):
         if self.config.compensation == "learned":
             return chunk
         # Certainty equivalence: the command whose estimated execution is the nominal action.
-        k = 1.0 + ctx.estimate[:, None, : self.action_dim]
-        b = ctx.estimate[:, None, self.action_dim :]
+        estimate = self._runtime_estimate(ctx.estimate)
+        k = 1.0 + estimate[:, None, : self.action_dim]
+        b = estimate[:, None, self.action_dim :]
         return (chunk - b) / k.clamp(min=MIN_GAIN)
 
     def reset(self, indices: Sequence[int] | None = None) -> None:

@@ -1,0 +1,443 @@
+"""The paper's numbers and qualitative claims, judged on the sweeps of a reproduction.
+
+A recipe (``icadapt.recipe``) binds the claims it can test, ``[claims.<id>]``, and the paper's
+numbers it can put beside its own, ``[[paper]]``, to its sweeps and policies. This module holds
+each claim's statement, what the paper shows for it, and the rule that judges it on cell counts.
+
+Every judgement compares 95% Wilson intervals of success pooled over the cells a claim names
+(pooling cells of equal episode counts gives the interval of their mean success). For
+"a succeeds more often than b":
+
+* **reproduced** when the intervals separate in the claimed direction, ``lo(a) > hi(b)``;
+* **not reproduced** when the largest advantage both intervals allow, ``hi(a) - lo(b)``, is
+  below `MIN_EFFECT`: the data rule out a gap of the size the paper reports (20 to 40 points);
+* **inconclusive** otherwise, which is where small budgets, and every smoke run, land.
+
+A claim that something does *not* help swaps the first two outcomes. A claim made of several
+comparisons is reproduced when all of them are, not reproduced when any of them is not.
+
+RED has no interval of its own; `red_range` bounds it by recomputing it on the cells' Wilson
+bounds (in-distribution cells at one end of their intervals, the others at the opposite end).
+Those are per-cell 95% bounds, not a joint interval, so the range is a conservative guide.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from icadapt.dynamics import parse_dynamics
+from icadapt.metrics import SuccessRate, relative_extrapolation_distance, wilson_interval
+
+MIN_EFFECT = 0.10
+"""The smallest success-rate difference a claim counts as a difference (10 points)."""
+
+REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
+_TOL = 1e-9  # grid values are built from float steps; |eps| = 0.5 must count as 0.5
+
+
+@dataclass(frozen=True)
+class CellCounts:
+    """One finished sweep cell: its label (dynamics spec), grid value (None for a schedule) and counts."""
+
+    label: str
+    value: float | None
+    successes: int
+    episodes: int
+
+
+@dataclass(frozen=True)
+class Evaluated:
+    """One policy's cells in one sweep, and the half-width of its additive training range, if it has one."""
+
+    cells: tuple[CellCounts, ...]
+    delta: float | None = None
+
+
+Results = Mapping[str, Mapping[str, Evaluated]]
+"""Sweep name -> policy (recipe entry) name -> its cells."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    outcome: str
+    evidence: str
+
+
+def pooled(cells: Iterable[CellCounts]) -> SuccessRate:
+    cells = list(cells)
+    return SuccessRate(sum(c.successes for c in cells), sum(c.episodes for c in cells))
+
+
+def _rate(s: SuccessRate) -> str:
+    lo, hi = s.interval
+    return f"{s.successes}/{s.episodes} ({100 * s.rate:.0f}%) [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def beats(a: SuccessRate, b: SuccessRate) -> str:
+    """The outcome of the claim "a succeeds more often than b" (module docstring)."""
+    (a_lo, a_hi), (b_lo, b_hi) = a.interval, b.interval
+    if a_lo > b_hi:
+        return REPRODUCED
+    if a_hi - b_lo < MIN_EFFECT:
+        return NOT_REPRODUCED
+    return INCONCLUSIVE
+
+
+def does_not_beat(a: SuccessRate, b: SuccessRate) -> str:
+    """The outcome of the claim "a does not succeed more often than b"."""
+    return {REPRODUCED: NOT_REPRODUCED, NOT_REPRODUCED: REPRODUCED}.get(beats(a, b), INCONCLUSIVE)
+
+
+def all_of(outcomes: Iterable[str]) -> str:
+    outcomes = list(outcomes)
+    if NOT_REPRODUCED in outcomes:
+        return NOT_REPRODUCED
+    return REPRODUCED if outcomes and all(o == REPRODUCED for o in outcomes) else INCONCLUSIVE
+
+
+def _in_distribution(cell: CellCounts, delta: float) -> bool:
+    return cell.value is not None and abs(cell.value) <= delta + _TOL
+
+
+def red_range(result: Evaluated) -> tuple[float, float, float] | None:
+    """RED (mean of both sides) and its range from the cells' Wilson bounds; None when RED is undefined.
+
+    The upper end is ``inf`` when even the optimistic curve stays above the threshold inside the
+    grid (RED is then only a lower bound).
+    """
+    if result.delta is None:
+        return None
+    eps = [c.value for c in result.cells]
+    if not eps or any(e is None for e in eps):
+        return None
+    bounds = [wilson_interval(c.successes, c.episodes) for c in result.cells]
+    inside = [_in_distribution(c, result.delta) for c in result.cells]
+
+    def red(rates: list[float]) -> tuple[float, bool] | None:
+        try:
+            r = relative_extrapolation_distance(eps, rates, result.delta)
+        except ValueError:  # no in-distribution success
+            return None
+        return r.mean, r.lower_bound
+
+    point = red([c.successes / c.episodes for c in result.cells])
+    if point is None:
+        return None
+    # A higher in-distribution mean raises the 50% threshold and lower rates beyond it cross it
+    # sooner, so (high inside, low outside) is the pessimistic curve and the reverse the optimistic.
+    low = red([hi if i else lo for (lo, hi), i in zip(bounds, inside)])
+    high = red([lo if i else hi for (lo, hi), i in zip(bounds, inside)])
+    return (point[0], 0.0 if low is None else low[0],
+            math.inf if high is None or high[1] else high[0])
+
+
+def _percent(x: float) -> str:
+    return "∞" if math.isinf(x) else f"{100 * x:.0f}%"
+
+
+# --- claim parameters ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Beats:
+    """``policy`` succeeds more often than each of ``worse`` on the cells of grid ``sweep`` with
+    ``abs_eps[0] <= |eps| <= abs_eps[1]``."""
+
+    sweep: str
+    policy: str
+    worse: tuple[str, ...]
+    abs_eps: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        lo, hi = self.abs_eps
+        if not 0 <= lo <= hi:
+            raise ValueError(f"abs_eps must be [lo, hi] with 0 <= lo <= hi, got {list(self.abs_eps)}")
+        if not self.worse or self.policy in self.worse:
+            raise ValueError(f"worse must name at least one policy other than {self.policy!r}, got {list(self.worse)}")
+
+    def references(self) -> list[tuple[str, str]]:
+        return [(self.sweep, p) for p in (self.policy, *self.worse)]
+
+    def grids(self) -> set[str]:
+        return {self.sweep}
+
+
+@dataclass(frozen=True)
+class NarrowVsWide:
+    """Policies trained on a narrow and a wide additive range, both swept over grid ``sweep``."""
+
+    sweep: str
+    narrow: str
+    wide: str
+
+    def references(self) -> list[tuple[str, str]]:
+        return [(self.sweep, self.narrow), (self.sweep, self.wide)]
+
+    def grids(self) -> set[str]:
+        return {self.sweep}
+
+
+@dataclass(frozen=True)
+class HistoryLength:
+    """A short- and a long-history policy, pooled over every cell of ``sweeps``."""
+
+    sweeps: tuple[str, ...]
+    short: str
+    long: str
+
+    def __post_init__(self) -> None:
+        if not self.sweeps:
+            raise ValueError("sweeps must name at least one sweep")
+
+    def references(self) -> list[tuple[str, str]]:
+        return [(s, p) for s in self.sweeps for p in (self.short, self.long)]
+
+
+@dataclass(frozen=True)
+class HistoryByDynamics:
+    """The same history lengths under single-variable (``single``) and two-variable (``two``) dynamics."""
+
+    single: HistoryLength
+    two: HistoryLength
+
+    def references(self) -> list[tuple[str, str]]:
+        return self.single.references() + self.two.references()
+
+    def grids(self) -> set[str]:
+        return set()
+
+
+# --- the judges ------------------------------------------------------------------------------
+
+
+def _missing(results: Results, refs: Iterable[tuple[str, str]]) -> Verdict | None:
+    absent = [f"{p} on {s}" for s, p in refs if p not in results.get(s, {})]
+    return Verdict(INCONCLUSIVE, f"not evaluated (yet): {', '.join(absent)}") if absent else None
+
+
+def _judge_beats(p: Beats, results: Results) -> Verdict:
+    if (verdict := _missing(results, p.references())) is not None:
+        return verdict
+    lo, hi = p.abs_eps
+    where = f"{lo:g} ≤ |eps| ≤ {hi:g}"
+
+    def rate(name: str) -> SuccessRate:
+        return pooled(c for c in results[p.sweep][name].cells
+                      if c.value is not None and lo - _TOL <= abs(c.value) <= hi + _TOL)
+
+    best = rate(p.policy)
+    if best.episodes == 0:
+        return Verdict(INCONCLUSIVE, f"sweep {p.sweep!r} has no cell with {where}")
+    others = {name: rate(name) for name in p.worse}
+    outcome = all_of(beats(best, other) for other in others.values())
+    evidence = f"on {where}: {p.policy} {_rate(best)}; " + "; ".join(f"{n} {_rate(r)}" for n, r in others.items())
+    return Verdict(outcome, evidence)
+
+
+def _judge_range(p: NarrowVsWide, results: Results) -> Verdict:
+    if (verdict := _missing(results, p.references())) is not None:
+        return verdict
+    ranges = {}
+    for name in (p.narrow, p.wide):
+        result = results[p.sweep][name]
+        if result.delta is None:
+            return Verdict(INCONCLUSIVE, f"{name} has no additive training range U(-delta, delta), so no RED")
+        ranges[name] = red_range(result)
+        if ranges[name] is None:
+            return Verdict(INCONCLUSIVE, f"RED of {name} is undefined: no in-distribution success")
+    (_, n_lo, n_hi), (_, w_lo, w_hi) = ranges[p.narrow], ranges[p.wide]
+    if w_hi < n_lo:
+        outcome = REPRODUCED
+    elif w_lo > n_hi:
+        outcome = NOT_REPRODUCED
+    else:
+        outcome = INCONCLUSIVE
+    evidence = "; ".join(
+        f"RED {name} (delta {results[p.sweep][name].delta:g}) {_percent(pt)} [{_percent(lo)}, {_percent(hi)}]"
+        for name, (pt, lo, hi) in ranges.items())
+    return Verdict(outcome, evidence)
+
+
+def _judge_history(p: HistoryByDynamics, results: Results) -> Verdict:
+    if (verdict := _missing(results, p.references())) is not None:
+        return verdict
+
+    def rates(h: HistoryLength) -> tuple[SuccessRate, SuccessRate]:
+        return tuple(pooled(c for s in h.sweeps for c in results[s][name].cells) for name in (h.short, h.long))
+
+    (s_short, s_long), (t_short, t_long) = rates(p.single), rates(p.two)
+    outcome = all_of([does_not_beat(s_long, s_short), beats(t_long, t_short)])
+    evidence = (f"single-variable ({', '.join(p.single.sweeps)}): {p.single.long} {_rate(s_long)} vs "
+                f"{p.single.short} {_rate(s_short)}; two-variable ({', '.join(p.two.sweeps)}): "
+                f"{p.two.long} {_rate(t_long)} vs {p.two.short} {_rate(t_short)}")
+    return Verdict(outcome, evidence)
+
+
+@dataclass(frozen=True)
+class Claim:
+    statement: str
+    paper: str  # what the paper shows, quoted from its §5
+    params: type
+    judge: Callable[[Any, Results], Verdict]
+
+
+CLAIMS: dict[str, Claim] = {
+    "history-needs-obs-and-actions": Claim(
+        "History of both observations and actions is needed: without either, the policy does not adapt.",
+        "\"policies fail to generalize if they are not given access to the history of past actions or "
+        "observations\" (§5.2, Fig. 4)",
+        Beats, _judge_beats),
+    "randomization-needed": Claim(
+        "Randomization in training is needed: trained without perturbations, the policy does not adapt.",
+        "\"when trained without any dynamic variations, the policy performs well only near zero perturbation "
+        "and fails to generalize beyond a narrow (-0.15, 0.1) range\" (§5.2, Fig. 4)",
+        Beats, _judge_beats),
+    "wider-range-no-further": Claim(
+        "A wider training range does not extrapolate further: its relative extrapolation distance is smaller.",
+        "\"policy A achieves a relative extrapolation distance of 55%, while policy B achieves 20%\" (§5.1, Fig. 3)",
+        NarrowVsWide, _judge_range),
+    "longer-history-two-variable": Claim(
+        "Longer history helps only for two-variable dynamics: not for a + eps, but for k * a + b.",
+        "\"extending the history context did not yield better results\" (additive) and \"a longer history "
+        "context leads to better in-context adaptation\" (k x a + b) (§5.3, Fig. 5)",
+        HistoryByDynamics, _judge_history),
+    "action-scale-mismatch": Claim(
+        "A mismatched action scale breaks learning: actions scaled 0.1x or 5x against the perturbation fail.",
+        "\"when the action magnitudes were either significantly smaller (0.1x) or larger (5x) than the "
+        "perturbation range, the policies failed to learn almost entirely\" (§5.4, Fig. 6)",
+        Beats, _judge_beats),
+}
+
+
+def _value(value: Any, hint: Any, where: str) -> Any:
+    """A claim parameter from its TOML value, checked against the field's type."""
+    if dataclasses.is_dataclass(hint):
+        return parse_params(hint, value, where)
+    if hint is str:
+        if isinstance(value, str) and value:
+            return value
+        raise ValueError(f"{where}: expected a non-empty string, got {value!r}")
+    if hint == tuple[str, ...]:
+        if isinstance(value, list) and all(isinstance(v, str) and v for v in value):
+            return tuple(value)
+        raise ValueError(f"{where}: expected a list of names, got {value!r}")
+    if hint == tuple[float, float]:
+        if (isinstance(value, list) and len(value) == 2
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+            return (float(value[0]), float(value[1]))
+        raise ValueError(f"{where}: expected [lo, hi] (two numbers), got {value!r}")
+    raise TypeError(f"{where}: claim parameters of type {hint} are not supported")
+
+
+def parse_params(cls: type, data: Any, where: str) -> Any:
+    """``cls`` (a parameter dataclass) from a TOML table; ValueError naming ``where`` and the key otherwise."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown, missing = sorted(set(data) - set(names)), [n for n in names if n not in data]
+    if unknown or missing:
+        raise ValueError(f"{where}: expected exactly the keys {names}"
+                         + (f"; unknown {unknown}" if unknown else "") + (f"; missing {missing}" if missing else ""))
+    values = {n: _value(data[n], hints[n], f"{where}.{n}") for n in names}
+    try:
+        return cls(**values)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+
+
+@dataclass(frozen=True)
+class ClaimBinding:
+    """A claim of `CLAIMS` bound to a recipe's sweeps and policies."""
+
+    id: str
+    params: Any
+
+    @classmethod
+    def parse(cls, claim_id: str, data: Any, where: str) -> ClaimBinding:
+        if claim_id not in CLAIMS:
+            raise ValueError(f"{where}: unknown claim {claim_id!r}; known claims: {sorted(CLAIMS)}")
+        return cls(claim_id, parse_params(CLAIMS[claim_id].params, data, where))
+
+    @property
+    def claim(self) -> Claim:
+        return CLAIMS[self.id]
+
+    def judge(self, results: Results) -> Verdict:
+        return self.claim.judge(self.params, results)
+
+
+# --- the paper's numbers ---------------------------------------------------------------------
+
+METRICS = ("in_distribution", "red", "cell")
+
+
+@dataclass(frozen=True)
+class PaperNumber:
+    """A number the paper reports, and where the reproduction measures the same thing.
+
+    ``metric``: ``in_distribution`` (success pooled over the grid cells inside the policy's training
+    range), ``red`` (relative extrapolation distance, mean of both sides) or ``cell`` (success in the
+    one cell ``cell`` of the sweep, e.g. a schedule). ``value`` is a fraction (0.4 for 40%).
+    """
+
+    what: str
+    sweep: str
+    policy: str
+    metric: str
+    value: float
+    quote: str
+    cell: str = ""
+
+    def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"metric must be one of {METRICS}, got {self.metric!r}")
+        if (self.metric == "cell") != bool(self.cell):
+            raise ValueError("cell names the measured cell exactly when metric is 'cell'")
+        if not (math.isfinite(self.value) and self.value >= 0):
+            raise ValueError(f"value must be a fraction >= 0 (0.4 for 40%), got {self.value!r}")
+        if self.cell:
+            object.__setattr__(self, "cell", parse_dynamics(self.cell).spec)  # the sweep's own label
+
+    @classmethod
+    def parse(cls, data: Any, where: str) -> PaperNumber:
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where}: expected a table, got {data!r}")
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"{where}: unknown keys {unknown}; expected {known}")
+        try:
+            return cls(**data)
+        except TypeError as err:  # a required key is missing
+            raise ValueError(f"{where}: {err}; expected the keys {known[:-1]} (and cell for metric 'cell')") from None
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+
+    def measure(self, results: Results) -> tuple[str, str]:
+        """Our measurement as text, and whether the paper's value lies in our 95% range (yes / no / —)."""
+        result = results.get(self.sweep, {}).get(self.policy)
+        if result is None:
+            return "not evaluated", "—"
+        if self.metric == "red":
+            red = red_range(result)
+            if red is None:
+                return "undefined (no in-distribution success or no training range)", "—"
+            point, lo, hi = red
+            return f"{_percent(point)} [{_percent(lo)}, {_percent(hi)}]", "yes" if lo <= self.value <= hi else "no"
+        if self.metric == "cell":
+            cells = [c for c in result.cells if c.label == self.cell]
+        elif result.delta is None:
+            return "n/a (no additive training range)", "—"
+        else:
+            cells = [c for c in result.cells if _in_distribution(c, result.delta)]
+        rate = pooled(cells)
+        if rate.episodes == 0:
+            return "no such cell", "—"
+        lo, hi = rate.interval
+        return _rate(rate), "yes" if lo <= self.value <= hi else "no"

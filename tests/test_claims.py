@@ -1,0 +1,148 @@
+"""The paper's claims and numbers, judged on hand-made cell counts: each rule both ways."""
+
+import math
+
+import pytest
+
+from icadapt.claims import (
+    INCONCLUSIVE,
+    NOT_REPRODUCED,
+    REPRODUCED,
+    CellCounts,
+    ClaimBinding,
+    Evaluated,
+    PaperNumber,
+    beats,
+    does_not_beat,
+    red_range,
+)
+from icadapt.metrics import SuccessRate
+
+GRID = [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]
+
+
+def curve(rates: list[float], n: int = 100, delta: float | None = 0.5, grid: list[float] = GRID) -> Evaluated:
+    return Evaluated(tuple(CellCounts(f"additive:x:={v:g}", v, round(r * n), n) for v, r in zip(grid, rates)), delta)
+
+
+def flat(rate: float, n: int = 100, delta: float | None = 0.5) -> Evaluated:
+    return curve([rate] * len(GRID), n, delta)
+
+
+@pytest.mark.parametrize(("a", "b", "outcome"), [
+    (SuccessRate(18, 20), SuccessRate(1, 20), REPRODUCED),        # intervals separate the claimed way
+    (SuccessRate(1, 20), SuccessRate(18, 20), NOT_REPRODUCED),    # they separate the other way
+    (SuccessRate(200, 400), SuccessRate(200, 400), NOT_REPRODUCED),  # precise enough to rule out 10 points
+    (SuccessRate(0, 1), SuccessRate(0, 1), INCONCLUSIVE),         # a smoke budget decides nothing
+    (SuccessRate(6, 10), SuccessRate(3, 10), INCONCLUSIVE),
+])
+def test_beats_separates_rules_out_or_abstains(a, b, outcome):
+    assert beats(a, b) == outcome
+
+
+def test_does_not_beat_swaps_the_decisive_outcomes():
+    assert does_not_beat(SuccessRate(200, 400), SuccessRate(200, 400)) == REPRODUCED
+    assert does_not_beat(SuccessRate(18, 20), SuccessRate(1, 20)) == NOT_REPRODUCED
+    assert does_not_beat(SuccessRate(0, 1), SuccessRate(0, 1)) == INCONCLUSIVE
+
+
+def history_claim(worse=("no-past-actions", "no-past-obs")) -> ClaimBinding:
+    return ClaimBinding.parse("history-needs-obs-and-actions",
+                              {"sweep": "additive", "policy": "full", "worse": list(worse), "abs_eps": [0.2, 0.5]},
+                              "test")
+
+
+def test_history_claim_reproduced_when_the_full_method_beats_both_ablations_where_adaptation_is_needed():
+    results = {"additive": {"full": flat(0.6), "no-past-actions": flat(0.05), "no-past-obs": flat(0.1)}}
+    verdict = history_claim().judge(results)
+    assert verdict.outcome == REPRODUCED
+    # Only 0.25 and 0.5 on each side lie in 0.2 <= |eps| <= 0.5: 4 cells of 100 episodes.
+    assert "on 0.2 ≤ |eps| ≤ 0.5: full 240/400 (60%)" in verdict.evidence
+
+
+def test_history_claim_not_reproduced_when_one_ablation_does_as_well():
+    results = {"additive": {"full": flat(0.6), "no-past-actions": flat(0.05), "no-past-obs": flat(0.6)}}
+    assert history_claim().judge(results).outcome == NOT_REPRODUCED
+
+
+def test_a_claim_with_no_cell_in_its_range_or_a_missing_policy_is_inconclusive():
+    coarse = {name: curve([0.9, 0.1, 0.9], grid=[-1.0, 0.0, 1.0]) for name in ("full", "no-past-actions", "no-past-obs")}
+    verdict = history_claim().judge({"additive": coarse})
+    assert verdict.outcome == INCONCLUSIVE and "no cell with 0.2 ≤ |eps| ≤ 0.5" in verdict.evidence
+    verdict = history_claim().judge({"additive": {"full": flat(0.6)}})
+    assert verdict.outcome == INCONCLUSIVE and "no-past-actions on additive" in verdict.evidence
+
+
+# The paper's Fig. 3 shape: A (delta 0.5) holds its level to |eps| = 0.75 and B (delta 1) falls right past 1.
+A_RATES = [0.0, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.0]
+B_RATES = [0.0, 0.0, 0.4, 0.4, 0.4, 0.4, 0.4, 0.0, 0.0, 0.0, 0.0]
+B_GRID = [-1.5, -1.25, -1.0, -0.5, 0.0, 0.5, 1.0, 1.25, 1.5, 1.75, 2.0]
+
+
+def range_claim() -> ClaimBinding:
+    return ClaimBinding.parse("wider-range-no-further", {"sweep": "additive", "narrow": "A", "wide": "B"}, "test")
+
+
+def test_red_range_brackets_the_point_estimate():
+    point, low, high = red_range(curve(A_RATES, n=200))
+    assert low <= point <= high
+    assert point == pytest.approx(0.75)  # crosses 20% halfway between 0.75 and 1.0 on both sides
+    assert red_range(flat(0.0)) is None  # no in-distribution success: RED is undefined
+    assert red_range(flat(0.5, delta=None)) is None
+    assert math.isinf(red_range(flat(0.5))[2])  # never falls inside the grid: only a lower bound
+
+
+def test_range_claim_reproduced_when_the_wide_policy_extrapolates_less_relative_to_its_range():
+    results = {"additive": {"A": curve(A_RATES, n=200), "B": curve(B_RATES, n=200, delta=1.0, grid=B_GRID)}}
+    verdict = range_claim().judge(results)
+    assert verdict.outcome == REPRODUCED
+    assert "RED A (delta 0.5) 75%" in verdict.evidence and "RED B (delta 1) 12%" in verdict.evidence
+
+
+def test_range_claim_not_reproduced_when_the_wide_policy_extrapolates_further():
+    narrow = curve([0.0, 0.0, 0.4, 0.4, 0.4, 0.4, 0.4, 0.0, 0.0], n=200)  # RED 0: falls right past 0.5
+    wide = curve([0.4] * 8 + [0.4, 0.4, 0.0], n=200, delta=1.0, grid=B_GRID)  # holds to 1.75: RED 75%
+    assert range_claim().judge({"additive": {"A": narrow, "B": wide}}).outcome == NOT_REPRODUCED
+
+
+def fig5_claim() -> ClaimBinding:
+    return ClaimBinding.parse("longer-history-two-variable", {
+        "single": {"sweeps": ["additive"], "short": "K1", "long": "K8"},
+        "two": {"sweeps": ["affine-k0.5", "affine-k1.5"], "short": "K1-affine", "long": "K8-affine"},
+    }, "test")
+
+
+def test_history_length_claim_both_ways():
+    good = {"additive": {"K1": flat(0.5, n=200), "K8": flat(0.48, n=200)},
+            "affine-k0.5": {"K1-affine": flat(0.1), "K8-affine": flat(0.6)},
+            "affine-k1.5": {"K1-affine": flat(0.2), "K8-affine": flat(0.5)}}
+    assert fig5_claim().judge(good).outcome == REPRODUCED
+    helps_everywhere = {**good, "additive": {"K1": flat(0.1), "K8": flat(0.6)}}
+    assert fig5_claim().judge(helps_everywhere).outcome == NOT_REPRODUCED
+
+
+def test_paper_numbers_are_measured_where_the_recipe_says():
+    schedules = Evaluated((CellCounts("gaussian:x:0.3", None, 9, 20), CellCounts("powerlaw:x:-0.2,0.25", None, 1, 20)))
+    results = {"schedules": {"A": schedules}, "additive": {"A": flat(0.4, n=20)}}
+    gaussian = PaperNumber("gaussian", "schedules", "A", "cell", 0.467, "q", cell="gaussian:x:0.3")
+    assert gaussian.measure(results) == ("9/20 (45%) [26, 66]", "yes")
+    power = PaperNumber("power law", "schedules", "A", "cell", 0.551, "q", cell="powerlaw:x:-0.2,0.25")
+    assert power.measure(results)[1] == "no"
+    # In distribution: the 5 cells with |eps| <= 0.5 of 20 episodes each.
+    inside = PaperNumber("A in distribution", "additive", "A", "in_distribution", 0.4, "q")
+    assert inside.measure(results) == ("40/100 (40%) [31, 50]", "yes")
+    assert PaperNumber("x", "additive", "B", "red", 0.2, "q").measure(results) == ("not evaluated", "—")
+
+
+def test_claim_and_number_tables_are_checked_key_by_key():
+    with pytest.raises(ValueError, match="unknown claim 'history'; known claims"):
+        ClaimBinding.parse("history", {}, "fig4.toml [claims.history]")
+    with pytest.raises(ValueError, match=r"\[claims.randomization-needed\]: expected exactly the keys .* missing \['abs_eps'\]"):
+        ClaimBinding.parse("randomization-needed", {"sweep": "s", "policy": "a", "worse": ["b"]},
+                           "[claims.randomization-needed]")
+    with pytest.raises(ValueError, match=r"abs_eps: expected \[lo, hi\]"):
+        ClaimBinding.parse("randomization-needed", {"sweep": "s", "policy": "a", "worse": ["b"], "abs_eps": [0.2]}, "c")
+    with pytest.raises(ValueError, match="metric must be one of"):
+        PaperNumber.parse({"what": "w", "sweep": "s", "policy": "p", "metric": "mean", "value": 0.4, "quote": "q"}, "p")
+    with pytest.raises(ValueError, match="unknown keys \\['policyy'\\]"):
+        PaperNumber.parse({"policyy": "p"}, "p")

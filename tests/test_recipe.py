@@ -1,0 +1,136 @@
+"""Recipes: every file in configs/ resolves for both simulators at every profile; bad ones are named."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from icadapt.cli import main
+from icadapt.policy.config import PolicyConfig
+from icadapt.recipe import RecipeError, available_recipes, load_recipe
+from icadapt.train import TrainConfig
+
+TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")
+RECIPES = ("fig3", "fig4", "fig5", "fig6", "timevarying")
+
+
+def test_the_five_recipes_are_shipped():
+    assert set(available_recipes()) == set(RECIPES)
+
+
+@pytest.mark.parametrize("name", RECIPES)
+def test_every_recipe_resolves_for_both_simulators_at_every_profile(name):
+    recipe = load_recipe(name)
+    assert set(recipe.profiles) == {"smoke", "cpu", "paper"}
+    baselines = {b.name: (b.source, b.adapter) for b in recipe.baselines}
+    assert baselines == {"expert": ("expert", "none"), "oracle": ("nominal", "oracle"), "explicit": ("nominal", "explicit")}
+    for task in TASKS:
+        for profile in recipe.profiles:
+            plan = recipe.plan(task, profile, Path("out"))
+            runs = {job.name: job for job in plan.trains}
+            assert all(isinstance(j.config, TrainConfig) and isinstance(j.policy, PolicyConfig) for j in runs.values())
+            nominal = runs["nominal"].config
+            assert (nominal.history, nominal.train_dynamics) == (0, "none")
+            assert runs["reactive"].config.history == 0 and runs["reactive"].config.train_dynamics != "none"
+            assert {(j.sweep, j.entry) for j in plan.evals} >= {(s.name, p) for s in recipe.sweeps for p in s.policies}
+            assert plan.collect.noise == 0.3 and not plan.collect.drop_noops
+            if profile == "smoke":
+                assert plan.collect.episodes <= 4 and max(j.config.steps for j in runs.values()) <= 20
+                assert plan.eval.episodes == 1 and all(len(j.spec.cells) == 3 for j in plan.evals if j.spec.grid)
+            elif profile == "cpu":
+                assert plan.collect.obs_mode == "state" and plan.collect.episodes == 60 and plan.eval.episodes == 20
+                assert {(j.config.preset, j.config.steps) for j in runs.values()} == {("cpu", 3000)}
+            else:
+                assert plan.collect.obs_mode == "pixels" and plan.eval.episodes == 50
+                assert {j.config.preset for j in runs.values()} == {"paper"}
+                assert all(j.policy.uses_pixels for j in runs.values())
+
+
+def test_the_paper_recipe_is_the_default_history():
+    plan = load_recipe("fig3").plan(TASKS[0], "cpu", Path("out"))
+    a = next(j for j in plan.trains if j.name == "A")
+    assert (a.config.history, a.config.history_encoding, a.config.compensation) == (1, "actions", "learned")
+    icadapt = next(j for j in plan.trains if j.name == "A-icadapt")
+    assert (icadapt.policy.history, icadapt.policy.history_encoding, icadapt.policy.compensation) == (8, "estimator", "inverse")
+
+
+VALID = """
+description = "a test recipe"
+[collect]
+noise = 0.3
+[[policies]]
+name = "A"
+[[policies]]
+name = "nominal"
+history = 0
+train_dynamics = "none"
+[[baselines]]
+name = "oracle"
+source = "nominal"
+adapter = "oracle"
+[[sweeps]]
+name = "additive"
+grid = "additive:x:-1.0..1.0:5"
+policies = ["A", "oracle"]
+[claims.randomization-needed]
+sweep = "additive"
+policy = "A"
+worse = ["oracle"]
+abs_eps = [0.2, 0.5]
+[profiles.smoke]
+train = { steps = 10 }
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "recipe.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_valid_recipe_file_resolves(tmp_path):
+    plan = load_recipe(write(tmp_path, VALID)).plan(TASKS[0], "smoke", tmp_path / "out")
+    assert [j.name for j in plan.trains] == ["A", "nominal"] and plan.trains[0].config.steps == 10
+    assert [j.out for j in plan.evals] == [tmp_path / "out/sweeps/additive/A", tmp_path / "out/sweeps/additive/oracle"]
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (("[collect]", "[collect"), "not valid TOML"),
+    (('name = "A"', 'name = "A"\nhistroy = 2'), r"\[\[policies\]\] entry 1 \('A'\): unknown TrainConfig field 'histroy'"),
+    (("noise = 0.3", "noise = 0.3\nepisode = 3"), r"\[collect\]: unknown CollectConfig field 'episode'"),
+    (("noise = 0.3", "noise = 0.3\nout = 'x.hdf5'"), r"\[collect\]: 'out' is set by icadapt reproduce"),
+    (("train = { steps = 10 }", "train = { steps = '10' }"), r"\[profiles.smoke\] \[train\].steps: expected int, got str"),
+    (("train = { steps = 10 }", "train = { history = 2 }"), r"sets \['history'\], which policies \['nominal'\] set themselves"),
+    (('policies = ["A", "oracle"]', 'policies = ["A", "B"]'), r"policies: \['B'\] — expected distinct names among"),
+    (('source = "nominal"', 'source = "reactive"'), r"source: 'reactive' is neither 'expert' nor one of the policies"),
+    (('worse = ["oracle"]', 'worse = ["nominal"]'), r"\[claims.randomization-needed\]: sweep 'additive' does not evaluate 'nominal'"),
+    (('name = "additive"', 'name = "additive"\nschedules = ["gaussian:x:0.3"]'), "exactly one of grid"),
+    (('description = "a test recipe"', 'description = "a test recipe"\n[evaluation]'), r"unknown keys \['evaluation'\]"),
+    (('name = "nominal"', 'name = "no/minal"'), "is not a valid name"),
+])
+def test_a_malformed_recipe_is_refused_naming_file_and_key(tmp_path, change, message):
+    old, new = change
+    assert old in VALID
+    path = write(tmp_path, VALID.replace(old, new, 1))
+    with pytest.raises(RecipeError, match=message) as err:
+        load_recipe(path)
+    assert str(path) in str(err.value)
+
+
+def test_values_are_checked_when_the_recipe_is_resolved(tmp_path):
+    recipe = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\ntrain_dynamics = "additive:q:U(0,1)"')))
+    with pytest.raises(RecipeError, match=r"\(profile 'smoke'\) policy 'A': dynamics spec 'additive:q:U\(0,1\)'"):
+        recipe.plan(TASKS[0], "smoke", tmp_path)
+    with pytest.raises(RecipeError, match=re.escape("no profile 'gpu'; it defines ['smoke']")):
+        recipe.plan(TASKS[0], "gpu", tmp_path)
+    with pytest.raises(RecipeError, match=r"no recipe 'fig9': expected a TOML file or one of \['fig3'"):
+        load_recipe("fig9")
+
+
+def test_the_cli_exits_2_naming_the_problem(tmp_path, capsys):
+    argv = ["reproduce", "fig3", "--task", TASKS[0], "--out", str(tmp_path / "out")]
+    assert main([*argv, "--profile", "gpu"]) == 2
+    assert "icadapt reproduce: error:" in (err := capsys.readouterr().err) and "no profile 'gpu'" in err
+    assert main([*argv, "--workers", "-1"]) == 2
+    assert "--workers must be >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

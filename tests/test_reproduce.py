@@ -1,0 +1,111 @@
+"""`icadapt reproduce` runs every recipe end to end at the smoke profile, caches every stage, and refuses foreign DIRs.
+
+This is the CI run of the recipes: every one at its smoke budget on the real Meta-World simulator.
+On two shared CPU cores the five take about three minutes (fig5, with 11 policies and 36 sweeps,
+about half of it); the timeout keeps the whole module within the five minutes CI allows them.
+"""
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from icadapt.recipe import available_recipes
+from icadapt.reproduce import ReproduceConfig, run_reproduce
+
+TASK = "metaworld/pick-place-v3"
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+
+
+def smoke(recipe: str, out: Path, **changes) -> ReproduceConfig:
+    return ReproduceConfig(recipe=recipe, task=TASK, profile="smoke", out=out, workers=0, progress=False, **changes)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, tuple[Path, float]]:
+    """Every recipe at the smoke profile: its directory and wall time."""
+    root = tmp_path_factory.mktemp("reproduce")
+    done = {}
+    for name in available_recipes():
+        start = time.perf_counter()
+        run_reproduce(smoke(name, root / name))
+        done[name] = (root / name, time.perf_counter() - start)
+    print("smoke wall time per recipe:", {k: f"{t:.0f} s" for k, (_, t) in done.items()})
+    return done
+
+
+def mtimes(paths) -> dict[Path, int]:
+    return {p: p.stat().st_mtime_ns for p in paths}
+
+
+def test_every_recipe_writes_its_report_sweeps_and_manifest(runs):
+    assert set(runs) == {"fig3", "fig4", "fig5", "fig6", "timevarying"}
+    for name, (out, _) in runs.items():
+        manifest = json.loads((out / "reproduce.json").read_text())
+        assert (manifest["recipe"]["name"], manifest["profile"], manifest["task"]) == (name, "smoke", TASK)
+        assert manifest["recipe"]["contents"]["description"] and manifest["seeds"]["collect"] == 1000
+        assert manifest["stages"]["collect"]["done"] and all(s["seconds"] >= 0 for s in manifest["stages"].values())
+        for sweep in manifest["resolved"]["sweeps"]:
+            cells = (out / "sweeps" / sweep["sweep"] / sweep["policy"] / "cells.jsonl").read_text().splitlines()
+            assert len(cells) == (3 if sweep["grid"] else len(sweep["schedules"]))
+        report = (out / "report.md").read_text()
+        assert report.startswith(f"# {name} on {TASK}, profile smoke")
+        assert f"icadapt reproduce {name} --task {TASK} --profile smoke" in report and "Wall time" in report
+        for policy in ("| expert |", "| oracle |", "| explicit |", "| nominal |"):
+            assert policy in report
+    assert "| A | " in (runs["fig3"][0] / "report.md").read_text()
+    claims = {"fig3": 1, "fig4": 2, "fig5": 1, "fig6": 1, "timevarying": 0}
+    for name, count in claims.items():
+        report = (runs[name][0] / "report.md").read_text()
+        assert ("## The paper's claims" in report) == bool(count)
+        assert report.count("| inconclusive |") == count  # one episode per cell decides nothing
+    tv = (runs["timevarying"][0] / "report.md").read_text()
+    assert "| 46.7% |" in tv and "| 55.1% |" in tv and "![schedules](sweeps/schedules/schedules.png)" in tv
+    assert "| 55.0% |" in (runs["fig3"][0] / "report.md").read_text()
+
+
+def test_a_rerun_reuses_every_stage(runs, capsys):
+    out = runs["fig3"][0]
+    files = [out / "demos.hdf5", *out.glob("runs/*/checkpoints/latest"), *out.glob("sweeps/*/*/cells.jsonl")]
+    before = mtimes(files)
+    capsys.readouterr()
+    start = time.perf_counter()
+    run_reproduce(smoke("fig3", out))
+    assert time.perf_counter() - start < 30
+    assert mtimes(files) == before
+    log = capsys.readouterr().out
+    assert "collect: reusing" in log and log.count(": reused (10 steps)") == 5 and "3 cells run" not in log
+    assert len(json.loads((out / "reproduce.json").read_text())["invocations"]) == 2
+
+
+def test_an_interrupted_run_redoes_only_what_is_missing(runs, capsys):
+    out = runs["fig3"][0]
+    # As if killed while training B before its first checkpoint, after the other policies' sweeps ran.
+    shutil.rmtree(out / "runs" / "B" / "checkpoints")
+    shutil.rmtree(out / "sweeps" / "additive" / "B")
+    kept = [p for p in out.glob("sweeps/*/*/cells.jsonl")] + [out / "runs" / "A" / "checkpoints" / "latest"]
+    before = mtimes(kept)
+    capsys.readouterr()
+    run_reproduce(smoke("fig3", out))
+    log = capsys.readouterr().out
+    assert "train B: trained" in log and log.count(": reused (10 steps)") == 4
+    assert "eval additive/B: 3 cells run" in log and log.count("3 cells run") == 1
+    assert mtimes(kept) == before
+    assert (out / "sweeps" / "additive" / "B" / "cells.jsonl").exists()
+
+
+def test_a_directory_of_another_reproduction_or_none_is_refused(runs, tmp_path):
+    out = runs["fig3"][0]
+    with pytest.raises(ValueError, match=r"describes another reproduction \(recipe 'fig3' there, 'fig4' now\)"):
+        run_reproduce(smoke("fig4", out))
+    with pytest.raises(ValueError, match=r"profile 'smoke' there, 'cpu' now"):
+        run_reproduce(ReproduceConfig(recipe="fig3", task=TASK, profile="cpu", out=out, workers=0))
+    with pytest.raises(ValueError, match=r"task 'metaworld/pick-place-v3' there, 'metaworld/reach-v3' now"):
+        run_reproduce(ReproduceConfig(recipe="fig3", task="metaworld/reach-v3", profile="smoke", out=out, workers=0))
+    (tmp_path / "notes.txt").write_text("mine")
+    for fresh in (False, True):  # --fresh deletes only a reproduce directory
+        with pytest.raises(ValueError, match="holds no reproduce.json, so it is not an icadapt reproduce directory"):
+            run_reproduce(smoke("fig3", tmp_path, fresh=fresh))
+    assert (tmp_path / "notes.txt").exists()
