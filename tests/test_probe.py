@@ -49,7 +49,9 @@ def test_a_copycat_is_flagged_as_self_deluded(tmp_path):
     report = collect(CollectConfig(task=task.name, out=tmp_path / "d.hdf5", episodes=4, progress=False, drop_noops=False))
     dataset = WindowDataset(read_episodes(report.path), parse_dynamics("additive:x:U(-0.5,0.5)"), history=1, horizon=4)
     copycat = CopyLastAction(task.make_expert())
-    tf = teacher_forced(copycat, dataset, windows_per_step=16, max_steps=12)
+    forced = teacher_forced(copycat, dataset, windows_per_step=16, max_steps=12)
+    assert forced.estimator is None
+    tf = forced.implied
     loop = closed_loop(task, copycat, task.make_expert(), "additive:x:-0.5..0.5:3", episodes=2, max_steps=12)
     assert loop.estimator is None and loop.embedding is None, "the copycat has no estimator and no embedding"
     cl = loop.implied

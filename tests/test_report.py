@@ -25,7 +25,7 @@ def test_report_tables_every_cell_with_its_interval(tmp_path):
     assert text.startswith("# two experts")
     assert "| expert-a | " in text and "| expert-b | " in text
     assert "2/2 (100%) [34, 100]" in text  # reach-v3 at eps 0, Wilson interval of 2/2
-    assert "| expert-a | 0.85 | 0.05 | 0.00 | 0.80 | self-deluded | — |" in text
+    assert "| expert-a | 0.85 | 0.05 | — | — | never | — | 0.80 | self-deluded |" in text
     assert (tmp_path / "success_curves.png").exists()
 
 

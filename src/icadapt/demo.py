@@ -22,7 +22,7 @@ from icadapt.envs import make_task
 from icadapt.evaluate import PolicySpec, record_videos
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
-from icadapt.train import TrainConfig, train
+from icadapt.train import ICADAPT_DESIGN, TrainConfig, resolve_policy_config, train_or_reuse
 
 TASK = "metaworld/pick-place-v3"
 TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"
@@ -61,8 +61,7 @@ def _policies(out: Path, data: Path, steps: int) -> dict[str, TrainConfig]:
     common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS, steps=steps,
                          obs_encoder="state", checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1))
     return {
-        "in-context": replace(common, out=str(out / "runs" / "in-context"), history=8,
-                              history_encoding="estimator", compensation="inverse"),
+        "in-context": replace(common, out=str(out / "runs" / "in-context"), **ICADAPT_DESIGN),
         "reactive": replace(common, out=str(out / "runs" / "reactive"), history=0),
     }
 
@@ -70,16 +69,6 @@ def _policies(out: Path, data: Path, steps: int) -> dict[str, TrainConfig]:
 def _design(cfg: TrainConfig) -> str:
     """``K=8, estimator + inverse``: what sets a run's policy apart (with K = 0 there is no history to encode)."""
     return f"K={cfg.history}, {cfg.history_encoding} + {cfg.compensation}" if cfg.history else "K=0"
-
-
-def _train_or_reuse(cfg: TrainConfig) -> Path:
-    from icadapt.checkpoint import latest_checkpoint
-
-    run = Path(cfg.out)
-    last = latest_checkpoint(run) if run.exists() else None
-    if last is not None and last.name == f"step_{cfg.steps:08d}":
-        return run
-    return train(replace(cfg, resume=run.exists()))
 
 
 def run_demo(cfg: DemoConfig) -> Path:
@@ -99,8 +88,8 @@ def run_demo(cfg: DemoConfig) -> Path:
     policies = _policies(out, data, profile.steps)
     results: dict[str, SweepResult] = {}
     for name, train_cfg in policies.items():
-        run = _train_or_reuse(train_cfg)
-        spec = SweepSpec(task=task, policy=PolicySpec(str(run)), grid=profile.grid, episodes=profile.eval_episodes)
+        train_or_reuse(train_cfg, resolve_policy_config(train_cfg, False, proprio_dims=task.proprio_dims))
+        spec = SweepSpec(task=task, policy=PolicySpec(train_cfg.out), grid=profile.grid, episodes=profile.eval_episodes)
         results[name] = run_sweep(spec, out / "sweeps" / name, executor=LocalExecutor(workers=0, slots=4),
                                   progress=cfg.progress, print_results=False)
 

@@ -133,9 +133,18 @@ def _additive_dim(spec: str) -> int:
     return dyn.dims[0]
 
 
+@dataclass(frozen=True)
+class TeacherForced:
+    """Read-outs of eps on demonstration windows: implied by the commands, and the estimator's own
+    (``estimate_dynamics``: -b on the perturbed dimension) for policies that have one."""
+
+    implied: Readout
+    estimator: Readout | None = None
+
+
 def teacher_forced(policy: ProbedPolicy, dataset: WindowDataset, windows_per_step: int, max_steps: int,
-                   seed: int = 0) -> Readout:
-    """Read-out on demonstration windows under eps drawn from the dataset's (additive) dynamics."""
+                   seed: int = 0) -> TeacherForced:
+    """Read-outs on demonstration windows under eps drawn from the dataset's (additive) dynamics."""
     (dim,) = dataset.dynamics.dims
     rng = np.random.default_rng(seed)
     steps_of = dataset.window_steps
@@ -148,9 +157,15 @@ def teacher_forced(policy: ProbedPolicy, dataset: WindowDataset, windows_per_ste
     with torch.no_grad():
         chunk = policy.predict_chunk(batch)
     eps = theta[:, 0]
+    step = batch["step"].numpy()
     label = batch["actions"][:, 0, dim].numpy() - eps  # the target is label + eps
-    implied = chunk[:, 0, dim].cpu().numpy() - label
-    return _readout(batch["step"].numpy(), eps, implied, max_steps)
+    implied = _readout(step, eps, chunk[:, 0, dim].cpu().numpy() - label, max_steps)
+    config = getattr(policy, "config", None)
+    if getattr(config, "history_encoding", None) != "estimator":
+        return TeacherForced(implied)
+    with torch.no_grad():
+        own = -policy.estimate_dynamics(batch)[:, chunk.shape[-1] + dim].cpu().numpy() / config.action_scale
+    return TeacherForced(implied, _readout(step, eps, own, max_steps))
 
 
 @dataclass(frozen=True)
@@ -232,16 +247,30 @@ class ProbeConfig:
 
 @dataclass(frozen=True)
 class ProbeReport:
+    """The read-outs of a probe. ``estimator``/``estimator_teacher_forced`` are an estimator policy's own,
+    ``embedding`` the linear probe of the context; the gap is taken on the read-out the policy acts on:
+    the estimator's own when it has one (its commands also carry the nominal policy's departures from the
+    expert, which the action-implied read-out cannot tell from eps), else the one its commands imply."""
+
     teacher_forced: Readout
     closed_loop: Readout
     estimator: Readout | None = None
     embedding: Readout | None = None
+    estimator_teacher_forced: Readout | None = None
     horizon: int = 10
 
     @property
+    def acted_on(self) -> tuple[Readout, Readout]:
+        """(teacher-forced, closed-loop) read-outs of the estimate the policy acts on."""
+        if self.estimator is not None and self.estimator_teacher_forced is not None:
+            return self.estimator_teacher_forced, self.estimator
+        return self.teacher_forced, self.closed_loop
+
+    @property
     def gap(self) -> float:
-        """Teacher-forced minus closed-loop R², averaged over the first ``horizon`` steps."""
-        return self.teacher_forced.r2_within(self.horizon) - self.closed_loop.r2_within(self.horizon)
+        """Teacher-forced minus closed-loop R² of `acted_on`, averaged over the first ``horizon`` steps."""
+        tf, cl = self.acted_on
+        return tf.r2_within(self.horizon) - cl.r2_within(self.horizon)
 
     @property
     def self_deluded(self) -> bool:
@@ -252,7 +281,10 @@ class ProbeReport:
         verdict = "SELF-DELUDED" if self.self_deluded else "consistent"
         at = self.closed_loop.r2_at(self.horizon)
         internal = "" if self.estimator is None else (
-            f"; estimator's own read-out in closed loop {self.estimator.r2_within(self.horizon):.2f}")
+            f"; estimator's own read-out in closed loop {self.estimator.r2_within(self.horizon):.2f} "
+            f"(step {self.horizon}: {self.estimator.r2_at(self.horizon):.2f})")
+        if self.estimator_teacher_forced is not None:
+            internal += f", teacher-forced {self.estimator_teacher_forced.r2_within(self.horizon):.2f}"
         if self.embedding is not None:
             internal += f"; linear probe of the context, closed loop {self.embedding.r2_within(self.horizon):.2f}"
         return (f"eps read-out R² over steps 1-{self.horizon}: teacher-forced {tf:.2f}, closed loop {cl:.2f} "
@@ -263,6 +295,8 @@ class ProbeReport:
         return {"teacher_forced": asdict(self.teacher_forced), "closed_loop": asdict(self.closed_loop),
                 "estimator": None if self.estimator is None else asdict(self.estimator),
                 "embedding": None if self.embedding is None else asdict(self.embedding),
+                "estimator_teacher_forced": (None if self.estimator_teacher_forced is None
+                                             else asdict(self.estimator_teacher_forced)),
                 "horizon": self.horizon, "gap": self.gap, "self_deluded": self.self_deluded,
                 "closed_loop_r2_at_horizon": self.closed_loop.r2_at(self.horizon)}
 
@@ -277,6 +311,8 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
     for ax, key, label in ((fig.add_subplot(1, 2, 1), "r2", "R² of eps read-out"),
                            (fig.add_subplot(1, 2, 2), "slope", "slope of implied on true eps")):
         curves = [(report.teacher_forced, "teacher-forced", "--"), (report.closed_loop, "closed loop", "-")]
+        if report.estimator_teacher_forced is not None:
+            curves.append((report.estimator_teacher_forced, "estimator, teacher-forced", (0, (1, 3))))
         if report.estimator is not None:
             curves.append((report.estimator, "estimator, closed loop", ":"))
         if report.embedding is not None:
@@ -315,7 +351,7 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     task = make_task(cfg.task)
     tf = teacher_forced(policy, dataset, cfg.windows, cfg.steps, cfg.seed)
     cl = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
-    report = ProbeReport(tf, cl.implied, cl.estimator, cl.embedding)
+    report = ProbeReport(tf.implied, cl.implied, cl.estimator, cl.embedding, tf.estimator)
     out = Path(cfg.out) if cfg.out is not None else Path(cfg.run) / "probe"
     out.mkdir(parents=True, exist_ok=True)
     record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "grid": cfg.grid,

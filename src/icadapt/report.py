@@ -119,16 +119,30 @@ def _probes(sweeps: Sequence[_Sweep]) -> list[str]:
     probed = [s for s in sweeps if s.probe is not None]
     if not probed:
         return []
-    lines = ["## Self-delusion probe (eps read-out R², steps 1-10)", "",
-             "| policy | teacher-forced | closed loop | closed loop at step 10 | gap | verdict | estimator's own, closed loop |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+
+    def r2(p: dict[str, Any], key: str) -> str:
+        return "—" if not p.get(key) else f"{Readout(**p[key]).r2_within(p['horizon']):.2f}"
+
+    def first_reaching(p: dict[str, Any], key: str, level: float = 0.8) -> str:
+        if not p.get(key):
+            return "—"
+        readout = Readout(**p[key])
+        return next((str(step) for step, value in zip(readout.steps, readout.r2) if value >= level), "never")
+
+    lines = ["## Self-delusion probe (eps read-out R², mean over steps 1-10)", "",
+             "The gap and verdict are taken on the read-out the policy acts on: its estimator's own when it has "
+             "one, else the one its commands imply (`icadapt.probe`).", "",
+             "| policy | implied, teacher-forced | implied, closed loop | estimator's own, teacher-forced | "
+             "estimator's own, closed loop | closed loop first >= 0.8 at step | linear probe of the context, "
+             "closed loop | gap | verdict |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s in probed:
         p = s.probe
-        tf, cl = (Readout(**p[mode]).r2_within(p["horizon"]) for mode in ("teacher_forced", "closed_loop"))
         verdict = "self-deluded" if p["self_deluded"] else "consistent"
-        own = "—" if not p.get("estimator") else f"{Readout(**p['estimator']).r2_within(p['horizon']):.2f}"
-        lines.append(f"| {s.name} | {tf:.2f} | {cl:.2f} | {p['closed_loop_r2_at_horizon']:.2f} | "
-                     f"{p['gap']:.2f} | {verdict} | {own} |")
+        acted = "estimator" if p.get("estimator") and p.get("estimator_teacher_forced") else "closed_loop"
+        lines.append(f"| {s.name} | {r2(p, 'teacher_forced')} | {r2(p, 'closed_loop')} | "
+                     f"{r2(p, 'estimator_teacher_forced')} | {r2(p, 'estimator')} | {first_reaching(p, acted)} | "
+                     f"{r2(p, 'embedding')} | {p['gap']:.2f} | {verdict} |")
     return lines + [""]
 
 

@@ -34,7 +34,7 @@ from icadapt.data.collect import collect
 from icadapt.recipe import MANIFEST_FILE, Plan, Recipe, TrainJob, load_recipe
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, git_commit, run_sweep
-from icadapt.train import config_differences, train
+from icadapt.train import train_or_reuse
 
 
 @dataclass(frozen=True)
@@ -137,29 +137,6 @@ def _say(message: str) -> None:
     print(f"[reproduce] {message}", flush=True)
 
 
-def _check_same_run(run: Path, job: TrainJob) -> None:
-    """A cached run must be the one the recipe asks for (the code's defaults may have moved since)."""
-    diff = config_differences(read_run_config(run), job.config, job.policy)
-    if diff:
-        raise ValueError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
-                         "pass --fresh to start over")
-
-
-def _train_or_reuse(job: TrainJob) -> str:
-    """Train ``job``, resume it, or reuse it when finished; returns which."""
-    run = Path(job.config.out)
-    if (run / CONFIG_FILE).exists():
-        _check_same_run(run, job)
-        last = latest_checkpoint(run)
-        if last is not None and last.name == f"step_{job.config.steps:08d}":
-            return "reused"
-        if last is None:  # killed before its first checkpoint: nothing to resume, so nothing to keep
-            shutil.rmtree(run)
-    resume = (run / CONFIG_FILE).exists()
-    train(replace(job.config, resume=resume), base_policy=job.base)
-    return "resumed" if resume else "trained"
-
-
 def run_reproduce(cfg: ReproduceConfig) -> Path:
     """Run (or resume) the recipe's stages into ``cfg.out``; returns the report's path."""
     recipe = load_recipe(cfg.recipe)
@@ -177,7 +154,7 @@ def run_reproduce(cfg: ReproduceConfig) -> Path:
             _say(f"collect: {collect(replace(plan.collect, progress=cfg.progress))}")
     for job in plan.trains:
         with manifest.stage(f"train/{job.name}"):
-            _say(f"train {job.name}: {_train_or_reuse(job)} ({job.config.steps} steps) -> {job.config.out}")
+            _say(f"train {job.name}: {train_or_reuse(job.config, job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
     executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots)
     for job in plan.evals:
         with manifest.stage(f"eval/{job.sweep}/{job.entry}"):

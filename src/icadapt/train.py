@@ -18,6 +18,7 @@ import copy
 import dataclasses
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,6 +125,12 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+
+# icadapt's design against self-delusion (docs/self-delusion.md): an in-context estimator over 8
+# transitions, each a command with the two changes of the robot's own state after it, and commands that
+# invert its calibrated estimate. TrainConfig's defaults stay the paper's recipe.
+ICADAPT_DESIGN: dict[str, Any] = {"history": 8, "history_encoding": "estimator", "compensation": "inverse",
+                                  "transition_steps": 2, "transition_state": "proprio"}
 
 # Demonstration windows the estimator is calibrated on at every checkpoint (`calibrate`).
 CALIBRATION_WINDOWS = 2048
@@ -374,3 +381,25 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
                 checkpoint(done)
     accelerator.wait_for_everyone()
     return run_dir
+
+
+def train_or_reuse(cfg: TrainConfig, policy_cfg: PolicyConfig, base_policy: PolicyConfig | None = None) -> str:
+    """Train ``cfg``, resume it from its last checkpoint, or reuse it when it reached its last step; says which.
+
+    ``policy_cfg`` is what ``cfg`` resolves to (`resolve_policy_config`): a finished run trained with
+    another config, e.g. under older code defaults, is refused rather than reused.
+    """
+    run = Path(cfg.out)
+    if (run / CONFIG_FILE).exists():
+        diff = config_differences(read_run_config(run), cfg, policy_cfg)
+        if diff:
+            raise ValueError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
+                             "start over in a fresh directory")
+        last = latest_checkpoint(run)
+        if last is not None and last.name == f"step_{cfg.steps:08d}":
+            return "reused"
+        if last is None:  # killed before its first checkpoint: nothing to resume, so nothing to keep
+            shutil.rmtree(run)
+    resume = (run / CONFIG_FILE).exists()
+    train(dataclasses.replace(cfg, resume=resume), base_policy=base_policy)
+    return "resumed" if resume else "trained"

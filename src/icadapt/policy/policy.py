@@ -252,7 +252,7 @@ class DiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def current_estimate(self) -> np.ndarray:
-        """``(N, 2A)``: the estimator's read-out of each env slot's dynamics from its context right now."""
+        """``(N, 2A)``: the estimator's run-time estimate of each env slot's dynamics from its context right now."""
         if self._buffer is None:
             raise RuntimeError("current_estimate needs a context: call select_action first")
         context = self._buffer.context(torch.arange(self._buffer.n, device=self._buffer.obs_mask.device))
