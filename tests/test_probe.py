@@ -8,7 +8,8 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.probe import DELUSION_GAP, ProbeReport, closed_loop, linear_probe, readout_stats, teacher_forced
+from icadapt.probe import (DELUSION_GAP, ProbeReport, Readout, closed_loop, linear_probe, plot_probe, readout_stats,
+                           teacher_forced)
 
 
 def test_readout_statistics_on_known_lines():
@@ -78,3 +79,12 @@ def test_linear_probe_scores_out_of_sample():
     probe = linear_probe(readable, eps, step, fit, steps)
     assert min(probe.r2[2:]) > 0.8 and max(probe.r2[:2]) < 0.3
     assert max(linear_probe(blind, eps, step, fit, steps).r2) < 0.3
+
+
+def test_probe_plot_draws_every_read_out(tmp_path):
+    steps = (1, 2, 3)
+    readout = Readout(steps, (1.0,) * 3, (0.0,) * 3, (0.2, 0.5, 0.9), (8,) * 3)
+    report = ProbeReport(readout, readout, estimator=readout, embedding=readout, estimator_teacher_forced=readout)
+    assert report.acted_on == (readout, readout)
+    png = plot_probe(report, tmp_path / "probe.png")
+    assert png.exists() and png.stat().st_size > 0

@@ -318,7 +318,7 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
         if report.embedding is not None:
             curves.append((report.embedding, "linear probe of context, closed loop", "-."))
         for readout, name, style in curves:
-            ax.plot(readout.steps, getattr(readout, key), style, marker="o", ms=3, label=name)
+            ax.plot(readout.steps, getattr(readout, key), linestyle=style, marker="o", ms=3, label=name)
         ax.axhline(1.0 if key == "slope" else 0.8, color="grey", lw=0.8, ls=":")
         ax.set_xlabel("steps since episode start")
         ax.set_ylabel(label)
