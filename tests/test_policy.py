@@ -220,7 +220,8 @@ def test_history_lets_the_policy_read_theta_that_a_reactive_policy_cannot(tmp_pa
     test_set = reach_episodes(32, seed=1)
     errors = {}
     for k in (1, 0):
-        cfg = TrainConfig(data=str(data), out=str(tmp_path / f"k{k}"), history=k, steps=600, batch_size=128,
+        cfg = TrainConfig(data=str(data), out=str(tmp_path / f"k{k}"), history=k, history_encoding="actions",
+                          compensation="learned", steps=600, batch_size=128,
                           lr=3e-3, warmup_steps=50, checkpoint_every=600, log_every=100, seed=0,
                           normalizer_windows=5000)
         policy = load_policy(train(cfg, base))

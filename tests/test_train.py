@@ -47,8 +47,10 @@ def data(tmp_path) -> Path:
 
 
 def config(data: Path, out: Path, **changes) -> TrainConfig:
+    # The paper's history encoding: the toy task has no simulator, so no proprioceptive state to name.
     base = dict(data=str(data), out=str(out), steps=20, batch_size=16, lr=1e-3, warmup_steps=2,
-                checkpoint_every=10, log_every=5, normalizer_windows=500)
+                checkpoint_every=10, log_every=5, normalizer_windows=500, history=1, history_encoding="actions",
+                compensation="learned")
     return TrainConfig(**(base | changes))
 
 

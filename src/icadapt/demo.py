@@ -22,7 +22,7 @@ from icadapt.envs import make_task
 from icadapt.evaluate import PolicySpec, record_videos
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
-from icadapt.train import ICADAPT_DESIGN, TrainConfig, resolve_policy_config, train_or_reuse
+from icadapt.train import TrainConfig, resolve_policy_config, train_or_reuse
 
 TASK = "metaworld/pick-place-v3"
 TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"
@@ -61,7 +61,7 @@ def _policies(out: Path, data: Path, steps: int) -> dict[str, TrainConfig]:
     common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS, steps=steps,
                          obs_encoder="state", checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1))
     return {
-        "in-context": replace(common, out=str(out / "runs" / "in-context"), **ICADAPT_DESIGN),
+        "in-context": replace(common, out=str(out / "runs" / "in-context")),  # TrainConfig's defaults: icadapt's design
         "reactive": replace(common, out=str(out / "runs" / "reactive"), history=0),
     }
 

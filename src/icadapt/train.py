@@ -61,25 +61,33 @@ def _help(default: Any, text: str) -> Any:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run. Flat fields, one per command-line flag."""
+    """One training run. Flat fields, one per command-line flag.
+
+    The defaults are icadapt's design against self-delusion (docs/self-delusion.md): an in-context
+    estimator over K = 8 transitions, each a command with the two changes of the robot's own state
+    after it, and commands that invert its calibrated estimate. The paper's recipe is
+    ``history=1, history_encoding="actions", compensation="learned"``. With no transitions to read
+    (K = 0, or past actions or observations dropped) the history is encoded as the paper does.
+    """
 
     data: str = _help("", "episode file (HDF5) with the demonstrations")
     out: str = _help("runs/policy", "run directory: config.json, log.jsonl, checkpoints/")
     preset: str = _help("cpu", f"policy shape preset, one of {sorted(PRESETS)}")
-    history: int = _help(1, "K: the context holds K+1 observations and K commanded actions (0 = reactive)")
+    history: int = _help(8, "K: the context holds K+1 observations and K commanded actions (0 = reactive)")
     train_dynamics: str = _help("additive:x:U(-0.5,0.5)", "dynamics family theta is drawn from, once per window")
     obs_encoder: str = _help("auto", f"observation encoder, one of {OBS_ENCODERS} or auto "
                              "(state when the data has no pixels, else the preset's image encoder)")
     drop_past_actions: bool = _help(False, "ablation: no past-action tokens")
     drop_past_obs: bool = _help(False, "ablation: only the current observation")
     action_scale: float = _help(1.0, "s: train on s x demo actions; the policy returns commands / s (paper §5.4)")
-    history_encoding: str = _help("actions", "how the past reaches the denoiser: actions (the paper), transitions, or estimator")
+    history_encoding: str = _help("estimator", "how the past reaches the denoiser: estimator (icadapt), actions (the paper), "
+                                  "or transitions")
     theta_loss_weight: float = _help(1.0, "weight of the estimator's auxiliary dynamics-prediction loss")
     history_dropout: float = _help(0.0, "probability of hiding each history token in training")
-    transition_steps: int = _help(1, "consecutive state changes each transition token sees (2 covers a one-step lag)")
-    transition_state: str = _help("all", "state entries a transition token shows: all, or proprio (the robot's own)")
-    compensation: str = _help("learned", "learned (the denoiser outputs compensated commands) or inverse (estimator only: "
-                              "the denoiser models nominal actions, commands invert the estimated dynamics)")
+    transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
+    transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
+    compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
+                              "estimator only) or learned (the denoiser outputs compensated commands, the paper)")
     steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
     batch_size: int = _help(64, "windows per optimizer step and process")
     lr: float = _help(3e-4, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
@@ -126,30 +134,33 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-# icadapt's design against self-delusion (docs/self-delusion.md): an in-context estimator over 8
-# transitions, each a command with the two changes of the robot's own state after it, and commands that
-# invert its calibrated estimate. TrainConfig's defaults stay the paper's recipe.
-ICADAPT_DESIGN: dict[str, Any] = {"history": 8, "history_encoding": "estimator", "compensation": "inverse",
-                                  "transition_steps": 2, "transition_state": "proprio"}
-
 # Demonstration windows the estimator is calibrated on at every checkpoint (`calibrate`).
 CALIBRATION_WINDOWS = 2048
+
+
+def reads_transitions(cfg: TrainConfig) -> bool:
+    """Whether the run's history encoding reads (command, state change) transitions: it asks for one and
+    the context has both past commands and past observations."""
+    return cfg.history_encoding != "actions" and cfg.history > 0 and not (cfg.drop_past_actions or cfg.drop_past_obs)
 
 
 def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig | None = None,
                           proprio_dims: tuple[int, ...] = ()) -> PolicyConfig:
     """The preset (or ``base``) with the run's history, ablations, action scale and observation encoder;
-    ``proprio_dims`` are the data's task's (`Task.proprio_dims`), for ``transition_state="proprio"``."""
+    ``proprio_dims`` are the data's task's (`Task.proprio_dims`), for ``transition_state="proprio"``.
+    Without transitions to read (`reads_transitions`) the history is the paper's: action tokens."""
     preset = PRESETS[cfg.preset] if base is None else base
     encoder = cfg.obs_encoder
     if encoder == "auto":
         encoder = preset.obs_encoder if has_pixels else "state"
+    history = dict(history_encoding="actions", compensation="learned")
+    if reads_transitions(cfg):
+        history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation,
+                       transition_steps=cfg.transition_steps,
+                       transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
                           drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
-                          history_encoding=cfg.history_encoding, theta_loss_weight=cfg.theta_loss_weight,
-                          history_dropout=cfg.history_dropout, compensation=cfg.compensation,
-                          transition_steps=cfg.transition_steps,
-                          transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
+                          theta_loss_weight=cfg.theta_loss_weight, history_dropout=cfg.history_dropout, **history)
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:
@@ -285,7 +296,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     # Data: windows re-expressed under one theta each, drawn from the training dynamics.
     episodes = read_episodes(cfg.data)
     has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
-    proprio = make_task(episodes.task).proprio_dims if cfg.transition_state == "proprio" else ()
+    proprio = make_task(episodes.task).proprio_dims if reads_transitions(cfg) and cfg.transition_state == "proprio" else ()
     policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, proprio)
     if resume_from is not None:
         _check_resumable(run_dir, cfg, policy_cfg)
