@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
@@ -197,3 +198,18 @@ def test_record_videos_writes_one_playable_mp4_per_episode(tmp_path, monkeypatch
     assert [p.name for p in paths] == ["none_ep0.mp4"]
     frames = imageio.mimread(paths[0])
     assert len(frames) == 21 and frames[0].shape == (64, 64, 3)
+
+
+def test_a_learned_policy_repeats_its_episodes_when_rerun(tmp_path):
+    """The policy's sampling noise is seeded from the jobs: the same jobs on the same slots repeat exactly."""
+    from icadapt.policy import DiffusionPolicy, PolicyConfig
+    from icadapt.policy.normalizer import Normalizer
+
+    task = make_task("metaworld/reach-v3", max_episode_steps=12)
+    cfg = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=1, heads=2, obs_encoder="state")
+    normalizer = Normalizer(-torch.ones(4), torch.ones(4), -torch.ones(21), torch.ones(21))
+    policy = DiffusionPolicy(cfg, normalizer, action_dim=4, state_dim=21).eval()
+    runs = [evaluate(task, policy, parse_dynamics("additive:x:=0.2"), 2, workers=0, slots=2, traces=True)
+            for _ in range(2)]
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a.trace.commanded, b.trace.commanded)

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
+import torch
 
 from icadapt.dynamics import Dynamics
 from icadapt.envs import DynamicsAware, Policy, Task
@@ -553,6 +554,9 @@ def rollout(
     pool = _Pool(task, n, workers, render)
     try:
         policy.reset()
+        # A learned policy samples from torch's global generator: seeded from the jobs, a rerun of the
+        # same jobs on the same slots repeats every episode.
+        torch.manual_seed(jobs[0].seed)
         requests: dict[int, _Reset | _Step] = {}
         for slot in range(n):
             start(slot, requests)

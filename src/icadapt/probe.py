@@ -154,6 +154,7 @@ def teacher_forced(policy: ProbedPolicy, dataset: WindowDataset, windows_per_ste
     ])
     theta = dataset.dynamics.sample(rng, size=len(index))
     batch = dataset.windows(index, theta)
+    torch.manual_seed(seed)  # the sampler's noise, so that a rerun repeats the read-out
     with torch.no_grad():
         chunk = policy.predict_chunk(batch)
     eps = theta[:, 0]
@@ -195,6 +196,7 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
         obs = [env.reset(seed=s)[0] for env, (_, s) in zip(envs, jobs)]
         eps = np.array([env.theta[0] for env in envs])
         policy.reset()
+        torch.manual_seed(seed)  # the sampler's noise, so that a rerun repeats the rollouts
         config = getattr(policy, "config", None)
         has_estimator = (hasattr(policy, "current_estimate")
                          and getattr(config, "history_encoding", "estimator") == "estimator")
