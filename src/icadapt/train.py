@@ -227,7 +227,8 @@ def calibration_windows(dataset: WindowDataset, generator: np.random.Generator, 
     if not len(full):
         raise ValueError(f"no demonstration is longer than the history ({dataset.history} steps): nothing to calibrate on")
     index = generator.choice(full, size=num_windows)
-    return dataset.windows(index, dataset.dynamics.sample(generator, size=num_windows))
+    keys = [k for k in dataset.obs_keys if k != "pixels"]  # the estimator reads state changes, never images
+    return dataset.windows(index, dataset.dynamics.sample(generator, size=num_windows), keys)
 
 
 @torch.no_grad()

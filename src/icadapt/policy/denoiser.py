@@ -170,16 +170,7 @@ class Denoiser(nn.Module):
                     tokens.append(self._tag(self.transition_proj(pairs), KIND_ACTION, act_off))
                     masks.append(valid)
                 else:
-                    feats = self.estimator_in(pairs)
-                    logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))
-                    count = valid.float().sum(1, keepdim=True)
-                    weight = torch.softmax(torch.where(count > 0, logits, torch.zeros_like(logits)), dim=1)
-                    # The learned prior stands in only when there is no transition, so it does not
-                    # shrink an estimate that has evidence behind it.
-                    pooled = torch.where(count > 0, (feats * weight[..., None].to(feats.dtype)).sum(1),
-                                         self.estimator_prior.expand(count.shape[0], -1))
-                    support = count / n_act
-                    estimate = self.estimator_head(torch.cat([pooled, support], dim=-1))
+                    estimate, support = self._estimate(pairs, valid)
                     if cfg.compensation == "learned":
                         # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
                         tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
@@ -190,6 +181,26 @@ class Denoiser(nn.Module):
         if self.cond_mlp is not None:
             tokens = self.cond_mlp(tokens)
         return Context(tokens, pad, estimate)
+
+    def estimate(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The ``estimator`` encoding's read-out ``(B, 2A)`` alone, from ``past_actions``, ``past_action_mask``,
+        ``obs_mask`` and ``state_delta``: no observation is encoded (no image, however large the batch)."""
+        obs_mask = batch["obs_mask"].bool()
+        valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
+        return self._estimate(self._transitions(batch["past_actions"], batch["state_delta"], valid), valid)[0]
+
+    def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``)."""
+        feats = self.estimator_in(pairs)
+        logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))
+        count = valid.float().sum(1, keepdim=True)
+        weight = torch.softmax(torch.where(count > 0, logits, torch.zeros_like(logits)), dim=1)
+        # The learned prior stands in only when there is no transition, so it does not
+        # shrink an estimate that has evidence behind it.
+        pooled = torch.where(count > 0, (feats * weight[..., None].to(feats.dtype)).sum(1),
+                             self.estimator_prior.expand(count.shape[0], -1))
+        support = count / valid.shape[1]
+        return self.estimator_head(torch.cat([pooled, support], dim=-1)), support
 
     def _transitions(self, past: torch.Tensor, delta: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """``(B, K, A + m*D + m-1)``: past command j, the change it produced in the shown state entries, the next

@@ -169,14 +169,15 @@ class DiffusionPolicy(nn.Module):
         self.sampler = make_sampler(self._config)
         self._buffer = None
 
-    def prepare_context(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The denoiser's inputs: normalized state and past actions, masks and pixels, on the policy's device."""
+    def prepare_context(self, batch: dict[str, torch.Tensor], pixels: bool = True) -> dict[str, torch.Tensor]:
+        """The denoiser's inputs: normalized state and past actions, masks and (unless ``pixels`` is False, for
+        the estimator alone) pixels, on the policy's device."""
         cfg = self.config
         dev = self.device
         inputs = {"obs_mask": batch["obs_mask"].to(dev)}
         if cfg.uses_state:
             inputs["state"] = self.normalizer.normalize("state", batch["state"].to(dev, torch.float32))
-        if cfg.uses_pixels:
+        if cfg.uses_pixels and pixels:
             inputs["pixels"] = batch["pixels"].to(dev)
         if cfg.action_tokens:
             inputs["past_actions"] = self.normalizer.normalize("action", batch["past_actions"].to(dev, torch.float32))
@@ -231,7 +232,7 @@ class DiffusionPolicy(nn.Module):
         """
         if self.config.history_encoding != "estimator":
             raise ValueError("calibrate_estimator needs history_encoding='estimator'")
-        raw = self.denoiser.encode(self.prepare_context(batch)).estimate.double()
+        raw = self.denoiser.estimate(self.prepare_context(batch, pixels=False)).double()
         coef = batch["coefficients"].to(raw.device, torch.float64)
         a = self.action_dim
         truth = torch.cat([coef[:, :a] - 1.0, coef[:, a:]], dim=-1)
@@ -275,7 +276,7 @@ class DiffusionPolicy(nn.Module):
         units (calibrated and bounded, `calibrate_estimator`)."""
         if self.config.history_encoding != "estimator":
             raise ValueError(f"estimate_dynamics needs history_encoding='estimator', not {self.config.history_encoding!r}")
-        return self._runtime_estimate(self.denoiser.encode(self.prepare_context(context)).estimate)
+        return self._runtime_estimate(self.denoiser.estimate(self.prepare_context(context, pixels=False)))
 
     @torch.no_grad()
     def predict_chunk(self, context: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
