@@ -29,10 +29,9 @@ import numpy as np
 from icadapt.data.episodes import Episode
 from icadapt.dynamics import Dynamics
 from icadapt.envs.base import Policy
+# The smallest estimated gain a command divides by, as in the policy's own inverse compensation.
+from icadapt.policy.policy import MIN_GAIN
 
-# Smallest gain an estimated k may take when a command is computed from it (as in the policy's
-# inverse compensation): a poorly excited estimate must not turn into an enormous command.
-MIN_GAIN = 0.2
 
 
 @dataclass(frozen=True)
