@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -220,3 +221,13 @@ def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):
     assert policy.config.obs_encoder == "conv" and read_run_config(run)["shapes"]["obs_keys"] == ["pixels"]
     action = policy.select_action({"pixels": rng.integers(0, 256, (2, 24, 24, 3), dtype=np.uint8)})
     assert action.shape == (2, 2) and np.isfinite(action).all()
+
+
+def test_a_copied_run_resumes_where_it_now_lies(data, tmp_path):
+    first = train(config(data, tmp_path / "a", steps=10))
+    shutil.copytree(first, tmp_path / "b")
+    moved = train(config(data, tmp_path / "b", steps=20, resume=True))
+    assert latest_checkpoint(moved).name == "step_00000020"
+    assert latest_checkpoint(first).name == "step_00000010"  # the original is untouched
+    with pytest.raises(CheckpointError, match="different config"):
+        train(config(data, tmp_path / "b", steps=30, resume=True, lr=5e-4))

@@ -50,8 +50,9 @@ from icadapt.policy.config import OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 
-# Fields that may differ when a run is resumed: how long and how verbosely it goes on.
-RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard")
+# Fields that may differ when a run is resumed: how long and how verbosely it goes on, and where its
+# directory now lies (a run copied or moved elsewhere resumes there).
+RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "out")
 LOG_FILE = "log.jsonl"
 
 
