@@ -163,9 +163,7 @@ class Denoiser(nn.Module):
                 tokens.append(self._tag(self.action_proj(past), KIND_ACTION, act_off))
                 masks.append(batch["past_action_mask"])
             else:
-                obs_mask = batch["obs_mask"].bool()
-                valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
-                pairs = self._transitions(past, batch["state_delta"], valid)
+                pairs, valid = self._transitions(batch)
                 if cfg.history_encoding == "transitions":
                     tokens.append(self._tag(self.transition_proj(pairs), KIND_ACTION, act_off))
                     masks.append(valid)
@@ -185,9 +183,7 @@ class Denoiser(nn.Module):
     def estimate(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The ``estimator`` encoding's read-out ``(B, 2A)`` alone, from ``past_actions``, ``past_action_mask``,
         ``obs_mask`` and ``state_delta``: no observation is encoded (no image, however large the batch)."""
-        obs_mask = batch["obs_mask"].bool()
-        valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
-        return self._estimate(self._transitions(batch["past_actions"], batch["state_delta"], valid), valid)[0]
+        return self._estimate(*self._transitions(batch))[0]
 
     def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``)."""
@@ -202,9 +198,14 @@ class Denoiser(nn.Module):
         support = count / valid.shape[1]
         return self.estimator_head(torch.cat([pooled, support], dim=-1)), support
 
-    def _transitions(self, past: torch.Tensor, delta: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """``(B, K, A + m*D + m-1)``: past command j, the change it produced in the shown state entries, the next
-        m - 1 changes (zero where not observed yet, which the flags say): ``PolicyConfig.transition_steps``/``_dims``."""
+    def _transitions(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, K, A + m*D + m-1)`` transitions and their mask ``(B, K)`` (a real past command with both
+        observations around it): past command j, the change it produced in the shown state entries, the
+        next m - 1 changes (zero where not observed yet, which the flags say): ``PolicyConfig.transition_steps``
+        / ``_dims``."""
+        obs_mask = batch["obs_mask"].bool()
+        valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
+        past, delta = batch["past_actions"], batch["state_delta"]
         if self.config.transition_dims:
             delta = delta[..., list(self.config.transition_dims)]
         parts, flags = [past, delta], []
@@ -214,7 +215,7 @@ class Denoiser(nn.Module):
             later[:, :-s], seen[:, :-s] = delta[:, s:], valid[:, :-s] & valid[:, s:]
             parts.append(later * seen[..., None])
             flags.append(seen[..., None].to(delta.dtype))
-        return torch.cat(parts + flags, dim=-1)
+        return torch.cat(parts + flags, dim=-1), valid
 
     def memory(self, step: torch.Tensor, context: Context) -> tuple[torch.Tensor, torch.Tensor]:
         """What the action tokens attend to at diffusion step ``step``: ``(B, 1 + S, W)`` and its padding mask."""

@@ -105,6 +105,10 @@ class _ContextBuffer:
             self.actions = torch.cat([self.actions[:, 1:], action[:, None]], dim=1)
             self.action_mask = torch.cat([self.action_mask[:, 1:], torch.ones_like(self.action_mask[:, :1])], dim=1)
 
+    def context_all(self) -> dict[str, torch.Tensor]:
+        """The context of every slot, as it stands."""
+        return self.context(torch.arange(self.n, device=self.obs_mask.device))
+
     def context(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         ctx = {k: v[idx] for k, v in self.obs.items()}
         ctx.update(obs_mask=self.obs_mask[idx], past_actions=self.actions[idx], past_action_mask=self.action_mask[idx])
@@ -256,8 +260,7 @@ class DiffusionPolicy(nn.Module):
         """``(N, 2A)``: the estimator's run-time estimate of each env slot's dynamics from its context right now."""
         if self._buffer is None:
             raise RuntimeError("current_estimate needs a context: call select_action first")
-        context = self._buffer.context(torch.arange(self._buffer.n, device=self._buffer.obs_mask.device))
-        return self.estimate_dynamics(context).cpu().numpy()
+        return self.estimate_dynamics(self._buffer.context_all()).cpu().numpy()
 
     @torch.no_grad()
     def context_embedding(self) -> np.ndarray:
@@ -265,8 +268,7 @@ class DiffusionPolicy(nn.Module):
         the last denoising step, hidden slots zeroed), flattened, for a linear probe of what it holds."""
         if self._buffer is None:
             raise RuntimeError("context_embedding needs a context: call select_action first")
-        context = self._buffer.context(torch.arange(self._buffer.n, device=self._buffer.obs_mask.device))
-        encoded = self.denoiser.encode(self.prepare_context(context))
+        encoded = self.denoiser.encode(self.prepare_context(self._buffer.context_all()))
         memory, pad = self.denoiser.memory(torch.zeros((), dtype=torch.long, device=self.device), encoded)
         return memory.masked_fill(pad[..., None], 0.0).flatten(1).float().cpu().numpy()
 
