@@ -160,6 +160,26 @@ def test_select_action_keeps_its_own_commands_and_predicts_only_empty_queues(mon
     assert policy.select_action({"state": np.zeros((5, 4), np.float32)}).shape == (5, 2)
 
 
+@pytest.mark.parametrize("config, starts, left_after_reset", [
+    (TINY.replace(history=4, horizon=8, n_act=4, n_act_warmup=1), [0, 1, 2, 3, 4, 8], 0),
+    (TINY.replace(history=4, horizon=8, n_act=4, n_act_warmup=3), [0, 3, 6, 10], 2),
+    (TINY.replace(history=4, horizon=8, n_act=4), [0, 4, 8], 3),
+    (TINY.replace(history=0, horizon=8, n_act=4, n_act_warmup=1), [0, 4, 8], 3),  # no history to wait for
+], ids=["warmup-1", "warmup-3", "no-warmup", "reactive"])
+def test_a_short_history_replans_after_n_act_warmup_actions_then_after_n_act(monkeypatch, config, starts,
+                                                                              left_after_reset):
+    policy, _ = tiny_policy(config)
+    steps, original = [], policy.predict_chunk
+    monkeypatch.setattr(policy, "predict_chunk", lambda ctx, gen=None: (steps.append(t), original(ctx, gen))[1])
+    rng = np.random.default_rng(0)
+    for t in range(11):
+        policy.select_action({"state": rng.normal(size=(2, 4)).astype(np.float32)})
+    assert steps == starts
+    policy.reset([0])  # a slot that starts over waits for its history again
+    policy.select_action({"state": rng.normal(size=(2, 4)).astype(np.float32)})
+    assert policy._buffer.queue_left[0].item() == left_after_reset
+
+
 @pytest.mark.parametrize("config", [TINY.replace(history=0), TINY.replace(drop_past_actions=True),
                                     TINY.replace(drop_past_obs=True)], ids=["reactive", "no-actions", "no-obs"])
 def test_reactive_and_ablated_policies_run_the_same_path_and_are_deterministic(config):

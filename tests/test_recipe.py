@@ -39,7 +39,7 @@ def test_every_recipe_resolves_for_both_simulators_at_every_profile(name):
                 assert plan.eval.episodes == 1 and all(len(j.spec.cells) == 3 for j in plan.evals if j.spec.grid)
             elif profile == "cpu":
                 assert plan.collect.obs_mode == "state" and plan.collect.episodes == 60 and plan.eval.episodes == 20
-                assert {(j.config.preset, j.config.steps) for j in runs.values()} == {("cpu", 3000)}
+                assert {(j.config.preset, j.config.steps) for j in runs.values()} == {("cpu", 6000)}
             else:
                 assert plan.collect.obs_mode == "pixels" and plan.eval.episodes == 50
                 assert {j.config.preset for j in runs.values()} == {"paper"}

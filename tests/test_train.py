@@ -26,7 +26,7 @@ from icadapt.data.episodes import Episode, EpisodeWriter
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import DiffusionPolicy, PolicyConfig
-from icadapt.train import TrainConfig, fit_normalizer, param_groups, train
+from icadapt.train import TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
 
@@ -205,6 +205,18 @@ def test_every_train_flag_has_help_and_bad_values_are_named():
         TrainConfig(data="x", train_dynamics="additive:q:U(-1,1)")
     with pytest.raises(ValueError, match="TrainConfig.data"):
         TrainConfig()
+
+
+def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
+    design = resolve_policy_config(TrainConfig(data="x"), has_pixels=False, proprio_dims=(0, 1, 2, 3))
+    assert (design.history, design.history_encoding, design.compensation) == (8, "estimator", "inverse")
+    assert (design.transition_steps, design.transition_dims, design.n_act_warmup) == (2, (0, 1, 2, 3), 2)
+    paper = resolve_policy_config(TrainConfig(data="x", history=1, history_encoding="actions",
+                                              compensation="learned"), has_pixels=False)
+    # The paper executes every chunk's n_act actions, from the first step on.
+    assert (paper.history, paper.history_encoding, paper.n_act_warmup, paper.n_act) == (1, "actions", 0, 8)
+    with pytest.raises(ValueError, match="TrainConfig.n_act_warmup"):
+        TrainConfig(data="x", n_act_warmup=-1)
 
 
 def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):

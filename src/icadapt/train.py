@@ -87,6 +87,8 @@ class TrainConfig:
     history_dropout: float = _help(0.0, "probability of hiding each history token in training")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
+    n_act_warmup: int = _help(2, "actions executed per chunk while the history is still short (0 = n_act); "
+                              "applies where transitions are read")
     compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
                               "estimator only) or learned (the denoiser outputs compensated commands, the paper)")
     steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
@@ -129,6 +131,7 @@ class TrainConfig:
         need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
+        need(self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
         parse_dynamics(self.train_dynamics)
 
     def to_dict(self) -> dict[str, Any]:
@@ -157,7 +160,7 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
     history = dict(history_encoding="actions", compensation="learned")
     if reads_transitions(cfg):
         history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation,
-                       transition_steps=cfg.transition_steps,
+                       transition_steps=cfg.transition_steps, n_act_warmup=cfg.n_act_warmup,
                        transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
                           drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,

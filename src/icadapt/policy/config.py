@@ -11,7 +11,7 @@ SAMPLERS = ("ddim", "ddpm")
 HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
 COMPENSATIONS = ("learned", "inverse")
 # Settings that change only how a trained policy samples and acts, never its weights.
-INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act")
+INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup")
 
 
 @dataclass(frozen=True)
@@ -20,7 +20,10 @@ class PolicyConfig:
 
     The context at step t is the observations o[t-K..t] and the commanded
     actions c[t-K..t-1] (K = ``history``); the policy predicts the chunk
-    c[t..t+H-1] (H = ``horizon``) and executes its first ``n_act`` actions.
+    c[t..t+H-1] (H = ``horizon``) and executes its first ``n_act`` actions; while the context
+    still holds fewer than K past actions (an episode's first K steps) it executes at most
+    ``n_act_warmup`` of them (0: ``n_act``) and replans, so that an estimate of the dynamics made
+    from a short history is revised within a few steps rather than trusted for a whole chunk.
     ``drop_past_obs`` keeps only o[t]; ``drop_past_actions`` keeps no action
     token (the paper's §5.2 ablations). ``sampler="ddpm"`` runs all
     ``num_train_timesteps`` steps; ``num_inference_steps`` and ``ddim_eta`` apply to DDIM only.
@@ -58,6 +61,7 @@ class PolicyConfig:
     history: int = 1
     horizon: int = 16
     n_act: int = 8
+    n_act_warmup: int = 0
     width: int = 128
     layers: int = 4
     heads: int = 4
@@ -90,6 +94,8 @@ class PolicyConfig:
         need(isinstance(self.horizon, int) and self.horizon >= 1, "horizon", "an int >= 1")
         need(isinstance(self.n_act, int) and 1 <= self.n_act <= self.horizon, "n_act",
              f"an int in [1, horizon={self.horizon}]")
+        need(isinstance(self.n_act_warmup, int) and 0 <= self.n_act_warmup <= self.horizon, "n_act_warmup",
+             f"an int in [0, horizon={self.horizon}] (0: n_act throughout)")
         need(isinstance(self.heads, int) and self.heads >= 1, "heads", "an int >= 1")
         need(isinstance(self.width, int) and self.width >= 1 and self.width % self.heads == 0, "width",
              f"a positive multiple of heads={self.heads}")

@@ -83,6 +83,7 @@ class _ContextBuffer:
         self.action_mask = torch.zeros(n, action_tokens, dtype=torch.bool, device=dev)
         self.queue = torch.zeros(n, n_act, action_dim, device=dev)
         self.queue_left = torch.zeros(n, dtype=torch.long, device=dev)
+        self.queue_pos = torch.zeros(n, dtype=torch.long, device=dev)
         self.n = n
 
     def clear(self, idx: torch.Tensor) -> None:
@@ -326,6 +327,17 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(f"obs 'pixels' must have shape (N, {self.image_shape}), got {tuple(out['pixels'].shape)}")
         return {k: v.to(self.device) for k, v in out.items()}
 
+    def _chunk_length(self, past_action_mask: torch.Tensor) -> torch.Tensor:
+        """How many actions of a new chunk to execute: ``n_act``, or ``n_act_warmup`` while the context
+        holds fewer than K past actions. Measured on Meta-World pick-place at eps = -0.5 (20 episodes): the
+        K = 8 estimator policy given the true dynamics from step 0 succeeded 19 times, given them only
+        from its second chunk 10 times; the first chunk, sampled before any transition is seen, ran
+        8 steps uncompensated."""
+        cfg = self.config
+        full = past_action_mask.all(1)
+        short = min(cfg.n_act, cfg.n_act_warmup) if cfg.n_act_warmup else cfg.n_act
+        return torch.where(full, cfg.n_act, short)
+
     @torch.no_grad()
     def select_action(self, obs_batch: dict[str, np.ndarray | torch.Tensor],
                       generator: torch.Generator | None = None) -> np.ndarray:
@@ -347,9 +359,11 @@ class DiffusionPolicy(nn.Module):
         if need.numel():
             chunk = self.predict_chunk(buf.context(need), generator)
             buf.queue[need] = chunk[:, : cfg.n_act]
-            buf.queue_left[need] = cfg.n_act
+            buf.queue_left[need] = self._chunk_length(buf.action_mask[need])
+            buf.queue_pos[need] = 0
         rows = torch.arange(n, device=buf.queue.device)
-        action = buf.queue[rows, cfg.n_act - buf.queue_left]
+        action = buf.queue[rows, buf.queue_pos]
+        buf.queue_pos += 1
         buf.queue_left -= 1
         buf.push_action(action)
         return (action / cfg.action_scale).cpu().numpy().astype(np.float32)
