@@ -151,6 +151,18 @@ def run(data, tmp_path) -> Path:
     return train(config(data, tmp_path / "run", steps=10))
 
 
+def test_an_evaluation_may_override_how_a_run_replans_and_says_so(run):
+    from icadapt.evaluate import PolicySpec
+
+    trained = load_policy(run).config.n_act_warmup
+    spec = PolicySpec(str(run), n_act_warmup=trained + 1)
+    assert spec.build(task=None).config.n_act_warmup == trained + 1
+    assert spec.label == f"run (n_act_warmup {trained + 1})" and PolicySpec.from_dict(spec.to_dict()) == spec
+    assert PolicySpec(str(run)).build(task=None).config.n_act_warmup == trained
+    with pytest.raises(ValueError, match="n_act_warmup applies to a run"):
+        PolicySpec("expert", n_act_warmup=2)
+
+
 def test_truncated_weights_are_refused_naming_the_file(run):
     path = latest_checkpoint(run) / "model.safetensors"
     path.write_bytes(path.read_bytes()[:-100])

@@ -55,7 +55,8 @@ class PolicySpec:
     ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`):
     ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
     online least-squares estimate read through an inverse-dynamics model fitted
-    on ``data`` (by default the run's training demonstrations).
+    on ``data`` (by default the run's training demonstrations). ``n_act_warmup``
+    overrides the run's (`PolicyConfig.n_act_warmup`); None keeps what it was trained with.
     """
 
     source: str = EXPERT
@@ -63,6 +64,7 @@ class PolicySpec:
     seed: int = 0
     adapter: str = "none"
     data: str = ""
+    n_act_warmup: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
@@ -71,6 +73,9 @@ class PolicySpec:
             raise ValueError(f"policy noise must be >= 0, got {self.noise}")
         if self.noise and not self.is_expert:
             raise ValueError(f"policy noise applies to the scripted expert only, not to run {self.source!r}")
+        if self.n_act_warmup is not None and (self.is_expert or self.n_act_warmup < 0):
+            raise ValueError(f"policy n_act_warmup applies to a run and must be >= 0, got {self.n_act_warmup} "
+                             f"for {self.source!r}")
         if self.adapter not in ADAPTERS:
             raise ValueError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
         if self.adapter == "explicit" and self.is_expert and not self.data:
@@ -88,6 +93,8 @@ class PolicySpec:
             base = EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
         else:
             base = Path(self.source).name
+            if self.n_act_warmup is not None:
+                base += f" (n_act_warmup {self.n_act_warmup})"
         return base if self.adapter == "none" else f"{base} + {self.adapter}"
 
     def build(self, task: Task) -> Policy:
@@ -99,7 +106,8 @@ class PolicySpec:
             run = Path(self.source)
             if not run.is_dir():
                 raise FileNotFoundError(f"policy run directory {str(run)!r} does not exist")
-            nominal = load_policy(run)
+            inference = {} if self.n_act_warmup is None else {"n_act_warmup": self.n_act_warmup}
+            nominal = load_policy(run, **inference)
         if self.adapter == "none":
             return nominal
         from icadapt.adapters import ExplicitEstimator, InverseDynamics, OracleAdapter
@@ -117,12 +125,13 @@ class PolicySpec:
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
-                "data": self.data}
+                "data": self.data, "n_act_warmup": self.n_act_warmup}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
-                   adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")))
+                   adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
+                   n_act_warmup=data.get("n_act_warmup"))
 
 
 @dataclass(frozen=True)
