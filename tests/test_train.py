@@ -26,6 +26,7 @@ from icadapt.data.episodes import Episode, EpisodeWriter
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import DiffusionPolicy, PolicyConfig
+from icadapt.policy.normalizer import Normalizer
 from icadapt.train import TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
@@ -75,12 +76,25 @@ def test_overfits_two_episodes_and_samples_their_chunks(data, tmp_path):
     assert float(err.mean()) < 0.1, float(err.mean())  # actions span [-1, 1]
 
 
+def test_the_estimator_learns_at_its_own_rate_and_every_parameter_is_in_one_group():
+    cfg = TINY.replace(history=2, history_encoding="estimator", compensation="inverse")
+    policy = DiffusionPolicy(cfg, Normalizer.fit(torch.randn(50, 2), torch.randn(50, 3), torch.randn(50, 3)), 2, 3)
+    groups = param_groups(policy, 1e-3, 2e-4, estimator_lr_scale=5.0)
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert sorted(ids) == sorted(id(p) for p in policy.parameters()) and len(set(ids)) == len(ids)
+    estimator = {id(p) for p in policy.denoiser.estimator_parameters()}
+    assert estimator and all(set(map(id, g["params"])) <= estimator if g["lr"] == pytest.approx(1e-3)
+                             else not set(map(id, g["params"])) & estimator for g in groups)
+    assert sorted({round(g["lr"], 12) for g in groups}) == [2e-4, 1e-3]
+    assert not DiffusionPolicy(TINY, policy.normalizer, 2, 3).denoiser.estimator_parameters()
+
+
 def test_save_then_load_gives_identical_predictions(tmp_path):
     eps = episodes()
     ds = WindowDataset(eps, parse_dynamics("additive:x:U(-0.5,0.5)"), 1, 4)
     torch.manual_seed(0)
     policy = DiffusionPolicy(TINY, fit_normalizer(ds, np.random.default_rng(0), 500), 2, 3).eval()
-    opt = torch.optim.AdamW(param_groups(policy, 1e-3), lr=1e-3)
+    opt = torch.optim.AdamW(param_groups(policy, 1e-3, 1e-3), lr=1e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
     write_run_config(tmp_path, {"note": "hand-made"}, TINY, {"action_dim": 2, "state_dim": 3, "image_shape": None})
     save_checkpoint(tmp_path, 7, policy, None, opt, sched)

@@ -32,15 +32,21 @@ TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"
 class DemoProfile:
     episodes: int
     steps: int
+    estimator_lr_scale: float
     grid: str
     eval_episodes: int
     video_eps: float | None
 
 
 PROFILES = {
-    "default": DemoProfile(episodes=60, steps=2000, grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
+    # 3000 steps with the estimator at 10x the learning rate: on pick-place (20 episodes per cell) 19/20/20/20/12
+    # at eps -0.5..+0.5 where 1x scored 15/20/17/11/10; at 2000 steps the denoiser itself fell short (15/20 given
+    # the true eps), docs/results/self-delusion/.
+    "default": DemoProfile(episodes=60, steps=3000, estimator_lr_scale=10.0, grid="additive:x:-1.0..1.0:9",
+                           eval_episodes=10, video_eps=0.4),
     # CI: the same code path on a budget of seconds; its numbers mean nothing.
-    "smoke": DemoProfile(episodes=4, steps=20, grid="additive:x:-0.5..0.5:3", eval_episodes=1, video_eps=None),
+    "smoke": DemoProfile(episodes=4, steps=20, estimator_lr_scale=10.0, grid="additive:x:-0.5..0.5:3",
+                         eval_episodes=1, video_eps=None),
 }
 
 
@@ -56,10 +62,12 @@ class DemoConfig:
             raise ValueError(f"--profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
 
 
-def _policies(out: Path, data: Path, steps: int) -> dict[str, TrainConfig]:
+def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainConfig]:
     """The two runs by name, which also names their run and sweep directories and the report's rows."""
+    steps = profile.steps
     common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS, steps=steps,
-                         obs_encoder="state", checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1))
+                         obs_encoder="state", estimator_lr_scale=profile.estimator_lr_scale,
+                         checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1))
     return {
         "in-context": replace(common, out=str(out / "runs" / "in-context")),  # TrainConfig's defaults: icadapt's design
         "reactive": replace(common, out=str(out / "runs" / "reactive"), history=0),
@@ -85,7 +93,7 @@ def run_demo(cfg: DemoConfig) -> Path:
                                     drop_noops=False, progress=cfg.progress)))
 
     task = make_task(TASK)
-    policies = _policies(out, data, profile.steps)
+    policies = _policies(out, data, profile)
     results: dict[str, SweepResult] = {}
     for name, train_cfg in policies.items():
         train_or_reuse(train_cfg, resolve_policy_config(train_cfg, False, proprio_dims=task.proprio_dims))

@@ -85,6 +85,10 @@ class TrainConfig:
                                   "or transitions")
     theta_loss_weight: float = _help(1.0, "weight of the estimator's auxiliary dynamics-prediction loss")
     history_dropout: float = _help(0.0, "probability of hiding each history token in training")
+    # Only the auxiliary loss trains the estimator, and Adam divides the scale of that gradient away, so
+    # theta_loss_weight cannot speed it up; its own learning rate does: raise it for short budgets
+    # (docs/self-delusion.md has the measurements).
+    estimator_lr_scale: float = _help(1.0, "the estimator's learning rate as a multiple of lr (raise it for short runs)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
     n_act_warmup: int = _help(2, "actions executed per chunk while the history is still short (0 = n_act); "
@@ -131,6 +135,7 @@ class TrainConfig:
         need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
+        need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
         need(self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
         parse_dynamics(self.train_dynamics)
 
@@ -183,19 +188,26 @@ def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_w
                           torch.cat(deltas) if deltas else None)
 
 
-def param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    """Diffusion Policy's grouping: weight decay on Linear and attention weights, none elsewhere."""
+def param_groups(policy: DiffusionPolicy, weight_decay: float, lr: float,
+                 estimator_lr_scale: float = 1.0) -> list[dict[str, Any]]:
+    """Diffusion Policy's grouping (weight decay on Linear and attention weights, none elsewhere), with
+    the in-context estimator's parameters at ``estimator_lr_scale`` x ``lr``."""
     decay = set()
-    for module in model.modules():
+    for module in policy.modules():
         if isinstance(module, nn.Linear):
             decay.add(id(module.weight))
         elif isinstance(module, nn.MultiheadAttention):
             decay.add(id(module.in_proj_weight))
-    params = [p for p in model.parameters() if p.requires_grad]
-    return [
-        {"params": [p for p in params if id(p) in decay], "weight_decay": weight_decay},
-        {"params": [p for p in params if id(p) not in decay], "weight_decay": 0.0},
-    ]
+    estimator = {id(p) for p in policy.denoiser.estimator_parameters()}
+    groups = []
+    for in_estimator in (False, True):
+        for decays in (True, False):
+            params = [p for p in policy.parameters() if p.requires_grad
+                      and (id(p) in estimator) == in_estimator and (id(p) in decay) == decays]
+            if params:
+                groups.append({"params": params, "weight_decay": weight_decay if decays else 0.0,
+                               "lr": lr * (estimator_lr_scale if in_estimator else 1.0)})
+    return groups
 
 
 class EMA:
@@ -318,7 +330,8 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
 
     # Model, optimizer, schedule, EMA; restored from the last checkpoint when resuming.
     policy = DiffusionPolicy(policy_cfg, normalizer, shapes["action_dim"], shapes["state_dim"], shapes["image_shape"])
-    optimizer = torch.optim.AdamW(param_groups(policy, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95),
+    optimizer = torch.optim.AdamW(param_groups(policy, cfg.weight_decay, cfg.lr, cfg.estimator_lr_scale),
+                                  lr=cfg.lr, betas=(0.9, 0.95),
                                   foreach=True)
     schedule = get_cosine_schedule_with_warmup(optimizer, cfg.warmup_steps, cfg.steps)
     start, ema_state = 0, None

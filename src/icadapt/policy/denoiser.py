@@ -180,6 +180,14 @@ class Denoiser(nn.Module):
             tokens = self.cond_mlp(tokens)
         return Context(tokens, pad, estimate)
 
+    def estimator_parameters(self) -> list[nn.Parameter]:
+        """The in-context estimator's own parameters, which only its auxiliary loss trains (the denoiser
+        sees a detached estimate); empty unless ``history_encoding='estimator'``."""
+        if self.config.history_encoding != "estimator":
+            return []
+        modules = (self.estimator_in, self.estimator_weight, self.estimator_head)
+        return [p for m in modules for p in m.parameters()] + [self.estimator_prior]
+
     def estimate(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The ``estimator`` encoding's read-out ``(B, 2A)`` alone, from ``past_actions``, ``past_action_mask``,
         ``obs_mask`` and ``state_delta``: no observation is encoded (no image, however large the batch)."""
