@@ -245,6 +245,21 @@ def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
         TrainConfig(data="x", n_act_warmup=-1)
 
 
+def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_path):
+    from icadapt.train import config_differences
+
+    cfg = config(data, tmp_path / "run", history=4, history_encoding="estimator", compensation="inverse")
+    policy_cfg = resolve_policy_config(cfg, has_pixels=False)
+    saved = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
+    del saved["train"]["estimator_lr_scale"]
+    assert config_differences(saved, cfg, policy_cfg) == []
+    assert config_differences(saved, dataclasses.replace(cfg, estimator_lr_scale=3.0), policy_cfg) == [
+        "train.estimator_lr_scale: saved 1.0, now 3.0"]
+    # Before the warm-up existed a policy executed whole chunks: today's default differs from it.
+    del saved["policy"]["n_act_warmup"]
+    assert config_differences(saved, cfg, policy_cfg) == ["policy.n_act_warmup: saved 0, now 2"]
+
+
 def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):
     rng = np.random.default_rng(0)
     path = tmp_path / "pixels.hdf5"

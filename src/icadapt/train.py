@@ -266,13 +266,20 @@ def calibrate(policy: DiffusionPolicy, ema: EMA | None, windows: dict[str, torch
 
 
 def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> list[str]:
-    """How a run's saved config (``config.json``) differs from ``cfg`` and ``policy_cfg``, resumable changes aside."""
+    """How a run's saved config (``config.json``) differs from ``cfg`` and ``policy_cfg``, resumable changes aside.
+
+    A field the saved config lacks did not exist when the run was written and is compared at its
+    default: a new training field's default does what the code did before it (``n_act_warmup``, whose
+    default is new behaviour, also lives in the policy config, which then differs).
+    """
     # Through JSON, as config.json holds them (a tuple reads back as a list).
     now = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
+    defaults = json.loads(json.dumps({part: {f.name: f.default for f in dataclasses.fields(kind)}
+                                      for part, kind in (("train", TrainConfig), ("policy", PolicyConfig))}))
     pairs = [("train", RESUMABLE_CHANGES), ("policy", ())]
-    return [f"{part}.{k}: saved {saved[part].get(k)!r}, now {now[part].get(k)!r}"
+    return [f"{part}.{k}: saved {saved[part].get(k, defaults[part].get(k))!r}, now {now[part].get(k)!r}"
             for part, free in pairs for k in sorted(set(saved[part]) | set(now[part]))
-            if k not in free and saved[part].get(k) != now[part].get(k)]
+            if k not in free and saved[part].get(k, defaults[part].get(k)) != now[part].get(k)]
 
 
 def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> None:
