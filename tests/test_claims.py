@@ -90,6 +90,12 @@ def test_red_range_brackets_the_point_estimate():
     assert red_range(flat(0.0)) is None  # no in-distribution success: RED is undefined
     assert red_range(flat(0.5, delta=None)) is None
     assert math.isinf(red_range(flat(0.5))[2])  # never falls inside the grid: only a lower bound
+    # Almost no success anywhere (fig3's paper-recipe policies on pick-place, 20 episodes per cell): the
+    # range is ordered and spans zero, so two such policies cannot "separate".
+    grid = [-1.5 + 0.25 * i for i in range(13)]
+    sparse = curve([0, 0, 0, 0, 0, 4 / 20, 6 / 20, 1 / 20, 0, 0, 0, 0, 0], n=20, grid=grid)
+    point, low, high = red_range(sparse)
+    assert low <= point <= high and low == 0.0
 
 
 def test_range_claim_reproduced_when_the_wide_policy_extrapolates_less_relative_to_its_range():

@@ -132,8 +132,10 @@ def red_range(result: Evaluated) -> tuple[float, float, float] | None:
     # sooner, so (high inside, low outside) is the pessimistic curve and the reverse the optimistic.
     low = red([hi if i else lo for (lo, hi), i in zip(bounds, inside)])
     high = red([lo if i else hi for (lo, hi), i in zip(bounds, inside)])
-    return (point[0], 0.0 if low is None else low[0],
-            math.inf if high is None or high[1] else high[0])
+    ends = (0.0 if low is None else low[0], math.inf if high is None or high[1] else high[0])
+    # With almost no success inside the range the "optimistic" curve's threshold is near zero and its
+    # RED can come out below the pessimistic one's: the range is whatever the two ends and the point span.
+    return point[0], min(*ends, point[0]), max(*ends, point[0])
 
 
 def _percent(x: float) -> str:
