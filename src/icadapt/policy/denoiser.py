@@ -183,10 +183,7 @@ class Denoiser(nn.Module):
     def estimator_parameters(self) -> list[nn.Parameter]:
         """The in-context estimator's own parameters, which only its auxiliary loss trains (the denoiser
         sees a detached estimate); empty unless ``history_encoding='estimator'``."""
-        if self.config.history_encoding != "estimator":
-            return []
-        modules = (self.estimator_in, self.estimator_weight, self.estimator_head)
-        return [p for m in modules for p in m.parameters()] + [self.estimator_prior]
+        return [p for name, p in self.named_parameters() if name.startswith("estimator_")]
 
     def estimate(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The ``estimator`` encoding's read-out ``(B, 2A)`` alone, from ``past_actions``, ``past_action_mask``,
