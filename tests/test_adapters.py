@@ -71,6 +71,18 @@ def test_explicit_estimator_recovers_the_bias_and_rescues_the_expert(demos):
     assert np.all(np.abs(estimate[:, 5:7]) < 0.15)
 
 
+def test_forgetting_lets_the_estimate_follow_a_step_change(demos):
+    task = make_task(TASK)
+    model = InverseDynamics.fit(read_episodes(demos).episodes)
+    step = parse_dynamics("step:x:0.0,0.4@15")  # b goes from 0 to -0.4 at step 15
+    error = {}
+    for forgetting in (1.0, 0.97):
+        estimator = ExplicitEstimator(task.make_expert(), model, task.motion_dims, forgetting=forgetting)
+        evaluate(task, estimator, step, 3, workers=0, slots=3)
+        error[forgetting] = np.abs(estimator.current_estimate()[:, 4] + 0.4).mean()
+    assert error[0.97] < 0.15 < error[1.0]  # without forgetting the 15 unbiased steps hold the estimate back
+
+
 def test_oracle_inverts_the_true_dynamics_through_the_engine():
     task = make_task(TASK)
     results = evaluate(task, PolicySpec("expert", adapter="oracle"), parse_dynamics("additive:x:=-0.8"), 2,
@@ -91,3 +103,8 @@ def test_policy_spec_carries_the_adapter():
         PolicySpec("runs/a", adapter="kalman")
     with pytest.raises(ValueError, match="needs demonstrations"):
         PolicySpec("expert", adapter="explicit")
+    drifting = PolicySpec("runs/nominal", adapter="explicit", forgetting=0.9)
+    assert PolicySpec.from_dict(drifting.to_dict()) == drifting and PolicySpec.from_dict(old).forgetting == 1.0
+    assert drifting.label == "nominal + explicit (forgetting 0.9)"
+    with pytest.raises(ValueError, match=r"forgetting must be in \(0, 1\]"):
+        PolicySpec("runs/a", adapter="explicit", forgetting=0.0)

@@ -23,7 +23,8 @@ def test_every_recipe_resolves_for_both_simulators_at_every_profile(name):
     recipe = load_recipe(name)
     assert set(recipe.profiles) == {"smoke", "cpu", "paper"}
     baselines = {b.name: (b.source, b.adapter) for b in recipe.baselines}
-    assert baselines == {"expert": ("expert", "none"), "oracle": ("nominal", "oracle"), "explicit": ("nominal", "explicit")}
+    assert {k: baselines[k] for k in ("expert", "oracle", "explicit")} == {
+        "expert": ("expert", "none"), "oracle": ("nominal", "oracle"), "explicit": ("nominal", "explicit")}
     for task in TASKS:
         for profile in recipe.profiles:
             plan = recipe.plan(task, profile, Path("out"))
@@ -107,6 +108,7 @@ def test_a_valid_recipe_file_resolves(tmp_path):
     (('name = "additive"', 'name = "additive"\nschedules = ["gaussian:x:0.3"]'), "exactly one of grid"),
     (('description = "a test recipe"', 'description = "a test recipe"\n[evaluation]'), r"unknown keys \['evaluation'\]"),
     (('name = "nominal"', 'name = "no/minal"'), "is not a valid name"),
+    (('adapter = "oracle"', 'adapter = "oracle"\nforgetting = "0.9"'), r"forgetting: expected float, got str"),
 ])
 def test_a_malformed_recipe_is_refused_naming_file_and_key(tmp_path, change, message):
     old, new = change
@@ -115,6 +117,15 @@ def test_a_malformed_recipe_is_refused_naming_file_and_key(tmp_path, change, mes
     with pytest.raises(RecipeError, match=message) as err:
         load_recipe(path)
     assert str(path) in str(err.value)
+
+
+def test_a_baseline_forgetting_reaches_the_explicit_estimator_and_nothing_else(tmp_path):
+    explicit = VALID.replace('adapter = "oracle"', 'adapter = "explicit"\nforgetting = 0.9')
+    plan = load_recipe(write(tmp_path, explicit)).plan(TASKS[0], "smoke", tmp_path / "out")
+    assert plan.evals[1].spec.policy.forgetting == 0.9
+    oracle = load_recipe(write(tmp_path, VALID.replace('adapter = "oracle"', 'adapter = "oracle"\nforgetting = 0.9')))
+    with pytest.raises(RecipeError, match="forgetting applies to the explicit adapter only"):
+        oracle.plan(TASKS[0], "smoke", tmp_path / "out")
 
 
 def test_values_are_checked_when_the_recipe_is_resolved(tmp_path):

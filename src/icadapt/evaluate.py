@@ -55,7 +55,8 @@ class PolicySpec:
     ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`):
     ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
     online least-squares estimate read through an inverse-dynamics model fitted
-    on ``data`` (by default the run's training demonstrations). ``n_act_warmup``
+    on ``data`` (by default the run's training demonstrations) and weighs a step
+    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act_warmup``
     overrides the run's (`PolicyConfig.n_act_warmup`); None keeps what it was trained with.
     """
 
@@ -65,6 +66,7 @@ class PolicySpec:
     adapter: str = "none"
     data: str = ""
     n_act_warmup: int | None = None
+    forgetting: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
@@ -81,6 +83,10 @@ class PolicySpec:
         if self.adapter == "explicit" and self.is_expert and not self.data:
             raise ValueError("the explicit estimator around the scripted expert needs demonstrations (data) "
                              "to fit its inverse-dynamics model")
+        if not 0.0 < self.forgetting <= 1.0:
+            raise ValueError(f"policy forgetting must be in (0, 1], got {self.forgetting}")
+        if self.forgetting != 1.0 and self.adapter != "explicit":
+            raise ValueError(f"policy forgetting applies to the explicit adapter only, not to {self.adapter!r}")
 
     @property
     def is_expert(self) -> bool:
@@ -95,7 +101,9 @@ class PolicySpec:
             base = Path(self.source).name
             if self.n_act_warmup is not None:
                 base += f" (n_act_warmup {self.n_act_warmup})"
-        return base if self.adapter == "none" else f"{base} + {self.adapter}"
+        if self.adapter == "none":
+            return base
+        return f"{base} + {self.adapter}" + (f" (forgetting {self.forgetting:g})" if self.forgetting != 1.0 else "")
 
     def build(self, task: Task) -> Policy:
         if self.is_expert:
@@ -121,17 +129,18 @@ class PolicySpec:
             from icadapt.checkpoint import read_run_config
 
             data = read_run_config(Path(self.source))["train"]["data"]
-        return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims)
+        return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims,
+                                 forgetting=self.forgetting)
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
-                "data": self.data, "n_act_warmup": self.n_act_warmup}
+                "data": self.data, "n_act_warmup": self.n_act_warmup, "forgetting": self.forgetting}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
                    adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
-                   n_act_warmup=data.get("n_act_warmup"))
+                   n_act_warmup=data.get("n_act_warmup"), forgetting=float(data.get("forgetting", 1.0)))
 
 
 @dataclass(frozen=True)

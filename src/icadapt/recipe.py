@@ -98,6 +98,7 @@ class BaselineEntry:
     name: str
     source: str  # "expert" or the name of one of the recipe's policies
     adapter: str = "none"
+    forgetting: float = 1.0  # the explicit estimator's, per step
 
 
 @dataclass(frozen=True)
@@ -216,7 +217,7 @@ class Recipe:
         # The explicit estimator fits its inverse-dynamics model on the recipe's demonstrations, whatever it wraps.
         data = str(demos) if baseline.adapter == "explicit" else ""
         return _build(f"{self.source} baseline {entry!r}", PolicySpec, source=source, adapter=baseline.adapter,
-                      data=data)
+                      data=data, forgetting=baseline.forgetting)
 
 
 def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
@@ -365,7 +366,7 @@ def _policy(data: dict[str, Any], where: str) -> PolicyEntry:
 
 
 def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineEntry:
-    _keys(data, ("name", "source", "adapter"), where)
+    _keys(data, ("name", "source", "adapter", "forgetting"), where)
     name = _name(data.get("name"), f"{where}.name")
     where = f"{where} ({name!r})"
     source = _string(data.get("source"), f"{where}.source")
@@ -374,7 +375,8 @@ def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineE
     adapter = _string(data.get("adapter", "none"), f"{where}.adapter")
     if adapter not in ADAPTERS:
         raise RecipeError(f"{where}.adapter: expected one of {list(ADAPTERS)}, got {adapter!r}")
-    return BaselineEntry(name, source, adapter)
+    forgetting = _typed(data.get("forgetting", 1.0), float, f"{where}.forgetting")
+    return BaselineEntry(name, source, adapter, float(forgetting))
 
 
 def _sweep(data: dict[str, Any], where: str, entries: tuple[str, ...]) -> SweepEntry:

@@ -602,6 +602,8 @@ class EvalConfig:
                                                             "inverse-dynamics model (default: the run's training data)"})
     n_act_warmup: int | None = field(default=None, metadata={"help": "actions per chunk while the history is short "
                                                                       "(default: as the run was trained)"})
+    forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
+                                                             "(0, 1]; below 1 tracks dynamics that drift"})
     sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})
     schedules: tuple[str, ...] = field(default=(), metadata={"help": "dynamics specs, e.g. 'gaussian:x:0.3' 'powerlaw:x:-0.2,0.25'"})
     episodes: int = field(default=20, metadata={"help": "episodes per cell; episode k uses seed seed+k in every cell"})
@@ -627,7 +629,7 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
     spec = SweepSpec(
         task=task, policy=PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data,
-                                      n_act_warmup=cfg.n_act_warmup), grid=cfg.sweep, schedules=cfg.schedules,
+                                      n_act_warmup=cfg.n_act_warmup, forgetting=cfg.forgetting), grid=cfg.sweep, schedules=cfg.schedules,
         episodes=cfg.episodes, seed=cfg.seed, traces=cfg.traces,
     )
     executor: Executor = (
