@@ -52,7 +52,7 @@ from icadapt.policy.policy import DiffusionPolicy
 
 # Fields that may differ when a run is resumed: how long and how verbosely it goes on, and where its
 # directory now lies (a run copied or moved elsewhere resumes there).
-RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "out")
+RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "progress", "out")
 LOG_FILE = "log.jsonl"
 
 
@@ -111,6 +111,7 @@ class TrainConfig:
     log_every: int = _help(50, "write a log.jsonl line every this many steps")
     resume: bool = _help(False, "continue the run in out from its last checkpoint")
     tensorboard: bool = _help(False, "also log to TensorBoard (needs the tensorboard package)")
+    progress: bool = _help(True, "show a progress bar")
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, expected: str) -> None:
@@ -364,7 +365,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
                     "tensorboard=True needs the tensorboard package (pip install icadapt[tensorboard])"
                 ) from None
             writer = stack.enter_context(SummaryWriter(str(run_dir / "tensorboard")))
-    bar = stack.enter_context(tqdm(total=cfg.steps, initial=start, disable=not main, desc="train"))
+    bar = stack.enter_context(tqdm(total=cfg.steps, initial=start, disable=not (main and cfg.progress), desc="train"))
     samples_per_step = cfg.batch_size * accelerator.num_processes
     tick, tick_step, losses = time.perf_counter(), start, {}
 
