@@ -106,5 +106,8 @@ def test_policy_spec_carries_the_adapter():
     drifting = PolicySpec("runs/nominal", adapter="explicit", forgetting=0.9)
     assert PolicySpec.from_dict(drifting.to_dict()) == drifting and PolicySpec.from_dict(old).forgetting == 1.0
     assert drifting.label == "nominal + explicit (forgetting 0.9)"
+    assert PolicySpec("runs/a", n_act=4, n_act_warmup=2).label == "a (n_act 4, n_act_warmup 2)"
+    with pytest.raises(ValueError, match="n_act applies to a run"):
+        PolicySpec("expert", n_act=4)
     with pytest.raises(ValueError, match=r"forgetting must be in \(0, 1\]"):
         PolicySpec("runs/a", adapter="explicit", forgetting=0.0)

@@ -236,7 +236,7 @@ def test_every_train_flag_has_help_and_bad_values_are_named():
 def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
     design = resolve_policy_config(TrainConfig(data="x"), has_pixels=False, proprio_dims=(0, 1, 2, 3))
     assert (design.history, design.history_encoding, design.compensation) == (8, "estimator", "inverse")
-    assert (design.transition_steps, design.transition_dims, design.n_act_warmup) == (2, (0, 1, 2, 3), 2)
+    assert (design.transition_steps, design.transition_dims, design.n_act, design.n_act_warmup) == (2, (0, 1, 2, 3), 4, 2)
     paper = resolve_policy_config(TrainConfig(data="x", history=1, history_encoding="actions",
                                               compensation="learned"), has_pixels=False)
     # The paper executes every chunk's n_act actions, from the first step on.
@@ -255,9 +255,22 @@ def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_
     assert config_differences(saved, cfg, policy_cfg) == []
     assert config_differences(saved, dataclasses.replace(cfg, estimator_lr_scale=3.0), policy_cfg) == [
         "train.estimator_lr_scale: saved 1.0, now 3.0"]
-    # Before the warm-up existed a policy executed whole chunks: today's default differs from it.
+    # Inference settings do not change what is trained.
     del saved["policy"]["n_act_warmup"]
-    assert config_differences(saved, cfg, policy_cfg) == ["policy.n_act_warmup: saved 0, now 2"]
+    saved["policy"]["n_act"] = 8
+    assert config_differences(saved, cfg, policy_cfg) == []
+
+
+def test_a_finished_run_is_reused_under_new_inference_settings(data, tmp_path):
+    from icadapt.train import train_or_reuse
+
+    cfg = config(data, tmp_path / "run", history=4, history_encoding="estimator", compensation="inverse",
+                 transition_state="all", steps=4, checkpoint_every=4, n_act=8)
+    assert train_or_reuse(cfg, resolve_policy_config(cfg, has_pixels=False)) == "trained"
+    faster = dataclasses.replace(cfg, n_act=4)
+    assert train_or_reuse(faster, resolve_policy_config(faster, has_pixels=False)) == "reused, now with n_act 8 -> 4"
+    assert load_policy(cfg.out).config.n_act == 4 and read_run_config(cfg.out)["train"]["n_act"] == 4
+    assert train_or_reuse(faster, resolve_policy_config(faster, has_pixels=False)) == "reused"
 
 
 def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):

@@ -136,11 +136,13 @@ def run_demo(cfg: DemoConfig) -> Path:
 
     task = make_task(TASK)
     policies = _policies(out, data, profile)
-    _train_side_by_side({name: (c, resolve_policy_config(c, False, proprio_dims=task.proprio_dims))
-                         for name, c in policies.items()}, cfg.progress)
+    resolved = {name: resolve_policy_config(c, False, proprio_dims=task.proprio_dims) for name, c in policies.items()}
+    _train_side_by_side({name: (c, resolved[name]) for name, c in policies.items()}, cfg.progress)
     results: dict[str, SweepResult] = {}
     for name, train_cfg in policies.items():
-        spec = SweepSpec(task=task, policy=PolicySpec(train_cfg.out), grid=profile.grid, episodes=profile.eval_episodes)
+        # Inference settings spelled out, so that a sweep is not reused for a run now set to act otherwise.
+        policy = PolicySpec(train_cfg.out, n_act=resolved[name].n_act, n_act_warmup=resolved[name].n_act_warmup)
+        spec = SweepSpec(task=task, policy=policy, grid=profile.grid, episodes=profile.eval_episodes)
         results[name] = run_sweep(spec, out / "sweeps" / name, executor=LocalExecutor(workers=0, slots=4),
                                   progress=cfg.progress, print_results=False)
 

@@ -56,8 +56,8 @@ class PolicySpec:
     ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
     online least-squares estimate read through an inverse-dynamics model fitted
     on ``data`` (by default the run's training demonstrations) and weighs a step
-    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act_warmup``
-    overrides the run's (`PolicyConfig.n_act_warmup`); None keeps what it was trained with.
+    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act`` and
+    ``n_act_warmup`` override the run's (`PolicyConfig`); None keeps what it was trained with.
     """
 
     source: str = EXPERT
@@ -65,6 +65,7 @@ class PolicySpec:
     seed: int = 0
     adapter: str = "none"
     data: str = ""
+    n_act: int | None = None
     n_act_warmup: int | None = None
     forgetting: float = 1.0
 
@@ -78,6 +79,8 @@ class PolicySpec:
         if self.n_act_warmup is not None and (self.is_expert or self.n_act_warmup < 0):
             raise ValueError(f"policy n_act_warmup applies to a run and must be >= 0, got {self.n_act_warmup} "
                              f"for {self.source!r}")
+        if self.n_act is not None and (self.is_expert or self.n_act < 1):
+            raise ValueError(f"policy n_act applies to a run and must be >= 1, got {self.n_act} for {self.source!r}")
         if self.adapter not in ADAPTERS:
             raise ValueError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
         if self.adapter == "explicit" and self.is_expert and not self.data:
@@ -99,8 +102,10 @@ class PolicySpec:
             base = EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
         else:
             base = Path(self.source).name
-            if self.n_act_warmup is not None:
-                base += f" (n_act_warmup {self.n_act_warmup})"
+            settings = [f"{k} {v}" for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup))
+                        if v is not None]
+            if settings:
+                base += f" ({', '.join(settings)})"
         if self.adapter == "none":
             return base
         return f"{base} + {self.adapter}" + (f" (forgetting {self.forgetting:g})" if self.forgetting != 1.0 else "")
@@ -114,7 +119,7 @@ class PolicySpec:
             run = Path(self.source)
             if not run.is_dir():
                 raise FileNotFoundError(f"policy run directory {str(run)!r} does not exist")
-            inference = {} if self.n_act_warmup is None else {"n_act_warmup": self.n_act_warmup}
+            inference = {k: v for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup)) if v is not None}
             nominal = load_policy(run, **inference)
         if self.adapter == "none":
             return nominal
@@ -134,13 +139,13 @@ class PolicySpec:
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
-                "data": self.data, "n_act_warmup": self.n_act_warmup, "forgetting": self.forgetting}
+                "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup, "forgetting": self.forgetting}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
                    adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
-                   n_act_warmup=data.get("n_act_warmup"), forgetting=float(data.get("forgetting", 1.0)))
+                   n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"), forgetting=float(data.get("forgetting", 1.0)))
 
 
 @dataclass(frozen=True)

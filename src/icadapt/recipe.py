@@ -196,7 +196,7 @@ class Recipe:
             resolved = _build(at, resolve_policy_config, cfg, collect.obs_mode == "pixels", base, task_obj.proprio_dims)
             trains.append(TrainJob(p.name, cfg, base, resolved))
         settings = _build(f"{where} [eval]", EvalSettings, **merged["eval"])
-        runs = {j.name: j.config.out for j in trains}
+        runs = {j.name: j for j in trains}
         evals = []
         for sweep in self.sweeps:
             grid = sweep.grid
@@ -209,15 +209,21 @@ class Recipe:
                 evals.append(EvalJob(sweep.name, entry, spec, out / SWEEPS_DIR / sweep.name / entry))
         return Plan(out, task_obj, collect, tuple(trains), tuple(evals), settings)
 
-    def _policy_spec(self, entry: str, runs: Mapping[str, str], demos: Path) -> PolicySpec:
+    def _policy_spec(self, entry: str, runs: Mapping[str, TrainJob], demos: Path) -> PolicySpec:
         if entry in runs:
-            return PolicySpec(source=runs[entry])
+            return _run_spec(runs[entry])
         baseline = next(b for b in self.baselines if b.name == entry)
-        source = EXPERT if baseline.source == EXPERT else runs[baseline.source]
+        source = PolicySpec(EXPERT) if baseline.source == EXPERT else _run_spec(runs[baseline.source])
         # The explicit estimator fits its inverse-dynamics model on the recipe's demonstrations, whatever it wraps.
         data = str(demos) if baseline.adapter == "explicit" else ""
-        return _build(f"{self.source} baseline {entry!r}", PolicySpec, source=source, adapter=baseline.adapter,
+        return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
                       data=data, forgetting=baseline.forgetting)
+
+
+def _run_spec(job: TrainJob) -> PolicySpec:
+    """A trained policy as evaluated, its inference settings spelled out: a sweep then records what it ran with,
+    and the cells of a run reused under new inference settings (`icadapt.train.train_or_reuse`) are not reused."""
+    return PolicySpec(source=job.config.out, n_act=job.policy.n_act, n_act_warmup=job.policy.n_act_warmup)
 
 
 def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:

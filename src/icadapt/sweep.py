@@ -600,6 +600,8 @@ class EvalConfig:
                                                           "true dynamics) or explicit (online least-squares estimate)"})
     adapter_data: str = field(default="", metadata={"help": "demonstrations for the explicit estimator's "
                                                             "inverse-dynamics model (default: the run's training data)"})
+    n_act: int | None = field(default=None, metadata={"help": "actions executed per chunk before replanning "
+                                                           "(default: as the run was trained)"})
     n_act_warmup: int | None = field(default=None, metadata={"help": "actions per chunk while the history is short "
                                                                       "(default: as the run was trained)"})
     forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
@@ -629,7 +631,7 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
     spec = SweepSpec(
         task=task, policy=PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data,
-                                      n_act_warmup=cfg.n_act_warmup, forgetting=cfg.forgetting), grid=cfg.sweep, schedules=cfg.schedules,
+                                      n_act=cfg.n_act, n_act_warmup=cfg.n_act_warmup, forgetting=cfg.forgetting), grid=cfg.sweep, schedules=cfg.schedules,
         episodes=cfg.episodes, seed=cfg.seed, traces=cfg.traces,
     )
     executor: Executor = (

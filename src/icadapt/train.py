@@ -40,19 +40,23 @@ from icadapt.checkpoint import (
     read_normalizer,
     read_run_config,
     save_checkpoint,
+    write_json_atomic,
     write_run_config,
 )
 from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.policy.config import OBS_ENCODERS, PRESETS, PolicyConfig
+from icadapt.policy.config import INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 
 # Fields that may differ when a run is resumed: how long and how verbosely it goes on, and where its
 # directory now lies (a run copied or moved elsewhere resumes there).
 RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "progress", "out")
+# TrainConfig fields that only set how the trained policy acts (they resolve to PolicyConfig's INFERENCE_FIELDS):
+# a run is reused, or resumed, under new values, and a reused run's config.json is updated to them.
+INFERENCE_TRAIN_FIELDS = ("n_act", "n_act_warmup")
 LOG_FILE = "log.jsonl"
 
 
@@ -91,6 +95,8 @@ class TrainConfig:
     estimator_lr_scale: float = _help(1.0, "the estimator's learning rate as a multiple of lr (raise it for short runs)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
+    n_act: int = _help(4, "actions executed per chunk before replanning, where transitions are read (others keep "
+                       "the preset's, Diffusion Policy's 8): the compensation follows a fresher estimate")
     n_act_warmup: int = _help(2, "actions executed per chunk while the history is still short (0 = n_act); "
                               "applies where transitions are read")
     compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
@@ -166,7 +172,7 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
     history = dict(history_encoding="actions", compensation="learned")
     if reads_transitions(cfg):
         history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation,
-                       transition_steps=cfg.transition_steps, n_act_warmup=cfg.n_act_warmup,
+                       transition_steps=cfg.transition_steps, n_act=cfg.n_act, n_act_warmup=cfg.n_act_warmup,
                        transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
                           drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
@@ -270,17 +276,33 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
     """How a run's saved config (``config.json``) differs from ``cfg`` and ``policy_cfg``, resumable changes aside.
 
     A field the saved config lacks did not exist when the run was written and is compared at its
-    default: a new training field's default does what the code did before it (``n_act_warmup``, whose
-    default is new behaviour, also lives in the policy config, which then differs).
+    default: a new training field's default does what the code did before it. Inference settings
+    (``INFERENCE_TRAIN_FIELDS``, PolicyConfig's ``INFERENCE_FIELDS``) are not compared: they do not
+    change what is trained.
     """
     # Through JSON, as config.json holds them (a tuple reads back as a list).
     now = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
     defaults = json.loads(json.dumps({part: {f.name: f.default for f in dataclasses.fields(kind)}
                                       for part, kind in (("train", TrainConfig), ("policy", PolicyConfig))}))
-    pairs = [("train", RESUMABLE_CHANGES), ("policy", ())]
+    pairs = [("train", RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS), ("policy", INFERENCE_FIELDS)]
     return [f"{part}.{k}: saved {saved[part].get(k, defaults[part].get(k))!r}, now {now[part].get(k)!r}"
             for part, free in pairs for k in sorted(set(saved[part]) | set(now[part]))
             if k not in free and saved[part].get(k, defaults[part].get(k)) != now[part].get(k)]
+
+
+def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> str:
+    """Write ``cfg``'s inference settings into a finished run's config.json; says what changed ("" if nothing)."""
+    train, policy = cfg.to_dict(), policy_cfg.to_dict()
+    changes = {("policy", k): policy[k] for k in INFERENCE_FIELDS if saved["policy"].get(k) != policy[k]}
+    changes |= {("train", k): train[k] for k in INFERENCE_TRAIN_FIELDS if saved["train"].get(k) != train[k]}
+    if not changes:
+        return ""
+    updated = {**saved, "train": dict(saved["train"]), "policy": dict(saved["policy"])}
+    for (part, key), value in changes.items():
+        updated[part][key] = value
+    write_json_atomic(run / CONFIG_FILE, updated)
+    return ", ".join(f"{key} {saved[part].get(key)} -> {value}" for (part, key), value in changes.items()
+                     if part == "policy")
 
 
 def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> None:
@@ -428,13 +450,15 @@ def train_or_reuse(cfg: TrainConfig, policy_cfg: PolicyConfig, base_policy: Poli
     """
     run = Path(cfg.out)
     if (run / CONFIG_FILE).exists():
-        diff = config_differences(read_run_config(run), cfg, policy_cfg)
+        saved = read_run_config(run)
+        diff = config_differences(saved, cfg, policy_cfg)
         if diff:
             raise ValueError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
                              "start over in a fresh directory")
         last = latest_checkpoint(run)
         if last is not None and last.name == f"step_{cfg.steps:08d}":
-            return "reused"
+            changed = _update_inference_settings(run, saved, cfg, policy_cfg)
+            return f"reused, now with {changed}" if changed else "reused"
         if last is None:  # killed before its first checkpoint: nothing to resume, so nothing to keep
             shutil.rmtree(run)
     resume = (run / CONFIG_FILE).exists()
