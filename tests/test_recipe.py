@@ -94,7 +94,7 @@ def test_a_valid_recipe_file_resolves(tmp_path):
     assert [j.name for j in plan.trains] == ["A", "nominal"] and plan.trains[0].config.steps == 10
     assert [j.out for j in plan.evals] == [tmp_path / "out/sweeps/additive/A", tmp_path / "out/sweeps/additive/oracle"]
     # A sweep records the inference settings it evaluates a run with: icadapt's for A, whole chunks for K = 0.
-    assert [(j.spec.policy.n_act, j.spec.policy.n_act_warmup) for j in plan.evals] == [(4, 2), (8, 0)]
+    assert [(j.spec.policy.n_act, j.spec.policy.n_act_warmup) for j in plan.evals] == [(2, 2), (8, 0)]
 
 
 @pytest.mark.parametrize(("change", "message"), [

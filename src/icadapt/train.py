@@ -95,8 +95,8 @@ class TrainConfig:
     estimator_lr_scale: float = _help(1.0, "the estimator's learning rate as a multiple of lr (raise it for short runs)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
-    n_act: int = _help(4, "actions executed per chunk before replanning, where transitions are read (others keep "
-                       "the preset's, Diffusion Policy's 8): the compensation follows a fresher estimate")
+    n_act: int = _help(2, "actions executed per chunk before replanning, where transitions are read (others keep "
+                       "the preset's, Diffusion Policy's 8): the compensation follows the freshest estimate")
     n_act_warmup: int = _help(2, "actions executed per chunk while the history is still short (0 = n_act); "
                               "applies where transitions are read")
     compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
