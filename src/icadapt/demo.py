@@ -106,7 +106,7 @@ def _train_side_by_side(runs: dict[str, tuple[TrainConfig, PolicyConfig]], progr
     """Train (or reuse) every run at once, one process each, the cores split between them.
 
     The small transformer's steps are too small to keep two threads busy: on 2 cores, one thread
-    each, two runs side by side take 9.4 min where one after the other take 14.6 (3000 steps each).
+    each, the demo's two 3000-step runs side by side took 9.1-11.3 min, one after the other 14.6.
     One bar follows both through their logs.
     """
     threads = max(1, len(os.sched_getaffinity(0)) // len(runs))
