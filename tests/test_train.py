@@ -236,7 +236,8 @@ def test_every_train_flag_has_help_and_bad_values_are_named():
 def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
     design = resolve_policy_config(TrainConfig(data="x"), has_pixels=False, proprio_dims=(0, 1, 2, 3))
     assert (design.history, design.history_encoding, design.compensation) == (8, "estimator", "inverse")
-    assert (design.transition_steps, design.transition_dims, design.n_act, design.n_act_warmup) == (2, (0, 1, 2, 3), 2, 2)
+    assert (design.transition_steps, design.transition_dims) == (2, (0, 1, 2, 3))
+    assert (design.n_act, design.n_act_warmup) == (2, 2)
     paper = resolve_policy_config(TrainConfig(data="x", history=1, history_encoding="actions",
                                               compensation="learned"), has_pixels=False)
     # The paper executes every chunk's n_act actions, from the first step on.

@@ -139,13 +139,15 @@ class PolicySpec:
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
-                "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup, "forgetting": self.forgetting}
+                "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup,
+                "forgetting": self.forgetting}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
                    adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
-                   n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"), forgetting=float(data.get("forgetting", 1.0)))
+                   n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
+                   forgetting=float(data.get("forgetting", 1.0)))
 
 
 @dataclass(frozen=True)

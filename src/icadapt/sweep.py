@@ -629,11 +629,10 @@ class EvalConfig:
 
 def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
-    spec = SweepSpec(
-        task=task, policy=PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data,
-                                      n_act=cfg.n_act, n_act_warmup=cfg.n_act_warmup, forgetting=cfg.forgetting), grid=cfg.sweep, schedules=cfg.schedules,
-        episodes=cfg.episodes, seed=cfg.seed, traces=cfg.traces,
-    )
+    policy = PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data, n_act=cfg.n_act,
+                        n_act_warmup=cfg.n_act_warmup, forgetting=cfg.forgetting)
+    spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
+                     seed=cfg.seed, traces=cfg.traces)
     executor: Executor = (
         RayExecutor(address=cfg.address) if cfg.executor == "ray" else LocalExecutor(workers=cfg.workers, slots=cfg.slots)
     )
