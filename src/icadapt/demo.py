@@ -41,6 +41,7 @@ TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"
 class DemoProfile:
     episodes: int
     steps: int
+    batch_size: int
     estimator_lr_scale: float
     grid: str
     eval_episodes: int
@@ -48,13 +49,13 @@ class DemoProfile:
 
 
 PROFILES = {
-    # 3000 steps with the estimator at 10x the learning rate: on pick-place (20 episodes per cell) 19/20/20/20/12
-    # at eps -0.5..+0.5 where 1x scored 15/20/17/11/10; at 2000 steps the denoiser itself fell short (15/20 given
-    # the true eps), docs/results/self-delusion/.
-    "default": DemoProfile(episodes=60, steps=3000, estimator_lr_scale=10.0, grid="additive:x:-1.0..1.0:9",
-                           eval_episodes=10, video_eps=0.4),
+    # The estimator at 10x the learning rate: at 3000 steps at batch 64 on pick-place (20 episodes per cell, n_act 2)
+    # 18/19/19/19/16 at eps -0.5..+0.5, where 6000 steps score 19-20/20 everywhere (docs/results/self-delusion/).
+    # 6000 steps at batch 32 cost what 3000 at 64 do.
+    "default": DemoProfile(episodes=60, steps=6000, batch_size=32, estimator_lr_scale=10.0,
+                           grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
     # CI: the same code path on a budget of seconds; its numbers mean nothing.
-    "smoke": DemoProfile(episodes=4, steps=20, estimator_lr_scale=10.0, grid="additive:x:-0.5..0.5:3",
+    "smoke": DemoProfile(episodes=4, steps=20, batch_size=8, estimator_lr_scale=10.0, grid="additive:x:-0.5..0.5:3",
                          eval_episodes=1, video_eps=None),
 }
 
@@ -74,9 +75,10 @@ class DemoConfig:
 def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainConfig]:
     """The two runs by name, which also names their run and sweep directories and the report's rows."""
     steps = profile.steps
-    common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS, steps=steps,
-                         obs_encoder="state", estimator_lr_scale=profile.estimator_lr_scale,
-                         checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1), progress=False)
+    common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS,
+                         steps=steps, batch_size=profile.batch_size, obs_encoder="state",
+                         estimator_lr_scale=profile.estimator_lr_scale, checkpoint_every=max(steps // 4, 1),
+                         log_every=max(steps // 50, 1), progress=False)
     return {
         "in-context": replace(common, out=str(out / "runs" / "in-context")),  # TrainConfig's defaults: icadapt's design
         "reactive": replace(common, out=str(out / "runs" / "reactive"), history=0),
@@ -155,7 +157,7 @@ def run_demo(cfg: DemoConfig) -> Path:
                         + "\n".join(f"- [{v.parent.name}]({v.relative_to(out)})" for v in videos))
 
     budget = (f"Profile `{cfg.profile}`: {profile.episodes} noisy-execution demonstrations, {profile.steps} training "
-              f"steps per policy, training dynamics `{TRAIN_DYNAMICS}`, {profile.eval_episodes} episodes per cell. "
+              f"steps at batch {profile.batch_size} per policy, training dynamics `{TRAIN_DYNAMICS}`, {profile.eval_episodes} episodes per cell. "
               f"Wall time {time.perf_counter() - start:.0f} s.")
     designs = "\n".join(f"- `{name}`: {_design(c)}" for name, c in policies.items())
     report = write_report(ReportConfig(dir=out / "sweeps", title=f"icadapt demo: {TASK}, in-context vs reactive",
