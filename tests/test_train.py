@@ -244,6 +244,8 @@ def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
     assert (paper.history, paper.history_encoding, paper.n_act_warmup, paper.n_act) == (1, "actions", 0, 8)
     with pytest.raises(ValueError, match="TrainConfig.n_act_warmup"):
         TrainConfig(data="x", n_act_warmup=-1)
+    with pytest.raises(ValueError, match="TrainConfig.n_act"):
+        TrainConfig(data="x", n_act=0)
 
 
 def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_path):

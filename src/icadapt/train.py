@@ -143,6 +143,7 @@ class TrainConfig:
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
         need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
+        need(self.n_act >= 1, "n_act", ">= 1")
         need(self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
         parse_dynamics(self.train_dynamics)
 
