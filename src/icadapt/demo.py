@@ -142,9 +142,8 @@ def run_demo(cfg: DemoConfig) -> Path:
     _train_side_by_side({name: (c, resolved[name]) for name, c in policies.items()}, cfg.progress)
     results: dict[str, SweepResult] = {}
     for name, train_cfg in policies.items():
-        # Inference settings spelled out, so that a sweep is not reused for a run now set to act otherwise.
-        policy = PolicySpec(train_cfg.out, n_act=resolved[name].n_act, n_act_warmup=resolved[name].n_act_warmup)
-        spec = SweepSpec(task=task, policy=policy, grid=profile.grid, episodes=profile.eval_episodes)
+        spec = SweepSpec(task=task, policy=PolicySpec.of_run(train_cfg.out, resolved[name]), grid=profile.grid,
+                         episodes=profile.eval_episodes)
         results[name] = run_sweep(spec, out / "sweeps" / name, executor=LocalExecutor(workers=0, slots=4),
                                   progress=cfg.progress, print_results=False)
 
@@ -157,7 +156,8 @@ def run_demo(cfg: DemoConfig) -> Path:
                         + "\n".join(f"- [{v.parent.name}]({v.relative_to(out)})" for v in videos))
 
     budget = (f"Profile `{cfg.profile}`: {profile.episodes} noisy-execution demonstrations, {profile.steps} training "
-              f"steps at batch {profile.batch_size} per policy, training dynamics `{TRAIN_DYNAMICS}`, {profile.eval_episodes} episodes per cell. "
+              f"steps at batch {profile.batch_size} per policy, training dynamics `{TRAIN_DYNAMICS}`, "
+              f"{profile.eval_episodes} episodes per cell. "
               f"Wall time {time.perf_counter() - start:.0f} s.")
     designs = "\n".join(f"- `{name}`: {_design(c)}" for name, c in policies.items())
     report = write_report(ReportConfig(dir=out / "sweeps", title=f"icadapt demo: {TASK}, in-context vs reactive",

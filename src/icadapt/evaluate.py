@@ -29,7 +29,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -37,6 +37,9 @@ import torch
 from icadapt.dynamics import Dynamics
 from icadapt.envs import DynamicsAware, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
+
+if TYPE_CHECKING:
+    from icadapt.policy import PolicyConfig
 
 EXPERT = "expert"
 ADAPTERS = ("none", "oracle", "explicit")
@@ -91,9 +94,21 @@ class PolicySpec:
         if self.forgetting != 1.0 and self.adapter != "explicit":
             raise ValueError(f"policy forgetting applies to the explicit adapter only, not to {self.adapter!r}")
 
+    @classmethod
+    def of_run(cls, run: str, policy: PolicyConfig) -> PolicySpec:
+        """Run ``run`` with the inference settings of ``policy`` (what it resolves to) spelled out: a sweep
+        records them, and its cells are not reused for the run once it is set to act otherwise
+        (`icadapt.train.train_or_reuse` updates a reused run's inference settings)."""
+        return cls(source=run, n_act=policy.n_act, n_act_warmup=policy.n_act_warmup)
+
     @property
     def is_expert(self) -> bool:
         return self.source == EXPERT
+
+    @property
+    def inference(self) -> dict[str, int]:
+        """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
+        return {k: v for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup)) if v is not None}
 
     @property
     def label(self) -> str:
@@ -102,10 +117,8 @@ class PolicySpec:
             base = EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
         else:
             base = Path(self.source).name
-            settings = [f"{k} {v}" for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup))
-                        if v is not None]
-            if settings:
-                base += f" ({', '.join(settings)})"
+            if self.inference:
+                base += f" ({', '.join(f'{k} {v}' for k, v in self.inference.items())})"
         if self.adapter == "none":
             return base
         return f"{base} + {self.adapter}" + (f" (forgetting {self.forgetting:g})" if self.forgetting != 1.0 else "")
@@ -119,8 +132,7 @@ class PolicySpec:
             run = Path(self.source)
             if not run.is_dir():
                 raise FileNotFoundError(f"policy run directory {str(run)!r} does not exist")
-            inference = {k: v for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup)) if v is not None}
-            nominal = load_policy(run, **inference)
+            nominal = load_policy(run, **self.inference)
         if self.adapter == "none":
             return nominal
         from icadapt.adapters import ExplicitEstimator, InverseDynamics, OracleAdapter

@@ -211,19 +211,16 @@ class Recipe:
 
     def _policy_spec(self, entry: str, runs: Mapping[str, TrainJob], demos: Path) -> PolicySpec:
         if entry in runs:
-            return _run_spec(runs[entry])
+            return PolicySpec.of_run(runs[entry].config.out, runs[entry].policy)
         baseline = next(b for b in self.baselines if b.name == entry)
-        source = PolicySpec(EXPERT) if baseline.source == EXPERT else _run_spec(runs[baseline.source])
+        if baseline.source == EXPERT:
+            source = PolicySpec(EXPERT)
+        else:
+            source = PolicySpec.of_run(runs[baseline.source].config.out, runs[baseline.source].policy)
         # The explicit estimator fits its inverse-dynamics model on the recipe's demonstrations, whatever it wraps.
         data = str(demos) if baseline.adapter == "explicit" else ""
         return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
                       data=data, forgetting=baseline.forgetting)
-
-
-def _run_spec(job: TrainJob) -> PolicySpec:
-    """A trained policy as evaluated, its inference settings spelled out: a sweep then records what it ran with,
-    and the cells of a run reused under new inference settings (`icadapt.train.train_or_reuse`) are not reused."""
-    return PolicySpec(source=job.config.out, n_act=job.policy.n_act, n_act_warmup=job.policy.n_act_warmup)
 
 
 def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:

@@ -294,16 +294,12 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
 def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> str:
     """Write ``cfg``'s inference settings into a finished run's config.json; says what changed ("" if nothing)."""
     train, policy = cfg.to_dict(), policy_cfg.to_dict()
-    changes = {("policy", k): policy[k] for k in INFERENCE_FIELDS if saved["policy"].get(k) != policy[k]}
-    changes |= {("train", k): train[k] for k in INFERENCE_TRAIN_FIELDS if saved["train"].get(k) != train[k]}
-    if not changes:
-        return ""
-    updated = {**saved, "train": dict(saved["train"]), "policy": dict(saved["policy"])}
-    for (part, key), value in changes.items():
-        updated[part][key] = value
-    write_json_atomic(run / CONFIG_FILE, updated)
-    return ", ".join(f"{key} {saved[part].get(key)} -> {value}" for (part, key), value in changes.items()
-                     if part == "policy")
+    updated = {**saved, "train": {**saved["train"], **{k: train[k] for k in INFERENCE_TRAIN_FIELDS}},
+               "policy": {**saved["policy"], **{k: policy[k] for k in INFERENCE_FIELDS}}}
+    if updated != saved:
+        write_json_atomic(run / CONFIG_FILE, updated)
+    return ", ".join(f"{k} {saved['policy'].get(k)} -> {policy[k]}" for k in INFERENCE_FIELDS
+                     if saved["policy"].get(k) != policy[k])
 
 
 def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> None:
