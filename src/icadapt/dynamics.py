@@ -489,22 +489,35 @@ class Affine(Dynamics):
         return theta[..., :d], theta[..., d:]
 
 
-def _table_eps(theta: Array, t: Array, d: int) -> Array:
-    """eps_t from a theta that holds a (TABLE_LENGTH, d) table flattened row-major."""
-    return _take_last(theta, t * d + _arange_like(d, t))
+@dataclass(frozen=True)
+class _PerStepTable(Dynamics):
+    """A family whose theta is a pre-drawn table eps[t, d] for t < TABLE_LENGTH, flattened row-major
+    (index t * D + d): executed = commanded - eps_t. Subclasses say how the table is drawn."""
+
+    table_length: ClassVar[int | None] = TABLE_LENGTH
+
+    @property
+    def constant(self) -> bool:
+        return False
+
+    @property
+    def param_dim(self) -> int:
+        return TABLE_LENGTH * len(self.dims)
+
+    def _eval(self, theta: Array, t: Array, xp: Any) -> tuple[Array, Array]:
+        d = len(self.dims)
+        eps = _take_last(theta, t * d + _arange_like(d, t))
+        return xp.ones_like(eps), -eps
 
 
 @dataclass(frozen=True)
-class Gaussian(Dynamics):
+class Gaussian(_PerStepTable):
     """``gaussian:<dims>:sigma``, the paper's: executed = commanded - eps_t, eps_t ~ N(0, sigma^2).
 
-    eps_t is independent per step and per dim. theta is the pre-drawn table eps[t, d] for
-    t < TABLE_LENGTH, flattened row-major (index t * D + d), P = TABLE_LENGTH * len(dims).
+    eps_t is independent per step and per dim; theta is its table (`_PerStepTable`).
     """
 
     sigma: float
-
-    table_length: ClassVar[int | None] = TABLE_LENGTH
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -517,20 +530,8 @@ class Gaussian(Dynamics):
     def spec(self) -> str:
         return f"gaussian:{_fmt_dims(self.dims)}:{_fmt(self.sigma)}"
 
-    @property
-    def constant(self) -> bool:
-        return False
-
-    @property
-    def param_dim(self) -> int:
-        return TABLE_LENGTH * len(self.dims)
-
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         return rng.normal(0.0, self.sigma, shape + (self.param_dim,))
-
-    def _eval(self, theta: Array, t: Array, xp: Any) -> tuple[Array, Array]:
-        eps = _table_eps(theta, t, len(self.dims))
-        return xp.ones_like(eps), -eps
 
 
 @dataclass(frozen=True)
@@ -619,19 +620,16 @@ class Sinusoid(Dynamics):
 
 
 @dataclass(frozen=True)
-class RandomWalk(Dynamics):
+class RandomWalk(_PerStepTable):
     """``randomwalk:<dims>:sigma,bound``: executed = commanded - eps_t, a walk reflected into [-bound, bound].
 
     eps_0 = 0 and each step adds N(0, sigma^2), independently per dim. The table is the free walk
     folded into [-bound, bound]: folding reflects the walk at the walls, and since the steps are
-    symmetric they keep their N(0, sigma^2) law. theta is the table eps[t, d] for t < TABLE_LENGTH,
-    flattened row-major (index t * D + d), P = TABLE_LENGTH * len(dims).
+    symmetric they keep their N(0, sigma^2) law; theta is that table (`_PerStepTable`).
     """
 
     sigma: float
     bound: float
-
-    table_length: ClassVar[int | None] = TABLE_LENGTH
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -645,14 +643,6 @@ class RandomWalk(Dynamics):
     def spec(self) -> str:
         return f"randomwalk:{_fmt_dims(self.dims)}:{_fmt(self.sigma)},{_fmt(self.bound)}"
 
-    @property
-    def constant(self) -> bool:
-        return False
-
-    @property
-    def param_dim(self) -> int:
-        return TABLE_LENGTH * len(self.dims)
-
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         d = len(self.dims)
         steps = rng.normal(0.0, self.sigma, shape + (TABLE_LENGTH - 1, d))
@@ -661,10 +651,6 @@ class RandomWalk(Dynamics):
         folded = np.mod(walk + self.bound, cycle)
         folded = np.where(folded > 2 * self.bound, cycle - folded, folded) - self.bound
         return folded.reshape(shape + (self.param_dim,))
-
-    def _eval(self, theta: Array, t: Array, xp: Any) -> tuple[Array, Array]:
-        eps = _table_eps(theta, t, len(self.dims))
-        return xp.ones_like(eps), -eps
 
 
 @dataclass(frozen=True)
