@@ -1,10 +1,14 @@
 """`make demo` runs end to end at the smoke budget through the same code path."""
 
+import multiprocessing
 import re
+from dataclasses import replace
 
 import pytest
 
-from icadapt.demo import DemoConfig, run_demo
+from icadapt.data.collect import CollectConfig, collect
+from icadapt.demo import DemoConfig, _train_side_by_side, run_demo
+from icadapt.train import TrainConfig, resolve_policy_config
 
 
 @pytest.mark.slow
@@ -32,3 +36,16 @@ def test_demo_smoke_writes_report_plot_and_table(tmp_path, capsys):
     mtime = (out / "demos.hdf5").stat().st_mtime
     run_demo(DemoConfig(out=out, profile="smoke", progress=False))
     assert (out / "demos.hdf5").stat().st_mtime == mtime
+
+
+@pytest.mark.timeout(120)  # waiting for the long run instead of stopping it would take hours
+def test_a_failed_run_stops_the_run_beside_it_and_raises_its_error(tmp_path):
+    data = tmp_path / "demos.hdf5"
+    collect(CollectConfig(task="metaworld/reach-v3", out=data, episodes=2, seed=0, progress=False))
+    long = TrainConfig(data=str(data), out=str(tmp_path / "long"), preset="cpu", obs_encoder="state", history=0,
+                       steps=10**6, batch_size=8, normalizer_windows=256, progress=False)
+    broken = replace(long, data=str(tmp_path / "missing.hdf5"), out=str(tmp_path / "broken"))
+    runs = {"long": long, "broken": broken}
+    with pytest.raises(Exception, match="missing.hdf5"):
+        _train_side_by_side({name: (c, resolve_policy_config(c, False)) for name, c in runs.items()}, progress=False)
+    assert multiprocessing.active_children() == []

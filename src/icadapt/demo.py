@@ -17,7 +17,6 @@ import multiprocessing
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -109,18 +108,25 @@ def _train_side_by_side(runs: dict[str, tuple[TrainConfig, PolicyConfig]], progr
 
     The small transformer's steps are too small to keep two threads busy: on 2 cores, one thread
     each, the demo's two 3000-step runs side by side took 9.1-11.3 min, one after the other 14.6.
-    One bar follows both through their logs.
+    One bar follows both through their logs. A run that fails stops the others at once (leaving
+    the last checkpoint each wrote; a rerun resumes from it) and raises its error.
     """
     threads = max(1, len(os.sched_getaffinity(0)) // len(runs))
-    with ProcessPoolExecutor(len(runs), mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {name: pool.submit(_train_one, c, p, threads) for name, (c, p) in runs.items()}
+    # A Pool, not a ProcessPoolExecutor: leaving its block terminates the workers still training.
+    with multiprocessing.get_context("spawn").Pool(len(runs)) as pool:
+        pending = {name: pool.apply_async(_train_one, (c, p, threads)) for name, (c, p) in runs.items()}
         with tqdm(total=sum(c.steps for c, _ in runs.values()), desc=f"train {' + '.join(runs)}",
                   disable=not progress) as bar:
-            while wait(futures.values(), timeout=2).not_done:
+            while not all(r.ready() for r in pending.values()):
+                for name, r in pending.items():
+                    if r.ready() and not r.successful():
+                        print(f"train {name}: failed, stopping the others")
+                        r.get()  # raises the run's own error, its traceback attached
+                time.sleep(2)
                 bar.update(sum(_logged_step(Path(c.out)) for c, _ in runs.values()) - bar.n)
             bar.update(bar.total - bar.n)
-        for name, future in futures.items():
-            print(f"train {name}: {future.result()} -> {runs[name][0].out}")
+        for name, r in pending.items():
+            print(f"train {name}: {r.get()} -> {runs[name][0].out}")
 
 
 def run_demo(cfg: DemoConfig) -> Path:
