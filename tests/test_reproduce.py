@@ -6,6 +6,7 @@ about half of it); the timeout keeps the whole module within the five minutes CI
 """
 
 import json
+import re
 import shutil
 import time
 from pathlib import Path
@@ -53,6 +54,7 @@ def test_every_recipe_writes_its_report_sweeps_and_manifest(runs):
         report = (out / "report.md").read_text()
         assert report.startswith(f"# {name} on {TASK}, profile smoke")
         assert f"icadapt reproduce {name} --task {TASK} --profile smoke" in report and "Wall time" in report
+        assert re.search(r"the sweeps' cells record [1-9]\d* s of evaluation", report)  # cells run, and timed
         for policy in ("| expert |", "| oracle |", "| explicit |", "| nominal |"):
             assert policy in report
     assert "| A | " in (runs["fig3"][0] / "report.md").read_text()
