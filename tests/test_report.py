@@ -46,3 +46,16 @@ def test_report_elsewhere_with_a_preamble_and_sections(tmp_path):
     assert text.index("| expert | ") < text.index("## Videos\n\n- [a](a.mp4)\n\n") < text.index("## Provenance")
     assert "![success curves](success_curves.png)" in text and (tmp_path / "success_curves.png").exists()
     assert not (tmp_path / "sweeps" / "report.md").exists()
+
+
+def test_a_sweep_still_running_shows_its_cells_so_far_and_no_red(tmp_path):
+    task = make_task("metaworld/reach-v3")
+    for name in ("a-running", "b-done"):
+        spec = SweepSpec(task=task, policy=PolicySpec("expert"), grid="additive:x:-0.2..0.2:3", episodes=1)
+        run_sweep(spec, tmp_path / name, executor=LocalExecutor(workers=0, slots=1), progress=False, print_results=False)
+    table = tmp_path / "a-running" / "cells.csv"
+    table.write_text("".join(table.read_text().splitlines(keepends=True)[:2]))  # its header and first cell
+    text = write_report(ReportConfig(dir=tmp_path)).read_text()
+    assert "(eps = -0.2, +0, +0.2)" in text  # the columns of the sweep that has every cell
+    running = next(line for line in text.splitlines() if line.startswith("| a-running |"))
+    assert running.endswith("| — | — | partial: 1 of 3 cells |")

@@ -92,15 +92,18 @@ def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
         group = [s for s in sweeps if bool(s.description.get("grid")) == (kind == "grid")]
         if not group:
             continue
-        cells = [r["cell"] for r in group[0].rows]
-        header = "eps = " + ", ".join(f"{float(r['value']):+g}" for r in group[0].rows) if kind == "grid" else ""
+        columns = max(group, key=lambda s: len(s.rows)).rows  # a sweep still running lacks its last cells
+        cells = [r["cell"] for r in columns]
+        header = "eps = " + ", ".join(f"{float(r['value']):+g}" for r in columns) if kind == "grid" else ""
         lines += [f"{level} {'Fixed dynamics' if kind == 'grid' else 'Schedules'}" + (f" ({header})" if header else ""), "",
                   "| policy | " + " | ".join(cells) + " | RED (neg / pos; in-distribution mean) |",
                   "| --- |" + " --- |" * (len(cells) + 1)]
         for s in group:
             by_cell = {r["cell"]: r for r in s.rows}
             red = ""
-            if kind == "grid" and s.delta is not None:
+            if len(s.rows) < len(s.description["cells"]):  # RED over the cells run so far would mislead
+                red = f"partial: {len(s.rows)} of {len(s.description['cells'])} cells"
+            elif kind == "grid" and s.delta is not None:
                 try:
                     r = relative_extrapolation_distance([float(x["value"]) for x in s.rows],
                                                         [int(x["successes"]) / int(x["episodes"]) for x in s.rows],
