@@ -68,6 +68,10 @@ def _discover(root: Path) -> list[_Sweep]:
     return [_load(p.parent) for p in sorted(root.glob("*/sweep.json")) if (p.parent / "cells.csv").exists()]
 
 
+def _complete(s: _Sweep) -> bool:
+    return len(s.rows) == len(s.description["cells"])
+
+
 def _cell(row: dict[str, str]) -> str:
     k, n = int(row["successes"]), int(row["episodes"])
     return f"{k}/{n} ({100 * k / n:.0f}%) [{100 * float(row['ci_low']):.0f}, {100 * float(row['ci_high']):.0f}]"
@@ -78,8 +82,9 @@ def _curve_plot(sweeps: Sequence[_Sweep], png: Path, title: str, root: Path,
     grids = [s for s in sweeps if s.description.get("grid")]
     if not grids:
         return []
+    # A sweep still running is drawn without its RED, as in the tables: its first cells may miss the training range.
     curves = [Curve(s.name, tuple(float(r["value"]) for r in s.rows), tuple(int(r["successes"]) for r in s.rows),
-                    tuple(int(r["episodes"]) for r in s.rows), s.delta) for s in grids]
+                    tuple(int(r["episodes"]) for r in s.rows), s.delta if _complete(s) else None) for s in grids]
     deltas = {s.delta for s in grids if s.delta is not None}
     plot = plot_success_curves(curves, png, title=title, xlabel=xlabel,
                                shade_delta=deltas.pop() if len(deltas) == 1 else None)
@@ -101,7 +106,7 @@ def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
         for s in group:
             by_cell = {r["cell"]: r for r in s.rows}
             red = ""
-            if len(s.rows) < len(s.description["cells"]):  # RED over the cells run so far would mislead
+            if not _complete(s):  # RED over the cells run so far would mislead
                 red = f"partial: {len(s.rows)} of {len(s.description['cells'])} cells"
             elif kind == "grid" and s.delta is not None:
                 try:
@@ -213,7 +218,7 @@ def _cell_time(root: Path) -> str:
 
 def _evaluated(s: _Sweep) -> Evaluated | None:
     """A finished sweep's cells for the claims; None while cells are missing (a partial sweep would mislead)."""
-    if len(s.rows) < len(s.description["cells"]):
+    if not _complete(s):
         return None
     cells = tuple(CellCounts(r["cell"], float(r["value"]) if r["value"] else None, int(r["successes"]),
                              int(r["episodes"])) for r in s.rows)
