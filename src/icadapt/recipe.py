@@ -213,10 +213,7 @@ class Recipe:
         if entry in runs:
             return PolicySpec.of_run(runs[entry].config.out, runs[entry].policy)
         baseline = next(b for b in self.baselines if b.name == entry)
-        if baseline.source == EXPERT:
-            source = PolicySpec(EXPERT)
-        else:
-            source = PolicySpec.of_run(runs[baseline.source].config.out, runs[baseline.source].policy)
+        source = PolicySpec(EXPERT) if baseline.source == EXPERT else self._policy_spec(baseline.source, runs, demos)
         # The explicit estimator fits its inverse-dynamics model on the recipe's demonstrations, whatever it wraps.
         data = str(demos) if baseline.adapter == "explicit" else ""
         return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
