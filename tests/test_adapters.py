@@ -93,6 +93,29 @@ def test_oracle_inverts_the_true_dynamics_through_the_engine():
             {k: v[None] for k, v in task.make_env().reset(seed=0)[0].items()})
 
 
+class _Seeded:
+    """A nominal policy that records the episode seeds it is given."""
+
+    def __init__(self) -> None:
+        self.seeds: dict[int, int] = {}
+
+    def reset(self, indices=None) -> None: ...
+
+    def select_action(self, obs): ...
+
+    def seed_episode(self, slot: int, seed: int) -> None:
+        self.seeds[slot] = seed
+
+
+def test_adapters_pass_episode_seeds_on_to_the_policy_they_wrap():
+    model = InverseDynamics.fit([_lagged_episode(np.random.default_rng(0))])
+    for make in (OracleAdapter, lambda nominal: ExplicitEstimator(nominal, model, [0, 1])):
+        nominal = _Seeded()
+        make(nominal).seed_episode(1, 7)
+        assert nominal.seeds == {1: 7}
+    OracleAdapter(make_task(TASK).make_expert()).seed_episode(0, 7)  # a nominal policy that does not sample
+
+
 def test_policy_spec_carries_the_adapter():
     spec = PolicySpec("runs/nominal", adapter="explicit", data="demos.hdf5")
     assert PolicySpec.from_dict(spec.to_dict()) == spec

@@ -201,7 +201,7 @@ def test_record_videos_writes_one_playable_mp4_per_episode(tmp_path, monkeypatch
 
 
 def test_a_learned_policy_repeats_its_episodes_when_rerun(tmp_path):
-    """The policy's sampling noise is seeded from the jobs: the same jobs on the same slots repeat exactly."""
+    """The policy's sampling noise is seeded from each episode's seed: the same jobs on the same slots repeat exactly."""
     from icadapt.policy import DiffusionPolicy, PolicyConfig
     from icadapt.policy.normalizer import Normalizer
 
@@ -212,4 +212,22 @@ def test_a_learned_policy_repeats_its_episodes_when_rerun(tmp_path):
     runs = [evaluate(task, policy, parse_dynamics("additive:x:=0.2"), 2, workers=0, slots=2, traces=True)
             for _ in range(2)]
     for a, b in zip(*runs):
+        np.testing.assert_array_equal(a.trace.commanded, b.trace.commanded)
+
+
+def test_a_learned_policys_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
+    """Episode noise is seeded per episode: a cell played after other cells, as in a wider grid or a resumed
+    sweep, repeats the cell played alone (one slot, so even the batched arithmetic is the same)."""
+    from icadapt.policy import DiffusionPolicy, PolicyConfig
+    from icadapt.policy.normalizer import Normalizer
+
+    task = make_task("metaworld/reach-v3", max_episode_steps=12)
+    cfg = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=1, heads=2, obs_encoder="state")
+    normalizer = Normalizer(-torch.ones(4), torch.ones(4), -torch.ones(21), torch.ones(21))
+    policy = DiffusionPolicy(cfg, normalizer, action_dim=4, state_dim=21).eval()
+    cell = parse_dynamics("additive:x:=0.2")
+    alone = rollout(task, policy, episode_jobs(cell, 2), slots=1, workers=0, traces=True)
+    jobs = episode_jobs(parse_dynamics("additive:x:=-0.3"), 3) + episode_jobs(cell, 2, cell=1)
+    after = rollout(task, policy, jobs, slots=1, workers=0, traces=True)[3:]
+    for a, b in zip(alone, after):
         np.testing.assert_array_equal(a.trace.commanded, b.trace.commanded)

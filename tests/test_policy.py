@@ -198,6 +198,26 @@ def test_reactive_and_ablated_policies_run_the_same_path_and_are_deterministic(c
     assert policy._buffer.obs["state"].shape[1] == config.obs_steps
 
 
+def test_a_seeded_episode_samples_the_same_noise_whatever_the_other_slots_do():
+    policy, _ = tiny_policy()
+    same = {"state": np.ones((2, 4), np.float32)}
+
+    def first_actions(seeds, draws_before=0):
+        policy.reset()
+        torch.randn(draws_before)  # whatever consumed torch's global generator before this episode
+        for slot, seed in enumerate(seeds):
+            policy.reset([slot])
+            policy.seed_episode(slot, seed)
+        return policy.select_action(same)
+
+    a, b = first_actions([3, 5]), first_actions([5, 3], draws_before=17)
+    np.testing.assert_array_equal(a[0], b[1])
+    np.testing.assert_array_equal(a[1], b[0])
+    assert not np.array_equal(a[0], a[1])
+    policy.reset([0])  # a new episode without a seed draws from the global generator again
+    assert 0 not in policy._episode_noise and 1 in policy._episode_noise
+
+
 def test_presets_build_and_validate():
     norm = Normalizer.fit(torch.randn(10, 4), torch.randn(10, 9))
     for name, preset in PRESETS.items():

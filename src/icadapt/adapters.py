@@ -28,7 +28,7 @@ import numpy as np
 
 from icadapt.data.episodes import Episode
 from icadapt.dynamics import Dynamics
-from icadapt.envs.base import Policy
+from icadapt.envs.base import EpisodeSeeded, Policy
 # The smallest estimated gain a command divides by, as in the policy's own inverse compensation.
 from icadapt.policy.policy import MIN_GAIN
 
@@ -92,7 +92,17 @@ class InverseDynamics:
         return np.concatenate([delta, np.ones((len(delta), 1))], axis=1) @ self.weights
 
 
-class OracleAdapter:
+class _NominalWrapper:
+    """What an adapter passes straight on to the nominal policy it wraps."""
+
+    nominal: Policy
+
+    def seed_episode(self, slot: int, seed: int) -> None:
+        if isinstance(self.nominal, EpisodeSeeded):
+            self.nominal.seed_episode(slot, seed)
+
+
+class OracleAdapter(_NominalWrapper):
     """The nominal policy plus the exact inverse of each episode's true dynamics."""
 
     def __init__(self, nominal: Policy) -> None:
@@ -125,7 +135,7 @@ class OracleAdapter:
         return commands.astype(np.float32)
 
 
-class ExplicitEstimator:
+class ExplicitEstimator(_NominalWrapper):
     """The nominal policy plus an online least-squares estimate of the dynamics (see the module docstring).
 
     For each motion dimension d it minimizes, over k and b,

@@ -9,9 +9,14 @@ and wrapping them in `DynamicsWrapper`. ``workers=0`` steps them in-process.
 Determinism: episode k of a cell is ``env.reset(seed=base_seed + k)`` and its
 theta is ``dynamics.sample(np.random.default_rng(base_seed + k))`` (the wrapper
 draws it from the reset seed). A slot's env is reused across episodes, which is
-safe because a seeded reset fixes the whole episode, so for a policy without
-cross-slot randomness (the noiseless scripted expert) each episode's outcome does
-not depend on how episodes are spread over slots, workers or machines.
+safe because a seeded reset fixes the whole episode. A sampling policy that is
+`EpisodeSeeded` (the diffusion policy, and the adapters around it) draws each
+episode's noise from a generator seeded with the episode's seed, so, like the
+noiseless scripted expert, it plays episode k of a cell the same whichever
+episodes ran before or beside it: in another sweep's grid, or after a sweep
+resumed. That is exact to the last bit with one slot; with several, which rows
+are sampled together varies, and a batched forward pass's arithmetic can depend
+on its batch's size.
 
 Faults: an exception from an env, a non-finite observation, a non-finite
 commanded action or a dead worker process fails that episode with a reason; the
@@ -35,7 +40,7 @@ import numpy as np
 import torch
 
 from icadapt.dynamics import Dynamics
-from icadapt.envs import DynamicsAware, Policy, Task
+from icadapt.envs import DynamicsAware, EpisodeSeeded, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
 
 if TYPE_CHECKING:
@@ -591,8 +596,8 @@ def rollout(
     pool = _Pool(task, n, workers, render)
     try:
         policy.reset()
-        # A learned policy samples from torch's global generator: seeded from the jobs, a rerun of the
-        # same jobs on the same slots repeats every episode.
+        # For a sampling policy that is not EpisodeSeeded and draws from torch's global generator:
+        # seeded from the jobs, a rerun of the same jobs on the same slots repeats every episode.
         torch.manual_seed(jobs[0].seed)
         requests: dict[int, _Reset | _Step] = {}
         for slot in range(n):
@@ -620,6 +625,8 @@ def rollout(
                     continue
                 if isinstance(sent[slot], _Reset):
                     policy.reset([slot])  # a fresh episode on this slot: forget the previous one
+                    if isinstance(policy, EpisodeSeeded):
+                        policy.seed_episode(slot, run.job.seed)
                     if isinstance(policy, DynamicsAware):
                         policy.set_dynamics(slot, run.job.dynamics, np.asarray(run.theta))
                 last_obs[slot] = reply.obs

@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from dataclasses import fields
 from typing import Any, Callable
 
-from icadapt.envs.base import DynamicsAware, Policy, ScriptedExpert, Task
+from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpert, Task
 from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.envs.libero import LiberoTask
 
@@ -45,4 +45,4 @@ def make_task(name: str, **settings: Any) -> Task:
     return factory(name=name, **settings)
 
 
-__all__ = ["DynamicsAware", "Policy", "ScriptedExpert", "Task", "make_task", "register_family"]
+__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "register_family"]

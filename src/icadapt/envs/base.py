@@ -38,6 +38,15 @@ class DynamicsAware(Protocol):
         """Called after ``reset([slot])`` when an episode under ``dynamics`` with parameters ``theta`` starts."""
 
 
+@runtime_checkable
+class EpisodeSeeded(Protocol):
+    """A policy that samples, with noise seeded per episode: an episode's actions then depend on its own
+    seed, not on which episodes share its batch, ran before it, or were already done when a sweep resumed."""
+
+    def seed_episode(self, slot: int, seed: int) -> None:
+        """Called after ``reset([slot])`` with the seed of the episode that starts on ``slot``."""
+
+
 @dataclass(frozen=True)
 class Task(ABC):
     """A named simulator task.

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
@@ -21,6 +22,8 @@ from icadapt.policy.denoiser import Denoiser
 from icadapt.policy.normalizer import Normalizer
 
 Scheduler = DDPMScheduler | DDIMScheduler
+# One generator for a whole batch, or one per row (diffusers' convention, which its schedulers follow).
+Generators = torch.Generator | list[torch.Generator]
 
 # Bound on the samplers' intermediate x0 estimates, in normalized units (the fitted range is [-1, 1]).
 # Diffusion Policy clips at 1, which caps every command at the training range. Near t = T-1 the
@@ -60,7 +63,7 @@ def make_sampler(config: PolicyConfig) -> Scheduler:
 
 
 def denoise(scheduler: Scheduler, eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-            noise: torch.Tensor, num_steps: int, generator: torch.Generator | None = None,
+            noise: torch.Tensor, num_steps: int, generator: Generators | None = None,
             eta: float = 0.0) -> torch.Tensor:
     """Run the reverse process from ``noise``; ``eps_fn(x_t, t) -> predicted noise``; ``eta`` is DDIM's."""
     scheduler.set_timesteps(num_steps, device=noise.device)
@@ -150,6 +153,7 @@ class DiffusionPolicy(nn.Module):
         self.train_scheduler = make_train_scheduler(config)
         self.sampler = make_sampler(config)
         self._buffer: _ContextBuffer | None = None
+        self._episode_noise: dict[int, torch.Generator] = {}  # env slot -> its episode's generator (seed_episode)
         if config.history_encoding == "estimator":
             # How the estimator's read-out is used at run time (`calibrate_estimator`); identity until calibrated.
             self.register_buffer("estimate_gain", torch.ones(2 * action_dim))
@@ -282,13 +286,13 @@ class DiffusionPolicy(nn.Module):
         return self._runtime_estimate(self.denoiser.estimate(self.prepare_context(context, pixels=False)))
 
     @torch.no_grad()
-    def predict_chunk(self, context: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """Sample a chunk ``(B, H, A)`` of model-space commanded actions for a batch of contexts."""
+    def predict_chunk(self, context: dict[str, torch.Tensor], generator: Generators | None = None) -> torch.Tensor:
+        """Sample a chunk ``(B, H, A)`` of model-space commanded actions for a batch of contexts; ``generator``
+        is torch's global one when None, or a list of one generator per row."""
         inputs = self.prepare_context(context)
         b = inputs["obs_mask"].shape[0]
         ctx = self.denoiser.encode(inputs)
-        gdev = generator.device if generator is not None else self.device
-        noise = torch.randn((b, self.config.horizon, self.action_dim), generator=generator, device=gdev).to(self.device)
+        noise = randn_tensor((b, self.config.horizon, self.action_dim), generator=generator, device=self.device)
         steps = self.config.num_train_timesteps if self.config.sampler == "ddpm" else self.config.num_inference_steps
         x = denoise(self.sampler, lambda x_t, t: self.denoiser(x_t, t.to(self.device), ctx), noise, steps,
                     generator, self.config.ddim_eta)
@@ -302,14 +306,25 @@ class DiffusionPolicy(nn.Module):
         return (chunk - b) / k.clamp(min=MIN_GAIN)
 
     def reset(self, indices: Sequence[int] | None = None) -> None:
-        """Forget the context and the queued actions of all env slots, or of ``indices`` only."""
-        if indices is None or self._buffer is None:
+        """Forget the context, the queued actions and the episode seed of all env slots, or of ``indices`` only."""
+        if indices is None:
             self._buffer = None
+            self._episode_noise.clear()
+            return
+        for i in indices:
+            self._episode_noise.pop(int(i), None)
+        if self._buffer is None:
             return
         idx = torch.as_tensor(list(indices), dtype=torch.long)
         if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= self._buffer.n):
             raise IndexError(f"reset indices {list(indices)} out of range for {self._buffer.n} env slots")
         self._buffer.clear(idx.to(self._buffer.obs_mask.device))
+
+    def seed_episode(self, slot: int, seed: int) -> None:
+        """Draw the sampling noise of the episode starting on ``slot`` from its own generator, seeded with
+        ``seed``: its chunks then depend on that seed alone, not on the episodes that ran before it or
+        beside it (a sweep's other cells, or where a resumed sweep restarted). Cleared by ``reset``."""
+        self._episode_noise[slot] = torch.Generator().manual_seed(seed)
 
     def _obs_tensors(self, obs_batch: dict[str, np.ndarray | torch.Tensor]) -> dict[str, torch.Tensor]:
         keys = (["state"] if self.config.uses_state else []) + (["pixels"] if self.config.uses_pixels else [])
@@ -326,6 +341,12 @@ class DiffusionPolicy(nn.Module):
         if "pixels" in out and tuple(out["pixels"].shape) != (n, *self.image_shape):
             raise ValueError(f"obs 'pixels' must have shape (N, {self.image_shape}), got {tuple(out['pixels'].shape)}")
         return {k: v.to(self.device) for k, v in out.items()}
+
+    def _row_generators(self, rows: torch.Tensor) -> list[torch.Generator] | None:
+        gens = [self._episode_noise.get(int(i)) for i in rows]
+        if all(g is None for g in gens):
+            return None
+        return [torch.default_generator if g is None else g for g in gens]
 
     def _chunk_length(self, past_action_mask: torch.Tensor) -> torch.Tensor:
         """How many actions of a new chunk to execute: ``n_act``, or ``n_act_warmup`` while the context
@@ -344,7 +365,9 @@ class DiffusionPolicy(nn.Module):
         """One env step for N envs: ``{"state": (N, D), ["pixels": (N, H, W, 3)]} -> (N, A)`` commanded actions.
 
         Env units (the model-space action divided by ``action_scale``). A new chunk is sampled,
-        batched, only for the slots whose queue of ``n_act`` actions has run out.
+        batched, only for the slots whose queue of ``n_act`` actions has run out, with noise from
+        ``generator`` if given, else from each slot's episode generator (``seed_episode``), else from
+        torch's global one.
         """
         cfg = self.config
         obs = self._obs_tensors(obs_batch)
@@ -357,7 +380,7 @@ class DiffusionPolicy(nn.Module):
         buf.push_obs(obs)
         need = torch.nonzero(buf.queue_left == 0).flatten()
         if need.numel():
-            chunk = self.predict_chunk(buf.context(need), generator)
+            chunk = self.predict_chunk(buf.context(need), generator if generator is not None else self._row_generators(need))
             buf.queue[need] = chunk[:, : cfg.n_act]
             buf.queue_left[need] = self._chunk_length(buf.action_mask[need])
             buf.queue_pos[need] = 0
