@@ -287,8 +287,8 @@ class DiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_chunk(self, context: dict[str, torch.Tensor], generator: Generators | None = None) -> torch.Tensor:
-        """Sample a chunk ``(B, H, A)`` of model-space commanded actions for a batch of contexts; ``generator``
-        is torch's global one when None, or a list of one generator per row."""
+        """Sample a chunk ``(B, H, A)`` of model-space commanded actions for a batch of contexts. The noise
+        comes from ``generator``: one for the whole batch, a list of one per row, or torch's global one."""
         inputs = self.prepare_context(context)
         b = inputs["obs_mask"].shape[0]
         ctx = self.denoiser.encode(inputs)
