@@ -24,7 +24,9 @@ from icadapt.sweep import (
     LocalExecutor,
     RayExecutor,
     SweepSpec,
+    checkout_commit,
     format_table,
+    git_commit,
     grid_cells,
     load_cells,
     run_sweep,
@@ -200,3 +202,23 @@ def test_a_run_directory_policy_is_swept_with_the_delta_from_its_config(tmp_path
     assert [r.steps for c in result.cells for r in c.records] == [6] * 6
     red = json.loads((tmp_path / "sweep" / "red.json").read_text())
     assert red["delta"] == 0.1 and "undefined" in red["error"]  # an untrained policy never succeeds
+
+
+def test_a_sweep_records_its_commit_and_whether_its_code_differs_from_it(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    assert checkout_commit(tmp_path) is None  # not a checkout
+    git("init", "-q")
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "code.py").write_text("x = 1\n")
+    (tmp_path / "notes.md").write_text("results\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
+    assert checkout_commit(tmp_path / "pkg") == head
+    (tmp_path / "notes.md").write_text("results being written\n")  # outside the code: still clean
+    assert checkout_commit(tmp_path / "pkg") == head
+    (tmp_path / "pkg" / "code.py").write_text("x = 2\n")
+    assert checkout_commit(tmp_path / "pkg") == head + "-dirty"
+    assert git_commit() is git_commit()  # asked once per process: the code it imported

@@ -26,6 +26,7 @@ and a resumed sweep's cells are those an uninterrupted run would have given.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import os
@@ -331,16 +332,27 @@ def _write_atomic(path: Path, text: str) -> None:
         os.close(dir_fd)
 
 
-def git_commit() -> str | None:
-    """The commit of the checkout icadapt runs from, or None outside a git checkout."""
+def checkout_commit(directory: Path) -> str | None:
+    """HEAD of the git checkout holding ``directory``, with ``-dirty`` when files under ``directory`` differ
+    from it; None outside a git checkout."""
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["git", *args], cwd=directory, capture_output=True, text=True, timeout=10)
+
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-            capture_output=True, text=True, timeout=10, check=True,
-        )
+        head = git("rev-parse", "HEAD")
+        if head.returncode != 0 or not head.stdout.strip():
+            return None
+        changed = git("diff", "--quiet", "HEAD", "--", ".").returncode != 0
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None
+    return head.stdout.strip() + ("-dirty" if changed else "")
+
+
+@functools.cache
+def git_commit() -> str | None:
+    """The commit of the icadapt code this process runs, as the checkout stood when first asked: a long
+    run keeps the code it imported, so a commit made while it runs must not be recorded as its own."""
+    return checkout_commit(Path(__file__).resolve().parent)
 
 
 def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
