@@ -163,6 +163,10 @@ class Dynamics(ABC):
 
     dims: tuple[int, ...]
 
+    # Each family declares what theta holds: P = shared_params + params_per_dim * len(dims).
+    constant: ClassVar[bool]  # True when theta fixes k and b for the whole episode
+    shared_params: ClassVar[int] = 0
+    params_per_dim: ClassVar[int] = 0
     table_length: ClassVar[int | None] = None  # steps theta covers, for families with pre-drawn tables
 
     def __post_init__(self) -> None:
@@ -177,14 +181,9 @@ class Dynamics(ABC):
         """Compact text form; ``parse_dynamics(d.spec) == d``."""
 
     @property
-    @abstractmethod
-    def constant(self) -> bool:
-        """True when theta fixes k and b for the whole episode."""
-
-    @property
-    @abstractmethod
     def param_dim(self) -> int:
         """P, the length of one theta vector."""
+        return self.shared_params + self.params_per_dim * len(self.dims)
 
     @abstractmethod
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -336,6 +335,8 @@ def _full(shape: tuple[int, ...], values: list[float]) -> np.ndarray:
 class NoDynamics(Dynamics):
     """The identity, spec ``none``: no randomization. theta is empty (P = 0)."""
 
+    constant: ClassVar[bool] = True
+
     dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
@@ -346,14 +347,6 @@ class NoDynamics(Dynamics):
     @property
     def spec(self) -> str:
         return "none"
-
-    @property
-    def constant(self) -> bool:
-        return True
-
-    @property
-    def param_dim(self) -> int:
-        return 0
 
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         return np.zeros(shape + (0,))
@@ -368,6 +361,9 @@ class Additive(Dynamics):
 
     theta = eps, one value per dim (P = len(dims)), constant for the episode.
     """
+
+    constant: ClassVar[bool] = True
+    params_per_dim: ClassVar[int] = 1
 
     low: float
     high: float
@@ -384,14 +380,6 @@ class Additive(Dynamics):
     def spec(self) -> str:
         return f"additive:{_fmt_dims(self.dims)}:U({_fmt(self.low)},{_fmt(self.high)})"
 
-    @property
-    def constant(self) -> bool:
-        return True
-
-    @property
-    def param_dim(self) -> int:
-        return len(self.dims)
-
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         return rng.uniform(self.low, self.high, shape + (len(self.dims),))
 
@@ -405,6 +393,9 @@ class AdditiveFixed(Dynamics):
 
     theta = eps (P = len(dims)); ``sample`` returns it without drawing.
     """
+
+    constant: ClassVar[bool] = True
+    params_per_dim: ClassVar[int] = 1
 
     eps: tuple[float, ...]
 
@@ -421,14 +412,6 @@ class AdditiveFixed(Dynamics):
     def spec(self) -> str:
         return f"additive:{_fmt_dims(self.dims)}:=" + ",".join(_fmt(v) for v in self.eps)
 
-    @property
-    def constant(self) -> bool:
-        return True
-
-    @property
-    def param_dim(self) -> int:
-        return len(self.dims)
-
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         return _full(shape, list(self.eps))
 
@@ -444,6 +427,9 @@ class Affine(Dynamics):
     k and b are drawn independently per dim; k must stay positive so the map is invertible and
     never flips a direction. theta = (k_1..k_D, b_1..b_D), P = 2 * len(dims).
     """
+
+    constant: ClassVar[bool] = True
+    params_per_dim: ClassVar[int] = 2
 
     k_low: float
     k_high: float
@@ -470,14 +456,6 @@ class Affine(Dynamics):
         k, b = _fmt_range(self.k_low, self.k_high), _fmt_range(self.b_low, self.b_high)
         return f"affine:{_fmt_dims(self.dims)}:k={k},b={b}"
 
-    @property
-    def constant(self) -> bool:
-        return True
-
-    @property
-    def param_dim(self) -> int:
-        return 2 * len(self.dims)
-
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         # uniform(v, v) is exactly v, so fixed k or b need no special case.
         k = rng.uniform(self.k_low, self.k_high, shape + (len(self.dims),))
@@ -494,15 +472,9 @@ class _PerStepTable(Dynamics):
     """A family whose theta is a pre-drawn table eps[t, d] for t < TABLE_LENGTH, flattened row-major
     (index t * D + d): executed = commanded - eps_t. Subclasses say how the table is drawn."""
 
+    constant: ClassVar[bool] = False
+    params_per_dim: ClassVar[int] = TABLE_LENGTH
     table_length: ClassVar[int | None] = TABLE_LENGTH
-
-    @property
-    def constant(self) -> bool:
-        return False
-
-    @property
-    def param_dim(self) -> int:
-        return TABLE_LENGTH * len(self.dims)
 
     def _eval(self, theta: Array, t: Array, xp: Any) -> tuple[Array, Array]:
         d = len(self.dims)
@@ -542,6 +514,9 @@ class PowerLaw(Dynamics):
     theta = (c, p), P = 2.
     """
 
+    constant: ClassVar[bool] = False
+    shared_params: ClassVar[int] = 2
+
     c: float
     p: float
 
@@ -553,14 +528,6 @@ class PowerLaw(Dynamics):
     @property
     def spec(self) -> str:
         return f"powerlaw:{_fmt_dims(self.dims)}:{_fmt(self.c)},{_fmt(self.p)}"
-
-    @property
-    def constant(self) -> bool:
-        return False
-
-    @property
-    def param_dim(self) -> int:
-        return 2
 
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         return _full(shape, [self.c, self.p])
@@ -577,6 +544,10 @@ class Sinusoid(Dynamics):
     Without a phase, each dim draws its own phase ~ U[0, 2 pi) per episode.
     theta = (A, period, phase_1..phase_D), P = 2 + len(dims).
     """
+
+    constant: ClassVar[bool] = False
+    shared_params: ClassVar[int] = 2
+    params_per_dim: ClassVar[int] = 1
 
     amplitude: float
     period: float
@@ -596,14 +567,6 @@ class Sinusoid(Dynamics):
     def spec(self) -> str:
         phase = "" if self.phase is None else f",{_fmt(self.phase)}"
         return f"sinusoid:{_fmt_dims(self.dims)}:{_fmt(self.amplitude)},{_fmt(self.period)}{phase}"
-
-    @property
-    def constant(self) -> bool:
-        return False
-
-    @property
-    def param_dim(self) -> int:
-        return 2 + len(self.dims)
 
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         d = len(self.dims)
@@ -660,6 +623,9 @@ class Step(Dynamics):
     theta = (before, after, t0), P = 3.
     """
 
+    constant: ClassVar[bool] = False
+    shared_params: ClassVar[int] = 3
+
     before: float
     after: float
     t0: int
@@ -675,14 +641,6 @@ class Step(Dynamics):
     @property
     def spec(self) -> str:
         return f"step:{_fmt_dims(self.dims)}:{_fmt(self.before)},{_fmt(self.after)}@{self.t0}"
-
-    @property
-    def constant(self) -> bool:
-        return False
-
-    @property
-    def param_dim(self) -> int:
-        return 3
 
     def _draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         return _full(shape, [self.before, self.after, float(self.t0)])
