@@ -56,7 +56,7 @@ def test_every_recipe_writes_its_report_sweeps_and_manifest(runs):
         report = (out / "report.md").read_text()
         assert report.startswith(f"# {name} on {TASK}, profile smoke")
         assert f"icadapt reproduce {name} --task {TASK} --profile smoke" in report and "Wall time" in report
-        assert re.search(r"the sweeps' cells record [1-9]\d* s of evaluation", report)  # cells run, and timed
+        assert re.search(r"the sweeps' cells record ([1-9]\d* s|\d+\.\d (min|h)) of evaluation", report)  # cells run, and timed
         for policy in ("| expert |", "| oracle |", "| explicit |", "| nominal |"):
             assert policy in report
     assert "| A | " in (runs["fig3"][0] / "report.md").read_text()
