@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -242,6 +243,21 @@ def test_constant_families_keep_k_and_b_at_every_t(dyn: Dynamics) -> None:
 
 def test_constant_flags() -> None:
     assert [d.constant for d in FAMILIES] == [True] * 5 + [False] * 6
+
+
+def test_a_family_without_constant_fails_when_built() -> None:
+    @dataclass(frozen=True)
+    class Forgetful(Dynamics):
+        spec = "forgetful"
+
+        def _draw(self, rng, shape):
+            return np.zeros(shape + (0,))
+
+        def _eval(self, theta, t, xp):
+            return 1.0, 0.0
+
+    with pytest.raises(TypeError, match="Forgetful must declare `constant: ClassVar"):
+        Forgetful(dims=(0,))
 
 
 def test_powerlaw_matches_the_formula() -> None:
