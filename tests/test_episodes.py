@@ -204,6 +204,16 @@ def _h5_file(path: Path, lengths: tuple[int, ...] = (3, 5)) -> h5py.File:
     return handle
 
 
+def _with_dataset(path: Path, demo: str, key: str, data: np.ndarray) -> Path:
+    """A valid file whose ``demo``'s dataset ``key`` is replaced by (or added as) ``data``."""
+    with _h5_file(path) as handle:
+        group = handle[f"data/{demo}"]
+        if key in group:
+            del group[key]
+        group.create_dataset(key, data=data)
+    return path
+
+
 def test_hand_built_file_reads(tmp_path: Path) -> None:
     path = tmp_path / "hand.hdf5"
     _h5_file(path).close()
@@ -236,12 +246,7 @@ def test_missing_data_group_is_refused(tmp_path: Path) -> None:
     ],
 )
 def test_mismatched_lengths_are_refused(tmp_path: Path, key: str, replacement: np.ndarray) -> None:
-    path = tmp_path / "hand.hdf5"
-    with _h5_file(path) as handle:
-        demo = handle["data/demo_1"]
-        if key in demo:
-            del demo[key]
-        demo.create_dataset(key, data=replacement)
+    path = _with_dataset(tmp_path / "hand.hdf5", "demo_1", key, replacement)
     _refused(path, "demo_1", key, f"has {len(replacement)} steps but actions has 5")
 
 
@@ -273,12 +278,7 @@ def test_num_demos_mismatch_is_refused(tmp_path: Path) -> None:
 def test_wrong_dtypes_and_shapes_are_refused(
     tmp_path: Path, key: str, replacement: np.ndarray, words: tuple[str, ...]
 ) -> None:
-    path = tmp_path / "hand.hdf5"
-    with _h5_file(path) as handle:
-        demo = handle["data/demo_1"]
-        if key in demo:
-            del demo[key]
-        demo.create_dataset(key, data=replacement)
+    path = _with_dataset(tmp_path / "hand.hdf5", "demo_1", key, replacement)
     _refused(path, "demo_1", key, *words)
 
 
