@@ -73,6 +73,24 @@ def test_a_claim_with_no_cell_in_its_range_or_a_missing_policy_is_inconclusive()
     assert verdict.outcome == INCONCLUSIVE and "no-past-actions on additive" in verdict.evidence
 
 
+def partial(result: Evaluated, keep) -> Evaluated:
+    """``result`` as a sweep still running: only the cells whose grid value ``keep`` accepts are in."""
+    cells = tuple(c for c in result.cells if keep(c.value))
+    return Evaluated(cells, result.delta, tuple((c.label, c.value) for c in result.cells if not keep(c.value)))
+
+
+def test_a_partial_sweep_is_judged_when_the_cells_a_claim_pools_are_all_in():
+    results = {"additive": {"full": flat(0.6), "no-past-actions": flat(0.05), "no-past-obs": flat(0.1)}}
+    inside_only = {n: partial(e, lambda v: abs(v) <= 0.5) for n, e in results["additive"].items()}
+    assert not inside_only["full"].complete
+    assert history_claim().judge({"additive": inside_only}) == history_claim().judge(results)
+    # One pooled cell (eps = 0.25) of one ablation still to run: no verdict on the cells so far.
+    inside_only["no-past-obs"] = partial(results["additive"]["no-past-obs"], lambda v: v != 0.25)
+    verdict = history_claim().judge({"additive": inside_only})
+    assert verdict.outcome == INCONCLUSIVE
+    assert verdict.evidence == "cells it needs not evaluated (yet): no-past-obs on additive (1 cell)"
+
+
 # The paper's Fig. 3 shape: A (delta 0.5) holds its level to |eps| = 0.75 and B (delta 1) falls right past 1.
 A_RATES = [0.0, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.0]
 B_RATES = [0.0, 0.0, 0.4, 0.4, 0.4, 0.4, 0.4, 0.0, 0.0, 0.0, 0.0]
@@ -138,6 +156,13 @@ def test_paper_numbers_are_measured_where_the_recipe_says():
     inside = PaperNumber("A in distribution", "additive", "A", "in_distribution", 0.4, "q")
     assert inside.measure(results) == ("40/100 (40%) [31, 50]", "yes")
     assert PaperNumber("x", "additive", "B", "red", 0.2, "q").measure(results) == ("not evaluated", "—")
+    # A sweep still running: in distribution needs only |eps| <= 0.5, RED needs every cell.
+    running = {"additive": {"A": partial(flat(0.4, n=20), lambda v: abs(v) <= 0.5)}}
+    assert inside.measure(running) == ("40/100 (40%) [31, 50]", "yes")
+    red = PaperNumber("x", "additive", "A", "red", 0.55, "q")
+    assert red.measure(running) == ("not evaluated (yet): 4 of its cells", "—")
+    running = {"schedules": {"A": Evaluated(schedules.cells[:1], missing=(("powerlaw:x:-0.2,0.25", None),))}}
+    assert gaussian.measure(running)[1] == "yes" and power.measure(running)[0].startswith("not evaluated (yet)")
 
 
 def test_claim_and_number_tables_are_checked_key_by_key():

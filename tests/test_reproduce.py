@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from icadapt.recipe import available_recipes
+from icadapt.report import ReportConfig, write_report
 from icadapt.reproduce import ReproduceConfig, run_reproduce
 
 TASK = "metaworld/pick-place-v3"
@@ -68,6 +69,23 @@ def test_every_recipe_writes_its_report_sweeps_and_manifest(runs):
     tv = (runs["timevarying"][0] / "report.md").read_text()
     assert "| 46.7% |" in tv and "| 55.1% |" in tv and "![schedules](sweeps/schedules/schedules.png)" in tv
     assert "| 55.0% |" in (runs["fig3"][0] / "report.md").read_text()
+
+
+def test_a_partial_reproduction_judges_the_claims_whose_cells_are_all_in(runs, tmp_path):
+    out = tmp_path / "fig6"
+    shutil.copytree(runs["fig6"][0], out, ignore=shutil.ignore_patterns("checkpoints"))
+    table = out / "sweeps" / "additive" / "s0.1" / "cells.csv"
+    header, *rows = table.read_text().splitlines(keepends=True)
+
+    def report_without(values: set[float]) -> str:
+        table.write_text(header + "".join(r for r in rows if float(r.split(",")[1]) not in values))
+        return write_report(ReportConfig(dir=out)).read_text()
+
+    # The claim pools 0 <= |eps| <= 0.5: eps = 1 still to run does not hold it up, eps = 0 does.
+    text = report_without({1.0})
+    assert "partial: 2 of 3 cells" in text and "on 0 ≤ \\|eps\\| ≤ 0.5: s1 " in text
+    text = report_without({0.0, 1.0})
+    assert "cells it needs not evaluated (yet): s0.1 on additive (1 cell)" in text
 
 
 def test_a_rerun_reuses_every_stage(runs, capsys):

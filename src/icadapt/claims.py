@@ -52,10 +52,19 @@ class CellCounts:
 
 @dataclass(frozen=True)
 class Evaluated:
-    """One policy's cells in one sweep, and the half-width of its additive training range, if it has one."""
+    """One policy's cells in one sweep, and the half-width of its additive training range, if it has one.
+
+    ``missing`` names the sweep's cells not run yet, as (label, grid value): a judgement that needs
+    one of them abstains, one whose cells are all present is made on a partial sweep too.
+    """
 
     cells: tuple[CellCounts, ...]
     delta: float | None = None
+    missing: tuple[tuple[str, float | None], ...] = ()
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing
 
 
 Results = Mapping[str, Mapping[str, Evaluated]]
@@ -100,8 +109,8 @@ def all_of(outcomes: Iterable[str]) -> str:
     return REPRODUCED if outcomes and all(o == REPRODUCED for o in outcomes) else INCONCLUSIVE
 
 
-def _in_distribution(cell: CellCounts, delta: float) -> bool:
-    return cell.value is not None and abs(cell.value) <= delta + _TOL
+def _in_distribution(value: float | None, delta: float) -> bool:
+    return value is not None and abs(value) <= delta + _TOL
 
 
 def red_range(result: Evaluated) -> tuple[float, float, float] | None:
@@ -116,7 +125,7 @@ def red_range(result: Evaluated) -> tuple[float, float, float] | None:
     if not eps or any(e is None for e in eps):
         return None
     bounds = [wilson_interval(c.successes, c.episodes) for c in result.cells]
-    inside = [_in_distribution(c, result.delta) for c in result.cells]
+    inside = [_in_distribution(c.value, result.delta) for c in result.cells]
 
     def red(rates: list[float]) -> tuple[float, bool] | None:
         try:
@@ -217,20 +226,34 @@ class HistoryByDynamics:
 # --- the judges ------------------------------------------------------------------------------
 
 
-def _missing(results: Results, refs: Iterable[tuple[str, str]]) -> Verdict | None:
+def _every_cell(label: str, value: float | None) -> bool:
+    return True
+
+
+def _missing(results: Results, refs: Iterable[tuple[str, str]],
+             needed: Callable[[str, float | None], bool] = _every_cell) -> Verdict | None:
+    """Inconclusive while a referenced policy, or one of the cells the judgement pools, is not evaluated."""
+    refs = list(refs)
     absent = [f"{p} on {s}" for s, p in refs if p not in results.get(s, {})]
-    return Verdict(INCONCLUSIVE, f"not evaluated (yet): {', '.join(absent)}") if absent else None
+    if absent:
+        return Verdict(INCONCLUSIVE, f"not evaluated (yet): {', '.join(absent)}")
+    short = [f"{p} on {s} ({n} cell{'s' * (n > 1)})" for s, p in refs
+             if (n := sum(needed(*cell) for cell in results[s][p].missing))]
+    return Verdict(INCONCLUSIVE, f"cells it needs not evaluated (yet): {', '.join(short)}") if short else None
 
 
 def _judge_beats(p: Beats, results: Results) -> Verdict:
-    if (verdict := _missing(results, p.references())) is not None:
-        return verdict
     lo, hi = p.abs_eps
+
+    def needed(label: str, value: float | None) -> bool:
+        return value is not None and lo - _TOL <= abs(value) <= hi + _TOL
+
+    if (verdict := _missing(results, p.references(), needed)) is not None:
+        return verdict
     where = f"{lo:g} ≤ |eps| ≤ {hi:g}"
 
     def rate(name: str) -> SuccessRate:
-        return pooled(c for c in results[p.sweep][name].cells
-                      if c.value is not None and lo - _TOL <= abs(c.value) <= hi + _TOL)
+        return pooled(c for c in results[p.sweep][name].cells if needed(c.label, c.value))
 
     best = rate(p.policy)
     if best.episodes == 0:
@@ -427,6 +450,15 @@ class PaperNumber:
         if result is None:
             return "not evaluated", "—"
         if self.metric == "red":
+            needed = result.missing
+        elif self.metric == "cell":
+            needed = tuple(m for m in result.missing if m[0] == self.cell)
+        else:
+            needed = tuple(m for m in result.missing
+                           if result.delta is not None and _in_distribution(m[1], result.delta))
+        if needed:
+            return f"not evaluated (yet): {len(needed)} of its cells", "—"
+        if self.metric == "red":
             red = red_range(result)
             if red is None:
                 return "undefined (no in-distribution success or no training range)", "—"
@@ -437,7 +469,7 @@ class PaperNumber:
         elif result.delta is None:
             return "n/a (no additive training range)", "—"
         else:
-            cells = [c for c in result.cells if _in_distribution(c, result.delta)]
+            cells = [c for c in result.cells if _in_distribution(c.value, result.delta)]
         rate = pooled(cells)
         if rate.episodes == 0:
             return "no such cell", "—"

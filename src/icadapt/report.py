@@ -30,7 +30,7 @@ from icadapt.metrics import relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
-from icadapt.sweep import training_delta
+from icadapt.sweep import grid_cells, schedule_cells, training_delta
 
 
 @dataclass(frozen=True)
@@ -208,13 +208,14 @@ def _wall_time(stages: dict[str, dict[str, Any]]) -> str:
     return f"{_duration(sum(kinds.values()))} ({parts})"
 
 
-def _evaluated(s: _Sweep) -> Evaluated | None:
-    """A finished sweep's cells for the claims; None while cells are missing (a partial sweep would mislead)."""
-    if not _complete(s):
-        return None
+def _evaluated(s: _Sweep) -> Evaluated:
+    """A sweep's cells for the claims, and the ones still to run: each judgement decides whether it needs them."""
     cells = tuple(CellCounts(r["cell"], float(r["value"]) if r["value"] else None, int(r["successes"]),
                              int(r["episodes"])) for r in s.rows)
-    return Evaluated(cells, s.delta)
+    done = {c.label for c in cells}
+    grid, schedules = s.description["grid"], s.description["schedules"]
+    planned = grid_cells(grid) if grid is not None else schedule_cells(schedules)
+    return Evaluated(cells, s.delta, tuple((c.label, c.value) for c in planned if c.label not in done))
 
 
 def _reproduction(root: Path, title: str) -> list[str]:
@@ -245,12 +246,11 @@ def _reproduction(root: Path, title: str) -> list[str]:
         if not group:
             lines += ["Not evaluated yet.", ""]
             continue
-        results[sweep.name] = {s.name: e for s in group if (e := _evaluated(s)) is not None}
+        results[sweep.name] = {s.name: _evaluated(s) for s in group}
         if grid:
             lines += _curve_plot(group, group_dir / "success_curves.png", f"{task}: {sweep.name}", root,
                                  xlabel=f"grid value of {grid}")
-        elif results[sweep.name]:  # bars need every schedule of every policy they show
-            done = results[sweep.name]
+        elif done := {n: e for n, e in results[sweep.name].items() if e.complete}:  # bars need every schedule
             labels = [c.label for c in next(iter(done.values())).cells]
             counts = {n: [(c.successes, c.episodes) for c in e.cells] for n, e in done.items()}
             bars = plot_schedule_bars(labels, counts, group_dir / "schedules.png", title=f"{task}: {sweep.name}")
