@@ -204,6 +204,18 @@ def test_a_run_directory_policy_is_swept_with_the_delta_from_its_config(tmp_path
     assert red["delta"] == 0.1 and "undefined" in red["error"]  # an untrained policy never succeeds
 
 
+def test_the_training_range_is_in_env_units_for_a_run_with_scaled_actions(tmp_path):
+    from icadapt.checkpoint import write_run_config
+    from icadapt.policy.config import PolicyConfig
+
+    for scale, delta in ((1.0, 0.5), (5.0, 0.1), (0.1, 5.0)):
+        run = tmp_path / f"s{scale}"
+        run.mkdir()
+        write_run_config(run, {"train_dynamics": "additive:x:U(-0.5,0.5)"}, PolicyConfig(action_scale=scale),
+                         {"action_dim": 4, "state_dim": 21, "image_shape": None})
+        assert training_delta(PolicySpec(str(run))) == pytest.approx(delta)
+
+
 def test_a_sweep_records_its_commit_and_whether_its_code_differs_from_it(tmp_path):
     def git(*args):
         subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)

@@ -466,17 +466,20 @@ def print_table(cells: Sequence[CellResult], title: str = "") -> None:
 
 
 def training_delta(policy: PolicySpec) -> float | None:
-    """The half-width delta of a run's training dynamics ``additive:<dims>:U(-delta,delta)``, if it has one."""
+    """The half-width delta of a run's training dynamics ``additive:<dims>:U(-delta,delta)``, if it has one,
+    in the env's units, where sweeps perturb: a run with ``action_scale`` s met eps in its own units, s x the
+    env's, so its range in the env's is U(-delta / s, delta / s)."""
     if policy.is_expert:
         return None
     from icadapt.checkpoint import read_run_config
 
-    spec = read_run_config(Path(policy.source))["train"].get("train_dynamics")
+    config = read_run_config(Path(policy.source))
+    spec = config["train"].get("train_dynamics")
     if not isinstance(spec, str):
         return None
     dynamics = parse_dynamics(spec)
     if isinstance(dynamics, Additive) and dynamics.low == -dynamics.high:
-        return dynamics.high
+        return dynamics.high / float(config["policy"].get("action_scale", 1.0))
     return None
 
 
