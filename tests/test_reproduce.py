@@ -1,7 +1,7 @@
 """`icadapt reproduce` runs every recipe end to end at the smoke profile, caches every stage, and refuses foreign DIRs.
 
 This is the CI run of the recipes: every one at its smoke budget on the real Meta-World simulator.
-On two idle CPU cores the five take about three minutes (fig5, with 11 policies and 36 sweeps,
+On two idle CPU cores the five take about three minutes (fig5, with 13 policies and 42 sweeps,
 about half of it), within the five minutes CI allows them; the module fixture prints each one's wall
 time. The timeout only catches a hang: on cores shared with other work the same runs take several
 times as long, and a time budget is not a test's to enforce.
