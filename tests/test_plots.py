@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from icadapt.metrics import relative_extrapolation_distance, wilson_interval
-from icadapt.plots import Curve, _red_text, plot_schedule_bars, plot_success_curves
+from icadapt.plots import Curve, _red_text, plot_schedule_bars, plot_success_curves, shared_delta
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EPS = (-1.0, -0.8, -0.6, -0.5, -0.25, 0.0, 0.25, 0.5, 0.6, 0.8, 1.0)
@@ -181,3 +181,13 @@ def test_schedule_bars_reject_bad_input(tmp_path):
     with pytest.raises(ValueError, match=r"\.png"):
         plot_schedule_bars(["a"], {"p": [(1, 2)]}, tmp_path / "b.pdf")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_shaded_range_is_the_one_the_curves_share_and_none_when_they_differ(tmp_path):
+    a = _policy_a()
+    expert = Curve("expert", EPS, (0,) * 5 + (20,) + (0,) * 5, (20,) * len(EPS))
+    wide = Curve("s0.1", EPS, (0,) * 7 + (1, 1, 0, 0), (20,) * len(EPS), delta=5.0)  # fig6: a range wider than the grid
+    assert shared_delta([expert, a]) == 0.5 and shared_delta([expert]) is None
+    assert shared_delta([a, wide]) is None
+    png = plot_success_curves([a, wide, expert], tmp_path / "fig6.png")
+    _check_png(png)

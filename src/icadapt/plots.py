@@ -183,7 +183,8 @@ def _annotate_red(ax: Axes, label: str, delta: float, e: np.ndarray, rate: np.nd
     res = relative_extrapolation_distance(e, rate, delta)
     ax.axhline(100 * res.threshold, color=colour, linestyle=":", linewidth=1.0)
     for side, sign in ((res.negative, -1.0), (res.positive, 1.0)):
-        if side.lower_bound:
+        # A crossing beyond the grid (a range wider than the grid, 0% RED) has no point on the plot.
+        if side.lower_bound or not e.min() <= sign * side.eps50 <= e.max():
             continue
         # The paper writes each side's RED beside the point where success halves; outward
         # and above the marker is where a falling curve leaves room.
@@ -196,6 +197,12 @@ def _annotate_red(ax: Axes, label: str, delta: float, e: np.ndarray, rate: np.nd
     return _red_text(res)
 
 
+def shared_delta(curves: Sequence[Curve]) -> float | None:
+    """The training range the curves that have one agree on; None when none has one or they differ."""
+    deltas = {c.delta for c in curves if c.delta is not None}
+    return deltas.pop() if len(deltas) == 1 else None
+
+
 def plot_success_curves(
     curves: Sequence[Curve],
     out_png: str | Path,
@@ -206,8 +213,8 @@ def plot_success_curves(
 ) -> Path:
     """Success (%) vs eps for one or more curves; writes ``out_png`` and a CSV beside it.
 
-    The shaded training range is ``±shade_delta``, or ``±curves[0].delta`` when not given
-    (none if both are None). Returns the PNG path.
+    The shaded training range is ``±shade_delta``, or when not given the curves' own training
+    range if they share one (none if they differ, as fig6's action scales do). Returns the PNG path.
     """
     curves = list(curves)
     if not curves:
@@ -218,7 +225,7 @@ def plot_success_curves(
     labels = [c.label for c in curves]
     if len(set(labels)) != len(labels):
         raise ValueError(f"curve labels must be unique (they key the CSV rows), got {labels}")
-    shade = shade_delta if shade_delta is not None else curves[0].delta
+    shade = shade_delta if shade_delta is not None else shared_delta(curves)
     if shade is not None and not (math.isfinite(shade) and shade > 0):
         raise ValueError(f"shade_delta must be a positive finite number or None, got {shade!r}")
     png = _png_path(out_png)

@@ -85,9 +85,7 @@ def _curve_plot(sweeps: Sequence[_Sweep], png: Path, title: str, root: Path,
     # A sweep still running is drawn without its RED, as in the tables: its first cells may miss the training range.
     curves = [Curve(s.name, tuple(float(r["value"]) for r in s.rows), tuple(int(r["successes"]) for r in s.rows),
                     tuple(int(r["episodes"]) for r in s.rows), s.delta if _complete(s) else None) for s in grids]
-    deltas = {s.delta for s in grids if s.delta is not None}
-    plot = plot_success_curves(curves, png, title=title, xlabel=xlabel,
-                               shade_delta=deltas.pop() if len(deltas) == 1 else None)
+    plot = plot_success_curves(curves, png, title=title, xlabel=xlabel)
     return [f"![success curves]({plot.relative_to(root).as_posix()})", ""]
 
 
