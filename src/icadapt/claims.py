@@ -226,26 +226,27 @@ class HistoryByDynamics:
 # --- the judges ------------------------------------------------------------------------------
 
 
-def _every_cell(label: str, value: float | None) -> bool:
+def _every_cell(value: float | None) -> bool:
     return True
 
 
 def _missing(results: Results, refs: Iterable[tuple[str, str]],
-             needed: Callable[[str, float | None], bool] = _every_cell) -> Verdict | None:
-    """Inconclusive while a referenced policy, or one of the cells the judgement pools, is not evaluated."""
+             needed: Callable[[float | None], bool] = _every_cell) -> Verdict | None:
+    """Inconclusive while a referenced policy, or one of the cells (by grid value) the judgement pools, is
+    not evaluated."""
     refs = list(refs)
     absent = [f"{p} on {s}" for s, p in refs if p not in results.get(s, {})]
     if absent:
         return Verdict(INCONCLUSIVE, f"not evaluated (yet): {', '.join(absent)}")
     short = [f"{p} on {s} ({n} cell{'s' * (n > 1)})" for s, p in refs
-             if (n := sum(needed(*cell) for cell in results[s][p].missing))]
+             if (n := sum(needed(value) for _, value in results[s][p].missing))]
     return Verdict(INCONCLUSIVE, f"cells it needs not evaluated (yet): {', '.join(short)}") if short else None
 
 
 def _judge_beats(p: Beats, results: Results) -> Verdict:
     lo, hi = p.abs_eps
 
-    def needed(label: str, value: float | None) -> bool:
+    def needed(value: float | None) -> bool:
         return value is not None and lo - _TOL <= abs(value) <= hi + _TOL
 
     if (verdict := _missing(results, p.references(), needed)) is not None:
@@ -253,7 +254,7 @@ def _judge_beats(p: Beats, results: Results) -> Verdict:
     where = f"{lo:g} ≤ |eps| ≤ {hi:g}"
 
     def rate(name: str) -> SuccessRate:
-        return pooled(c for c in results[p.sweep][name].cells if needed(c.label, c.value))
+        return pooled(c for c in results[p.sweep][name].cells if needed(c.value))
 
     best = rate(p.policy)
     if best.episodes == 0:
@@ -444,20 +445,21 @@ class PaperNumber:
         except ValueError as err:
             raise ValueError(f"{where}: {err}") from None
 
+    def _needs(self, result: Evaluated, label: str, value: float | None) -> bool:
+        """Whether the cell ``label`` (grid value ``value``) is one this number is measured on."""
+        if self.metric == "red":
+            return True
+        if self.metric == "cell":
+            return label == self.cell
+        return result.delta is not None and _in_distribution(value, result.delta)
+
     def measure(self, results: Results) -> tuple[str, str]:
         """Our measurement as text, and whether the paper's value lies in our 95% range (yes / no / —)."""
         result = results.get(self.sweep, {}).get(self.policy)
         if result is None:
             return "not evaluated", "—"
-        if self.metric == "red":
-            needed = result.missing
-        elif self.metric == "cell":
-            needed = tuple(m for m in result.missing if m[0] == self.cell)
-        else:
-            needed = tuple(m for m in result.missing
-                           if result.delta is not None and _in_distribution(m[1], result.delta))
-        if needed:
-            return f"not evaluated (yet): {len(needed)} of its cells", "—"
+        if pending := sum(self._needs(result, label, value) for label, value in result.missing):
+            return f"not evaluated (yet): {pending} of its cells", "—"
         if self.metric == "red":
             red = red_range(result)
             if red is None:

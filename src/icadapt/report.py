@@ -30,7 +30,7 @@ from icadapt.metrics import relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
-from icadapt.sweep import grid_cells, schedule_cells, training_delta
+from icadapt.sweep import sweep_cells, training_delta
 
 
 @dataclass(frozen=True)
@@ -211,8 +211,7 @@ def _evaluated(s: _Sweep) -> Evaluated:
     cells = tuple(CellCounts(r["cell"], float(r["value"]) if r["value"] else None, int(r["successes"]),
                              int(r["episodes"])) for r in s.rows)
     done = {c.label for c in cells}
-    grid, schedules = s.description["grid"], s.description["schedules"]
-    planned = grid_cells(grid) if grid is not None else schedule_cells(schedules)
+    planned = sweep_cells(s.description["grid"], s.description["schedules"])
     return Evaluated(cells, s.delta, tuple((c.label, c.value) for c in planned if c.label not in done))
 
 

@@ -103,6 +103,11 @@ def schedule_cells(specs: Sequence[str]) -> tuple[Cell, ...]:
     return cells
 
 
+def sweep_cells(grid: str | None, schedules: Sequence[str]) -> tuple[Cell, ...]:
+    """The cells of a sweep: of its grid when it has one, else one per schedule."""
+    return grid_cells(grid) if grid is not None else schedule_cells(schedules)
+
+
 @dataclass(frozen=True)
 class SweepSpec:
     """What a sweep evaluates. Exactly one of ``grid`` (a sweep spec) and ``schedules`` (dynamics specs)."""
@@ -122,8 +127,7 @@ class SweepSpec:
         if self.episodes <= 0:
             raise ValueError(f"sweep episodes must be positive, got {self.episodes}")
         object.__setattr__(self, "schedules", tuple(self.schedules))
-        cells = grid_cells(self.grid) if self.grid is not None else schedule_cells(self.schedules)
-        object.__setattr__(self, "cells", cells)
+        object.__setattr__(self, "cells", sweep_cells(self.grid, self.schedules))
 
     @property
     def kind(self) -> str:
