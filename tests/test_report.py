@@ -59,3 +59,21 @@ def test_a_sweep_still_running_shows_its_cells_so_far_and_no_red(tmp_path):
     assert "(eps = -0.2, +0, +0.2)" in text  # the columns of the sweep that has every cell
     running = next(line for line in text.splitlines() if line.startswith("| a-running |"))
     assert running.endswith("| — | — | partial: 1 of 3 cells |")
+
+
+def test_partial_sweeps_with_different_cells_show_every_cell_run(tmp_path):
+    task = make_task("metaworld/reach-v3")
+    keep = {"a": (1, 2), "b": (1, 3)}  # a has run -0.2 and +0, b -0.2 and +0.2
+    for name, lines in keep.items():
+        spec = SweepSpec(task=task, policy=PolicySpec("expert"), grid="additive:x:-0.2..0.2:3", episodes=1)
+        run_sweep(spec, tmp_path / name, executor=LocalExecutor(workers=0, slots=1), progress=False, print_results=False)
+        table = tmp_path / name / "cells.csv"
+        rows = table.read_text().splitlines(keepends=True)
+        table.write_text(rows[0] + "".join(rows[i] for i in lines))
+    text = write_report(ReportConfig(dir=tmp_path)).read_text()
+    assert "(eps = -0.2, +0, +0.2)" in text
+    row = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+           for line in text.splitlines() if line.startswith(("| a |", "| b |")) and "partial" in line}
+    assert [c == "—" for c in row["a"][:3]] == [False, False, True]
+    assert [c == "—" for c in row["b"][:3]] == [False, True, False]
+    assert row["a"][3] == row["b"][3] == "partial: 2 of 3 cells"

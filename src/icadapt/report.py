@@ -95,9 +95,10 @@ def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
         group = [s for s in sweeps if bool(s.description.get("grid")) == (kind == "grid")]
         if not group:
             continue
-        columns = max(group, key=lambda s: len(s.rows)).rows  # a sweep still running lacks its last cells
-        cells = [r["cell"] for r in columns]
-        header = "eps = " + ", ".join(f"{float(r['value']):+g}" for r in columns) if kind == "grid" else ""
+        # Every cell some sweep has run, in plan order: sweeps still running may each lack different cells.
+        values = {r["cell"]: r["value"] for s in group for r in s.rows}
+        cells = [c for c in dict.fromkeys(c for s in group for c in s.description["cells"]) if c in values]
+        header = "eps = " + ", ".join(f"{float(values[c]):+g}" for c in cells) if kind == "grid" else ""
         lines += [f"{level} {'Fixed dynamics' if kind == 'grid' else 'Schedules'}" + (f" ({header})" if header else ""), "",
                   "| policy | " + " | ".join(cells) + " | RED (neg / pos; in-distribution mean) |",
                   "| --- |" + " --- |" * (len(cells) + 1)]
