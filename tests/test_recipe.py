@@ -111,6 +111,7 @@ def test_a_valid_recipe_file_resolves(tmp_path):
     (('description = "a test recipe"', 'description = "a test recipe"\n[evaluation]'), r"unknown keys \['evaluation'\]"),
     (('name = "nominal"', 'name = "no/minal"'), "is not a valid name"),
     (('adapter = "oracle"', 'adapter = "oracle"\nforgetting = "0.9"'), r"forgetting: expected float, got str"),
+    (('name = "A"', 'name = "A"\nlike = "nominal"'), r"entry 1 \('A'\).like: 'nominal' is not a policy defined above it"),
 ])
 def test_a_malformed_recipe_is_refused_naming_file_and_key(tmp_path, change, message):
     old, new = change
@@ -119,6 +120,17 @@ def test_a_malformed_recipe_is_refused_naming_file_and_key(tmp_path, change, mes
     with pytest.raises(RecipeError, match=message) as err:
         load_recipe(path)
     assert str(path) in str(err.value)
+
+
+def test_a_policy_like_another_starts_from_its_fields(tmp_path):
+    variant = VALID.replace('train_dynamics = "none"\n', 'train_dynamics = "none"\nmodel = { layers = 2 }\n'
+                            '[[policies]]\nname = "nominal-K2"\nlike = "nominal"\nhistory = 2\n', 1)
+    variant = variant.replace('policies = ["A", "oracle"]', 'policies = ["A", "nominal-K2", "oracle"]')
+    recipe = load_recipe(write(tmp_path, variant))
+    nominal, k2 = recipe.policies[1:]
+    assert k2.train == {**nominal.train, "history": 2} and k2.model == nominal.model == {"layers": 2}
+    job = recipe.plan(TASKS[0], "smoke", tmp_path / "out").trains[2]
+    assert (job.config.history, job.config.train_dynamics, job.policy.layers) == (2, "none", 2)
 
 
 def test_a_baseline_forgetting_reaches_the_explicit_estimator_and_nothing_else(tmp_path):

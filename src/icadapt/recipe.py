@@ -2,7 +2,7 @@
 
 A recipe says what to collect (``[collect]``, CollectConfig fields), which policies to train
 (``[[policies]]``: a name, TrainConfig fields over the shared ``[train]`` table, and PolicyConfig
-fields over the preset under ``model``), which baselines to evaluate beside them
+fields over the preset under ``model``; ``like = "NAME"`` starts from an earlier policy's fields), which baselines to evaluate beside them
 (``[[baselines]]``: the scripted expert, or an adapter around one of the policies), the sweeps
 (``[[sweeps]]``: a grid or named schedules, and the policies each one evaluates), the paper's
 numbers and claims to compare with (``[[paper]]``, ``[claims.<id>]``, see `icadapt.claims`), and
@@ -358,11 +358,18 @@ def _sections(data: Mapping[str, Any], where: str) -> dict[str, dict[str, Any]]:
     return {s: _SECTION_PARSERS[s](data[s], f"{where} [{s}]") for s in SECTIONS if s in data}
 
 
-def _policy(data: dict[str, Any], where: str) -> PolicyEntry:
+def _policy(data: dict[str, Any], where: str, earlier: Mapping[str, PolicyEntry]) -> PolicyEntry:
     name = _name(data.get("name"), f"{where}.name")
     where = f"{where} ({name!r})"
-    rest = {k: v for k, v in data.items() if k not in ("name", "model")}
-    return PolicyEntry(name, _fields(TrainConfig, rest, where), _model_fields(data.get("model", {}), f"{where}.model"))
+    rest = {k: v for k, v in data.items() if k not in ("name", "like", "model")}
+    train, model = _fields(TrainConfig, rest, where), _model_fields(data.get("model", {}), f"{where}.model")
+    if "like" not in data:
+        return PolicyEntry(name, train, model)
+    # A variant of an earlier policy: its fields, with this entry's own over them.
+    like = _string(data["like"], f"{where}.like")
+    if like not in earlier:
+        raise RecipeError(f"{where}.like: {like!r} is not a policy defined above it; expected one of {list(earlier)}")
+    return PolicyEntry(name, {**earlier[like].train, **train}, {**earlier[like].model, **model})
 
 
 def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineEntry:
@@ -411,8 +418,10 @@ def _parse(data: Mapping[str, Any], name: str, source: str) -> Recipe:
             raise RecipeError(f"{source}: missing {required!r}")
     description = _string(data["description"], f"{source}: description")
     sections = _sections(data, source)
-    policies = tuple(_policy(p, f"{source} [[policies]] entry {i + 1}")
-                     for i, p in enumerate(_tables(data["policies"], f"{source} [[policies]]")))
+    parsed: list[PolicyEntry] = []
+    for i, p in enumerate(_tables(data["policies"], f"{source} [[policies]]")):
+        parsed.append(_policy(p, f"{source} [[policies]] entry {i + 1}", {e.name: e for e in parsed}))
+    policies = tuple(parsed)
     names = {p.name for p in policies}
     baselines = tuple(_baseline(b, f"{source} [[baselines]] entry {i + 1}", names)
                       for i, b in enumerate(_tables(data.get("baselines", []), f"{source} [[baselines]]")))
