@@ -116,6 +116,30 @@ def test_an_interrupted_run_redoes_only_what_is_missing(runs, capsys):
     assert (out / "sweeps" / "additive" / "B" / "cells.jsonl").exists()
 
 
+def test_a_recipe_edit_that_changes_no_config_resumes_a_copied_directory(runs, tmp_path, capsys):
+    out = tmp_path / "copy"
+    shutil.copytree(runs["fig3"][0], out)
+    text = Path("configs/fig3.toml").read_text()
+    recipe = tmp_path / "fig3.toml"
+    # The reactive policy spelled as a variant of A, and a new description: the same configs run.
+    reactive = 'name = "reactive"  # history 0 under the same randomization: what adaptation has to beat\nhistory = 0\n'
+    assert reactive in text
+    recipe.write_text(text.replace(reactive, 'name = "reactive"\nlike = "A"\nhistory = 0\n')
+                      .replace('description = """', 'description = """Edited. ', 1))
+    capsys.readouterr()
+    run_reproduce(smoke(str(recipe), out))
+    log = capsys.readouterr().out
+    assert "was written elsewhere" in log and log.count(": reused (10 steps)") == 5 and "3 cells run" not in log
+    recorded = [*out.glob("runs/*/config.json"), *out.glob("sweeps/*/*/sweep.json")]
+    assert len(recorded) > 5 and not any(str(runs["fig3"][0]) in p.read_text() for p in recorded)
+    manifest = json.loads((out / "reproduce.json").read_text())
+    assert manifest["recipe"]["contents"]["description"].startswith("Edited.") and len(manifest["invocations"]) >= 2
+
+    recipe.write_text(text.replace(reactive, reactive.replace("history = 0", "history = 2")))
+    with pytest.raises(ValueError, match=r"resolves to other configs than that run's \(train.reactive.history: 0 there, 2 now\)"):
+        run_reproduce(smoke(str(recipe), out))
+
+
 def test_a_directory_of_another_reproduction_or_none_is_refused(runs, tmp_path):
     out = runs["fig3"][0]
     with pytest.raises(ValueError, match=r"describes another reproduction \(recipe 'fig3' there, 'fig4' now\)"):

@@ -13,7 +13,9 @@ each cached in DIR so that a rerun, or a run after an interruption, picks up whe
 ``DIR/reproduce.json`` records the recipe (the TOML as parsed), profile, task, the resolved configs,
 seeds, the command and commit of every invocation, and each stage's wall time summed over the
 invocations that ran it; it is rewritten atomically after every stage. A DIR that holds another
-recipe, profile or task, or that is not a reproduce directory at all, is refused.
+recipe, profile or task, or a recipe that resolves to other configs, or that is not a reproduce
+directory at all, is refused; an edit of the recipe that changes no config resumes. A directory
+copied or moved elsewhere resumes too: its run configs and sweep files are first pointed at it.
 """
 
 from __future__ import annotations
@@ -29,11 +31,11 @@ from pathlib import Path
 from typing import Any
 
 from icadapt import __version__
-from icadapt.checkpoint import CONFIG_FILE, latest_checkpoint, read_run_config, write_json_atomic
+from icadapt.checkpoint import CONFIG_FILE, write_json_atomic
 from icadapt.data.collect import collect
-from icadapt.recipe import MANIFEST_FILE, Plan, Recipe, TrainJob, load_recipe
+from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
 from icadapt.report import ReportConfig, write_report
-from icadapt.sweep import LocalExecutor, git_commit, run_sweep
+from icadapt.sweep import SWEEP_FILE, LocalExecutor, git_commit, run_sweep
 from icadapt.train import train_or_reuse
 
 
@@ -62,14 +64,37 @@ class ReproduceConfig:
 
 
 def _identity(recipe: Recipe, cfg: ReproduceConfig) -> dict[str, Any]:
-    """What a reproduce directory holds; a rerun into it must match all of it."""
+    """What a reproduce directory holds: the recipe (the TOML as parsed), profile and task."""
     # A JSON round trip, so that it compares equal to what reproduce.json reads back.
     contents = json.loads(json.dumps(recipe.contents))
     return {"recipe": {"name": recipe.name, "contents": contents}, "profile": cfg.profile, "task": cfg.task}
 
 
+def _resolved(recipe: Recipe, task: str, profile: str) -> dict[str, Any]:
+    # Paths under a placeholder, so that a copy of the directory resolves as the original did.
+    return json.loads(json.dumps(recipe.plan(task, profile, "DIR").describe()))
+
+
+def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
+    if isinstance(there, dict) and isinstance(now, dict):
+        for k in sorted(set(there) | set(now), key=str):
+            found = _first_difference(there.get(k), now.get(k), f"{key}.{k}" if key else str(k))
+            if found:
+                return found
+        return None
+    if isinstance(there, list) and isinstance(now, list) and len(there) == len(now):
+        return next((d for i, (a, b) in enumerate(zip(there, now)) if (d := _first_difference(a, b, f"{key}[{i}]"))),
+                    None)
+    return None if there == now else f"{key}: {there!r} there, {now!r} now"
+
+
 def _prepare(out: Path, identity: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
-    """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds."""
+    """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds.
+
+    The recipe recorded there must resolve, for its task and profile, to the configs the recipe resolves
+    to now; its text may differ (a comment, a claim, a policy spelled with ``like``), so such an edit
+    resumes the run instead of refusing it.
+    """
     path = out / MANIFEST_FILE
     if not out.exists() or not any(out.iterdir()):
         return None
@@ -88,12 +113,57 @@ def _prepare(out: Path, identity: dict[str, Any], fresh: bool) -> dict[str, Any]
               for k in ("profile", "task") if have.get(k) != identity[k]]
     if recipe.get("name") != want["name"]:
         differ.insert(0, f"recipe {recipe.get('name')!r} there, {want['name']!r} now")
-    elif recipe.get("contents") != want["contents"]:
-        differ.insert(0, f"recipe {want['name']!r} has changed since that run")
+    elif not differ and recipe.get("contents") != want["contents"]:
+        try:
+            there = _resolved(Recipe.from_dict(recipe["contents"], name=want["name"], source=str(path)),
+                              identity["task"], identity["profile"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{path}: the recipe it records no longer resolves ({err}); "
+                             "pass --fresh to start over, or choose another --out") from None
+        now = _resolved(Recipe.from_dict(want["contents"], name=want["name"], source=want["name"]),
+                        identity["task"], identity["profile"])
+        change = _first_difference(there, now)
+        if change:
+            differ.append(f"recipe {want['name']!r} resolves to other configs than that run's ({change})")
     if differ:
         raise ValueError(f"{path} describes another reproduction ({'; '.join(differ)}); "
                          "pass --fresh to start over, or choose another --out")
     return have
+
+
+def _moved(value: Any, there: str, here: str) -> Any:
+    """``value`` with every path under ``there`` (strings, in nested dicts and lists) moved under ``here``."""
+    if isinstance(value, dict):
+        return {k: _moved(v, there, here) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_moved(v, there, here) for v in value]
+    if isinstance(value, str) and (value == there or value.startswith(there + "/")):
+        return here + value[len(there):]
+    return value
+
+
+def _relocate(out: Path, have: dict[str, Any]) -> int:
+    """Point a reproduce directory copied or moved from where ``have`` was written at ``out``.
+
+    Its run configs and sweep files record the paths of its runs and demonstrations, which train and
+    run_sweep compare; rewriting them (atomically) lets a copied directory resume. Returns how many
+    files changed.
+    """
+    there = have.get("out")
+    if there is None:  # written before the manifest recorded its directory: its command names it
+        words = shlex.split(have["command"])
+        there = words[words.index("--out") + 1]
+    there, here = str(Path(there)), str(out)
+    if there == here:
+        return 0
+    changed = 0
+    for path in [*out.glob(f"{RUNS_DIR}/*/{CONFIG_FILE}"), *out.glob(f"{SWEEPS_DIR}/*/*/{SWEEP_FILE}")]:
+        data = json.loads(path.read_text())
+        moved = _moved(data, there, here)
+        if moved != data:
+            write_json_atomic(path, moved)
+            changed += 1
+    return changed
 
 
 class _Manifest:
@@ -108,9 +178,10 @@ class _Manifest:
     def open(cls, out: Path, identity: dict[str, Any], have: dict[str, Any] | None, plan: Plan,
              cfg: ReproduceConfig) -> _Manifest:
         now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        data = have or {**identity, "created": now, "stages": {}, "invocations": []}
+        # A resumed run records the recipe as it reads now, whose claims the report judges.
+        data = {**have, **identity} if have else {**identity, "created": now, "stages": {}, "invocations": []}
         commit = git_commit()
-        data.update(command=cfg.command, git_commit=commit, icadapt=__version__, seeds=plan.seeds(),
+        data.update(command=cfg.command, out=str(out), git_commit=commit, icadapt=__version__, seeds=plan.seeds(),
                     resolved=plan.describe())
         data["invocations"].append({"started": now, "command": cfg.command, "git_commit": commit})
         out.mkdir(parents=True, exist_ok=True)
@@ -143,7 +214,10 @@ def run_reproduce(cfg: ReproduceConfig) -> Path:
     out = Path(cfg.out)
     plan = recipe.plan(cfg.task, cfg.profile, out)  # validates everything before anything runs
     identity = _identity(recipe, cfg)
-    manifest = _Manifest.open(out, identity, _prepare(out, identity, cfg.fresh), plan, cfg)
+    have = _prepare(out, identity, cfg.fresh)
+    if have is not None and (moved := _relocate(out, have)):
+        _say(f"{out} was written elsewhere: {moved} run and sweep files now point at it")
+    manifest = _Manifest.open(out, identity, have, plan, cfg)
     _say(f"{recipe.name} on {cfg.task}, profile {cfg.profile}: {len(plan.trains)} policies to train, "
          f"{len(plan.evals)} sweeps to run, into {out}")
 
