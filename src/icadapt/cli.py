@@ -13,7 +13,6 @@ import dataclasses
 import sys
 import types
 import typing
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 Command = tuple[type, Callable[[Any], Any], str]
@@ -38,6 +37,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls: type) -> N
         help_text = f.metadata.get("help", "")
         if has_default and kind is not bool:
             help_text += f" (default: {default})"
+        help_text = help_text.replace("%", "%%")  # argparse %-formats help: "95%" must not read as a placeholder
         if f.metadata.get("positional"):
             parser.add_argument(f.name, type=kind, help=help_text, metavar=f.name.upper())
             continue
@@ -134,7 +134,7 @@ def build_parser(commands: dict[str, Command]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="icadapt", description="In-context adaptation for imitation-learned robot policies.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (config_cls, _, help_text) in commands.items():
-        add_config_arguments(sub.add_parser(name, help=help_text, description=help_text), config_cls)
+        add_config_arguments(sub.add_parser(name, help=help_text.replace("%", "%%"), description=help_text), config_cls)
     return parser
 
 

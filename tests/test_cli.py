@@ -1,0 +1,25 @@
+"""The one CLI, generated from the config dataclasses: every command documents itself and refuses bad flags."""
+
+import pytest
+
+from icadapt.cli import _commands, main
+
+
+def test_the_cli_and_every_command_print_their_help(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    listing = capsys.readouterr().out
+    assert "success with 95% CIs" in listing  # a help text with a literal percent sign
+    for name in _commands():
+        assert name in listing
+        with pytest.raises(SystemExit) as done:
+            main([name, "--help"])
+        assert done.value.code == 0
+        assert f"usage: icadapt {name}" in capsys.readouterr().out
+
+
+def test_an_unknown_flag_exits_2_naming_it(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["report", "results", "--no-such-flag"])
+    assert done.value.code == 2 and "--no-such-flag" in capsys.readouterr().err
