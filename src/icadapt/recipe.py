@@ -2,7 +2,8 @@
 
 A recipe says what to collect (``[collect]``, CollectConfig fields), which policies to train
 (``[[policies]]``: a name, TrainConfig fields over the shared ``[train]`` table, and PolicyConfig
-fields over the preset under ``model``; ``like = "NAME"`` starts from an earlier policy's fields), which baselines to evaluate beside them
+fields over the preset under ``model``; ``like = "NAME"`` starts from an earlier policy's fields),
+which baselines to evaluate beside them
 (``[[baselines]]``: the scripted expert, or an adapter around one of the policies), the sweeps
 (``[[sweeps]]``: a grid or named schedules, and the policies each one evaluates), the paper's
 numbers and claims to compare with (``[[paper]]``, ``[claims.<id>]``, see `icadapt.claims`), and
