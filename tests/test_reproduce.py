@@ -88,6 +88,15 @@ def test_a_partial_reproduction_judges_the_claims_whose_cells_are_all_in(runs, t
     assert "cells it needs not evaluated (yet): s0.1 on additive (1 cell)" in text
 
 
+def test_a_reproduction_whose_stages_ran_outside_reproduce_says_its_wall_time_is_not_recorded(runs, tmp_path):
+    out = tmp_path / "fig6"
+    shutil.copytree(runs["fig6"][0], out, ignore=shutil.ignore_patterns("checkpoints"))
+    manifest = json.loads((out / "reproduce.json").read_text())
+    (out / "reproduce.json").write_text(json.dumps({**manifest, "stages": {}}))
+    text = write_report(ReportConfig(dir=out)).read_text()
+    assert "Wall time not recorded (no stage ran through `icadapt reproduce`)" in text
+
+
 def test_a_rerun_reuses_every_stage(runs, capsys):
     out = runs["fig3"][0]
     files = [out / "demos.hdf5", *out.glob("runs/*/checkpoints/latest"), *out.glob("sweeps/*/*/cells.jsonl")]

@@ -200,6 +200,8 @@ def _duration(seconds: float) -> str:
 
 
 def _wall_time(stages: dict[str, dict[str, Any]]) -> str:
+    if not stages:  # its stages were run one by one, outside `icadapt reproduce`, which times them
+        return "not recorded (no stage ran through `icadapt reproduce`)"
     kinds = {"collect": 0.0, "train": 0.0, "eval": 0.0, "report": 0.0}
     for name, entry in stages.items():
         kinds[name.split("/", 1)[0]] += entry["seconds"]
