@@ -88,7 +88,7 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
     return None if there == now else f"{key}: {there!r} there, {now!r} now"
 
 
-def _prepare(out: Path, identity: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
+def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds.
 
     The recipe recorded there must resolve, for its task and profile, to the configs the recipe resolves
@@ -108,21 +108,19 @@ def _prepare(out: Path, identity: dict[str, Any], fresh: bool) -> dict[str, Any]
         have = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: not valid JSON ({err}); pass --fresh to start over") from None
-    recipe, want = have.get("recipe", {}), identity["recipe"]
+    recorded, want = have.get("recipe", {}), identity["recipe"]
     differ = [f"{k} {have.get(k)!r} there, {identity[k]!r} now"
               for k in ("profile", "task") if have.get(k) != identity[k]]
-    if recipe.get("name") != want["name"]:
-        differ.insert(0, f"recipe {recipe.get('name')!r} there, {want['name']!r} now")
-    elif not differ and recipe.get("contents") != want["contents"]:
+    if recorded.get("name") != want["name"]:
+        differ.insert(0, f"recipe {recorded.get('name')!r} there, {want['name']!r} now")
+    elif not differ and recorded.get("contents") != want["contents"]:
         try:
-            there = _resolved(Recipe.from_dict(recipe["contents"], name=want["name"], source=str(path)),
+            there = _resolved(Recipe.from_dict(recorded["contents"], name=want["name"], source=str(path)),
                               identity["task"], identity["profile"])
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{path}: the recipe it records no longer resolves ({err}); "
                              "pass --fresh to start over, or choose another --out") from None
-        now = _resolved(Recipe.from_dict(want["contents"], name=want["name"], source=want["name"]),
-                        identity["task"], identity["profile"])
-        change = _first_difference(there, now)
+        change = _first_difference(there, _resolved(recipe, identity["task"], identity["profile"]))
         if change:
             differ.append(f"recipe {want['name']!r} resolves to other configs than that run's ({change})")
     if differ:
@@ -214,7 +212,7 @@ def run_reproduce(cfg: ReproduceConfig) -> Path:
     out = Path(cfg.out)
     plan = recipe.plan(cfg.task, cfg.profile, out)  # validates everything before anything runs
     identity = _identity(recipe, cfg)
-    have = _prepare(out, identity, cfg.fresh)
+    have = _prepare(out, recipe, identity, cfg.fresh)
     if have is not None and (moved := _relocate(out, have)):
         _say(f"{out} was written elsewhere: {moved} run and sweep files now point at it")
     manifest = _Manifest.open(out, identity, have, plan, cfg)
