@@ -99,3 +99,28 @@ def test_history_encodings_are_validated():
         PolicyConfig(history=2, obs_encoder="state", history_encoding="transitions", drop_past_obs=True)
     with pytest.raises(ValueError, match="compensation"):
         PolicyConfig(history=2, obs_encoder="state", compensation="inverse")
+
+
+def test_ridge_affine_fit_recovers_gain_and_bias_and_falls_back_to_the_prior():
+    from icadapt.policy.denoiser import ridge_affine_fit
+
+    gen = torch.Generator().manual_seed(0)
+    command = torch.rand((3, 8, 2), generator=gen) * 2 - 1
+    k, b = torch.tensor([0.5, 1.4]), torch.tensor([0.3, -0.2])
+    valid = torch.ones(3, 8, dtype=torch.bool)
+    valid[1, :5] = False  # three transitions still determine two numbers
+    fit = ridge_affine_fit(command, k * command + b, valid, torch.full((2,), 1e-6))
+    torch.testing.assert_close(fit, torch.cat([k - 1, b]).expand(3, -1), atol=1e-4, rtol=0)
+    valid[2] = False
+    assert ridge_affine_fit(command, k * command + b, valid, torch.ones(2))[2].abs().max() == 0.0
+    # One repeated command cannot tell gain from bias: the ridge splits the residual between them.
+    same = torch.full((1, 8, 1), 0.5)
+    fit = ridge_affine_fit(same, 0.5 * same, torch.ones(1, 8, dtype=torch.bool), torch.ones(1))
+    assert fit[0, 0] < 0 and fit[0, 1] < 0 and float(0.5 * fit[0, 0] + fit[0, 1]) == pytest.approx(-0.25, abs=0.03)
+
+
+def test_the_least_squares_estimator_needs_the_estimator_encoding():
+    with pytest.raises(ValueError, match="estimator"):
+        PolicyConfig(history=2, obs_encoder="state", estimator="least-squares")
+    with pytest.raises(ValueError, match="estimator"):
+        PolicyConfig(history=2, obs_encoder="state", history_encoding="estimator", estimator="kalman")

@@ -47,7 +47,7 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.policy.config import INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
+from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 
@@ -93,6 +93,8 @@ class TrainConfig:
     # theta_loss_weight cannot speed it up; its own learning rate does: raise it for short budgets
     # (docs/self-delusion.md has the measurements).
     estimator_lr_scale: float = _help(1.0, "the estimator's learning rate as a multiple of lr (raise it for short runs)")
+    estimator: str = _help("deepsets", "how the estimator reads the transitions: deepsets (pooled learned features) or "
+                           "least-squares (a learned read-out of each executed action, fitted to the commands in closed form)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
     n_act: int = _help(2, "actions executed per chunk before replanning, where transitions are read (others keep "
@@ -143,6 +145,7 @@ class TrainConfig:
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
         need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
+        need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
         need(self.n_act >= 1, "n_act", ">= 1")
         need(self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
         parse_dynamics(self.train_dynamics)
@@ -172,7 +175,7 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
         encoder = preset.obs_encoder if has_pixels else "state"
     history = dict(history_encoding="actions", compensation="learned")
     if reads_transitions(cfg):
-        history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation,
+        history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation, estimator=cfg.estimator,
                        transition_steps=cfg.transition_steps, n_act=cfg.n_act, n_act_warmup=cfg.n_act_warmup,
                        transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,

@@ -10,6 +10,7 @@ OBS_ENCODERS = ("state", "conv", "resnet18")
 SAMPLERS = ("ddim", "ddpm")
 HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
 COMPENSATIONS = ("learned", "inverse")
+ESTIMATORS = ("deepsets", "least-squares")
 # Settings that change only how a trained policy samples and acts, never its weights.
 INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup")
 
@@ -50,6 +51,12 @@ class PolicyConfig:
     robot's own (``Task.proprio_dims``) are where a command's effect lies, while an object's change
     (a slip, a drop, a push) is evidence of contact, not of the dynamics, and in closed loop takes
     values no demonstration showed.
+    ``estimator`` (estimator encoding only) is how it reads them: ``deepsets`` pools learned
+    per-transition features and maps the pool to the estimate with an MLP; ``least-squares`` reads
+    each transition's executed action from its state changes alone (never its command, which the
+    read-out could copy) and regresses it on the commands in closed form, a ridge fit of
+    ``executed = k c + b`` per action dimension over the valid transitions, so that telling gain
+    from bias, which needs the commands to vary, is done by algebra rather than learned.
     ``history_dropout`` hides each history token with that probability in training.
     ``compensation="inverse"`` (estimator only) makes the denoiser model the
     *nominal* chunk, the expert's own actions, which no theta disturbs, and
@@ -84,6 +91,7 @@ class PolicyConfig:
     compensation: str = "learned"
     transition_steps: int = 1
     transition_dims: tuple[int, ...] = ()
+    estimator: str = "deepsets"
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -123,6 +131,9 @@ class PolicyConfig:
         need(all(isinstance(d, int) and d >= 0 for d in self.transition_dims)
              and len(set(self.transition_dims)) == len(self.transition_dims), "transition_dims",
              "distinct state indices >= 0")
+        need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
+        if self.estimator != "deepsets":
+            need(self.history_encoding == "estimator", "estimator", "'deepsets' unless history_encoding is 'estimator'")
         if self.compensation == "inverse":
             need(self.history_encoding == "estimator", "compensation", "'learned' unless history_encoding is 'estimator'")
         if self.history_encoding != "actions":

@@ -43,6 +43,21 @@ class Context(NamedTuple):
     estimate: torch.Tensor | None = None
 
 
+def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor,
+                     ridge: torch.Tensor) -> torch.Tensor:
+    """Per dimension, the ``(k - 1, b)`` minimizing ``sum_i (executed_i - k c_i - b)^2 + ridge ((k - 1)^2 + b^2)``
+    over the valid transitions: ``command``, ``executed`` ``(B, K, A)``, ``valid`` ``(B, K)``, ``ridge`` ``(A,)``
+    > 0. Returns ``(B, 2A)`` as ``[k - 1, b]``; with no valid transition, the prior ``[0, 0]``."""
+    v = valid[..., None].to(command.dtype)
+    c, r = command * v, (executed - command) * v  # regress the residual over k = 1 on the command
+    n, sc, scc, sr, scr = v.sum(1), c.sum(1), (c * c).sum(1), r.sum(1), (c * r).sum(1)
+    # det >= ridge^2 > 0 (Cauchy-Schwarz: n * scc >= sc^2), so the 2x2 solve is always defined.
+    det = (scc + ridge) * (n + ridge) - sc * sc
+    gain = ((n + ridge) * scr - sc * sr) / det
+    bias = ((scc + ridge) * sr - sc * scr) / det
+    return torch.cat([gain, bias], dim=-1)
+
+
 class SinusoidalEmbedding(nn.Module):
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -80,6 +95,16 @@ class Denoiser(nn.Module):
             transition_dim = action_dim + m * shown + (m - 1)  # command, m state changes, m - 1 "seen" flags
         if enc == "transitions":
             self.transition_proj = _mlp(transition_dim, w, w)
+        elif enc == "estimator" and config.estimator == "least-squares":
+            # Each transition's executed action, read from its state changes and flags alone, then
+            # `ridge_affine_fit` on the commands (learned ridge per dimension); a linear map from the fit's
+            # normalized units to the estimate's, identity at start.
+            self.estimator_in = _mlp(transition_dim - action_dim, w, w)
+            self.estimator_readout = nn.Linear(w, action_dim)
+            self.estimator_ridge = nn.Parameter(torch.zeros(action_dim))
+            self.estimator_units = nn.Linear(2 * action_dim, 2 * action_dim)
+            if config.compensation == "learned":
+                self.estimate_proj = _mlp(2 * action_dim + 1, w, w)
         elif enc == "estimator":
             # DeepSets over transitions: per-transition features, their weighted mean (learned weights,
             # so a transition that says little about the dynamics, such as a blocked or motionless step,
@@ -128,6 +153,9 @@ class Denoiser(nn.Module):
                 nn.init.normal_(m.in_proj_weight, 0.0, 0.02)
                 nn.init.zeros_(m.in_proj_bias)
         nn.init.normal_(self.pos_emb, 0.0, 0.02)
+        if hasattr(self, "estimator_units"):
+            nn.init.eye_(self.estimator_units.weight)
+            nn.init.zeros_(self.estimator_units.bias)
 
     def _tag(self, tokens: torch.Tensor, kind: int, offsets: torch.Tensor) -> torch.Tensor:
         kinds = torch.full_like(offsets, kind)
@@ -192,6 +220,13 @@ class Denoiser(nn.Module):
 
     def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``)."""
+        support = valid.float().sum(1, keepdim=True) / valid.shape[1]
+        if self.config.estimator == "least-squares":
+            a = self.estimator_readout.out_features
+            executed = self.estimator_readout(self.estimator_in(pairs[..., a:])).float()
+            ridge = nn.functional.softplus(self.estimator_ridge.float()) + 1e-3
+            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge)
+            return self.estimator_units(fit), support
         feats = self.estimator_in(pairs)
         logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))
         count = valid.float().sum(1, keepdim=True)
@@ -200,7 +235,6 @@ class Denoiser(nn.Module):
         # shrink an estimate that has evidence behind it.
         pooled = torch.where(count > 0, (feats * weight[..., None].to(feats.dtype)).sum(1),
                              self.estimator_prior.expand(count.shape[0], -1))
-        support = count / valid.shape[1]
         return self.estimator_head(torch.cat([pooled, support], dim=-1)), support
 
     def _transitions(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
