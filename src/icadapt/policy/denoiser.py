@@ -36,11 +36,14 @@ KIND_STEP, KIND_OBS, KIND_ACTION = 0, 1, 2
 
 class Context(NamedTuple):
     """The encoded context: tokens ``(B, S, W)``, padding mask ``(B, S)`` (True = hidden), and, for the
-    ``estimator`` history encoding, the predicted dynamics ``(B, 2A)`` as ``[k - 1, b]`` (else None)."""
+    ``estimator`` history encoding, the predicted dynamics ``(B, 2A)`` as ``[k - 1, b]`` (else None); for
+    the least-squares estimator also the executed action it read from each transition ``(B, K, A)``, in
+    normalized action units."""
 
     tokens: torch.Tensor
     pad: torch.Tensor
     estimate: torch.Tensor | None = None
+    executed: torch.Tensor | None = None
 
 
 def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor,
@@ -181,7 +184,7 @@ class Denoiser(nn.Module):
         tokens = [self._tag(obs_tok, KIND_OBS, obs_off)]
         masks = [batch["obs_mask"]]
         n_act = cfg.action_tokens
-        estimate = None
+        estimate = executed = None
         if n_act:
             past = batch["past_actions"]
             if past.shape[1] != n_act:
@@ -196,7 +199,7 @@ class Denoiser(nn.Module):
                     tokens.append(self._tag(self.transition_proj(pairs), KIND_ACTION, act_off))
                     masks.append(valid)
                 else:
-                    estimate, support = self._estimate(pairs, valid)
+                    estimate, support, executed = self._estimate(pairs, valid)
                     if cfg.compensation == "learned":
                         # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
                         tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
@@ -206,7 +209,7 @@ class Denoiser(nn.Module):
         pad = ~torch.cat(masks, dim=1).bool()
         if self.cond_mlp is not None:
             tokens = self.cond_mlp(tokens)
-        return Context(tokens, pad, estimate)
+        return Context(tokens, pad, estimate, executed)
 
     def estimator_parameters(self) -> list[nn.Parameter]:
         """The in-context estimator's own parameters, which only its auxiliary loss trains (the denoiser
@@ -218,15 +221,16 @@ class Denoiser(nn.Module):
         ``obs_mask`` and ``state_delta``: no observation is encoded (no image, however large the batch)."""
         return self._estimate(*self._transitions(batch))[0]
 
-    def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``)."""
+    def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``, and for the
+        least-squares estimator each transition's executed action as it read it ``(B, K, A)``, else None)."""
         support = valid.float().sum(1, keepdim=True) / valid.shape[1]
         if self.config.estimator == "least-squares":
             a = self.estimator_readout.out_features
             executed = self.estimator_readout(self.estimator_in(pairs[..., a:])).float()
             ridge = nn.functional.softplus(self.estimator_ridge.float()) + 1e-3
             fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge)
-            return self.estimator_units(fit), support
+            return self.estimator_units(fit), support, executed
         feats = self.estimator_in(pairs)
         logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))
         count = valid.float().sum(1, keepdim=True)
@@ -235,7 +239,7 @@ class Denoiser(nn.Module):
         # shrink an estimate that has evidence behind it.
         pooled = torch.where(count > 0, (feats * weight[..., None].to(feats.dtype)).sum(1),
                              self.estimator_prior.expand(count.shape[0], -1))
-        return self.estimator_head(torch.cat([pooled, support], dim=-1)), support
+        return self.estimator_head(torch.cat([pooled, support], dim=-1)), support, None
 
     def _transitions(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, K, A + m*D + m-1)`` transitions and their mask ``(B, K)`` (a real past command with both

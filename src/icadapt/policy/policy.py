@@ -223,8 +223,21 @@ class DiffusionPolicy(nn.Module):
         coef = batch["coefficients"].to(dev, torch.float32)
         target_coef = torch.cat([coef[:, : self.action_dim] - 1.0, coef[:, self.action_dim :]], dim=-1)
         theta_loss = ((context.estimate.float() - target_coef) ** 2).mean()
+        parts = {"diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
+        if context.executed is not None:
+            # The least-squares estimator's read-out is an inverse-dynamics model: supervised by the executed
+            # actions the window's dynamics imply, k * c + b, on its real transitions.
+            past = batch["past_actions"].to(dev, torch.float32)
+            executed = self.normalizer.normalize("action", coef[:, None, : self.action_dim] * past
+                                                 + coef[:, None, self.action_dim :])
+            seen = inputs["obs_mask"].bool()
+            valid = (inputs["past_action_mask"].bool() & seen[:, 1:] & seen[:, :-1]).float()[..., None]
+            readout_loss = (((context.executed.float() - executed) ** 2) * valid).sum() / (
+                valid.sum().clamp(min=1.0) * self.action_dim)
+            theta_loss = theta_loss + readout_loss
+            parts["readout_loss"] = readout_loss.detach()
         loss = diffusion + self.config.theta_loss_weight * theta_loss
-        return loss, {"loss": loss.detach(), "diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
+        return loss, {"loss": loss.detach(), **parts}
 
     @torch.no_grad()
     def calibrate_estimator(self, batch: dict[str, torch.Tensor], extrapolation: float = 2.0) -> None:
