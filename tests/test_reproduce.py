@@ -125,7 +125,7 @@ def test_an_interrupted_run_redoes_only_what_is_missing(runs, capsys):
     assert (out / "sweeps" / "additive" / "B" / "cells.jsonl").exists()
 
 
-def test_a_recipe_edit_that_changes_no_config_resumes_a_copied_directory(runs, tmp_path, capsys):
+def test_a_recipe_edit_that_changes_no_config_or_adds_a_policy_resumes_a_copied_directory(runs, tmp_path, capsys):
     out = tmp_path / "copy"
     shutil.copytree(runs["fig3"][0], out)
     text = Path("configs/fig3.toml").read_text()
@@ -147,6 +147,14 @@ def test_a_recipe_edit_that_changes_no_config_resumes_a_copied_directory(runs, t
     recipe.write_text(text.replace(reactive, reactive.replace("history = 0", "history = 2")))
     with pytest.raises(ValueError, match=r"resolves to other configs than that run's \(train.reactive.history: 0 there, 2 now\)"):
         run_reproduce(smoke(str(recipe), out))
+
+    # A policy added to the recipe extends the reproduction: only it is trained and swept.
+    recipe.write_text(text.replace(reactive, reactive + '\n[[policies]]\nname = "A2"\nlike = "A"\nhistory = 2\n'))
+    capsys.readouterr()
+    run_reproduce(smoke(str(recipe), out))
+    log = capsys.readouterr().out
+    assert "train A2: trained" in log and log.count(": reused (10 steps)") == 5
+    assert "eval additive/A2: 3 cells run" in log and log.count("3 cells run") == 1
 
 
 def test_a_directory_of_another_reproduction_or_none_is_refused(runs, tmp_path):

@@ -75,6 +75,14 @@ def _resolved(recipe: Recipe, task: str, profile: str) -> dict[str, Any]:
     return json.loads(json.dumps(recipe.plan(task, profile, "DIR").describe()))
 
 
+def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:
+    """``now``'s resolved plan without the trainings and sweeps ``there`` lacks: a policy or a sweep added to
+    a recipe extends its reproduction (each stage still checks its own config before it reuses anything)."""
+    have = {(s["sweep"], s["policy"]) for s in there["sweeps"]}
+    return {**now, "train": {k: v for k, v in now["train"].items() if k in there["train"]},
+            "sweeps": [s for s in now["sweeps"] if (s["sweep"], s["policy"]) in have]}
+
+
 def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
     if isinstance(there, dict) and isinstance(now, dict):
         for k in sorted(set(there) | set(now), key=str):
@@ -91,9 +99,9 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
 def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds.
 
-    The recipe recorded there must resolve, for its task and profile, to the configs the recipe resolves
-    to now; its text may differ (a comment, a claim, a policy spelled with ``like``), so such an edit
-    resumes the run instead of refusing it.
+    The recipe recorded there must resolve, for its task and profile, to configs the recipe still
+    resolves to now; its text may differ (a comment, a claim, a policy spelled with ``like``, a policy or
+    a sweep added), so such an edit resumes the run instead of refusing it.
     """
     path = out / MANIFEST_FILE
     if not out.exists() or not any(out.iterdir()):
@@ -120,7 +128,7 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{path}: the recipe it records no longer resolves ({err}); "
                              "pass --fresh to start over, or choose another --out") from None
-        change = _first_difference(there, _resolved(recipe, identity["task"], identity["profile"]))
+        change = _first_difference(there, _within(_resolved(recipe, identity["task"], identity["profile"]), there))
         if change:
             differ.append(f"recipe {want['name']!r} resolves to other configs than that run's ({change})")
     if differ:
