@@ -17,7 +17,7 @@ import pytest
 
 from icadapt.recipe import available_recipes
 from icadapt.report import ReportConfig, write_report
-from icadapt.reproduce import ReproduceConfig, run_reproduce
+from icadapt.reproduce import ReproduceConfig, _first_difference, run_reproduce
 
 TASK = "metaworld/pick-place-v3"
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
@@ -170,3 +170,10 @@ def test_a_directory_of_another_reproduction_or_none_is_refused(runs, tmp_path):
         with pytest.raises(ValueError, match="holds no reproduce.json, so it is not an icadapt reproduce directory"):
             run_reproduce(smoke("fig3", tmp_path, fresh=fresh))
     assert (tmp_path / "notes.txt").exists()
+
+
+def test_a_difference_names_the_first_changed_or_missing_entry():
+    there = {"train": {"A": {"history": 1}}, "sweeps": [{"policy": "A"}, {"policy": "B"}]}
+    assert _first_difference(there, there) is None
+    assert _first_difference(there, {**there, "train": {"A": {"history": 2}}}) == "train.A.history: 1 there, 2 now"
+    assert _first_difference(there, {**there, "sweeps": [{"policy": "B"}]}) == "sweeps[0]: {'policy': 'A'} there, not now"

@@ -93,6 +93,10 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
     if isinstance(there, list) and isinstance(now, list) and len(there) == len(now):
         return next((d for i, (a, b) in enumerate(zip(there, now)) if (d := _first_difference(a, b, f"{key}[{i}]"))),
                     None)
+    if isinstance(there, list) and isinstance(now, list):  # an entry gone: name it, not both whole lists
+        gone = next((i for i, a in enumerate(there) if a not in now), None)
+        if gone is not None:
+            return f"{key}[{gone}]: {there[gone]!r} there, not now"
     return None if there == now else f"{key}: {there!r} there, {now!r} now"
 
 
