@@ -46,6 +46,13 @@ class Context(NamedTuple):
     executed: torch.Tensor | None = None
 
 
+def transition_mask(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``(B, K)``: which past-action slots hold a transition, a real past command with both observations
+    around it (``past_action_mask``, ``obs_mask``)."""
+    obs_mask = batch["obs_mask"].bool()
+    return batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
+
+
 def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor,
                      ridge: torch.Tensor) -> torch.Tensor:
     """Per dimension, the ``(k - 1, b)`` minimizing ``sum_i (executed_i - k c_i - b)^2 + ridge ((k - 1)^2 + b^2)``
@@ -246,8 +253,7 @@ class Denoiser(nn.Module):
         observations around it): past command j, the change it produced in the shown state entries, the
         next m - 1 changes (zero where not observed yet, which the flags say): ``PolicyConfig.transition_steps``
         / ``_dims``."""
-        obs_mask = batch["obs_mask"].bool()
-        valid = batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
+        valid = transition_mask(batch)
         past, delta = batch["past_actions"], batch["state_delta"]
         if self.config.transition_dims:
             delta = delta[..., list(self.config.transition_dims)]

@@ -18,7 +18,7 @@ from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
-from icadapt.policy.denoiser import Denoiser
+from icadapt.policy.denoiser import Denoiser, transition_mask
 from icadapt.policy.normalizer import Normalizer
 
 Scheduler = DDPMScheduler | DDIMScheduler
@@ -230,8 +230,7 @@ class DiffusionPolicy(nn.Module):
             past = batch["past_actions"].to(dev, torch.float32)
             executed = self.normalizer.normalize("action", coef[:, None, : self.action_dim] * past
                                                  + coef[:, None, self.action_dim :])
-            seen = inputs["obs_mask"].bool()
-            valid = (inputs["past_action_mask"].bool() & seen[:, 1:] & seen[:, :-1]).float()[..., None]
+            valid = transition_mask(inputs).float()[..., None]
             readout_loss = (((context.executed.float() - executed) ** 2) * valid).sum() / (
                 valid.sum().clamp(min=1.0) * self.action_dim)
             theta_loss = theta_loss + readout_loss
