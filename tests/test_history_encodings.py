@@ -22,6 +22,17 @@ def toy_dataset(dynamics: str = "additive:x:U(-0.5,0.5)") -> WindowDataset:
     return WindowDataset(episodes, parse_dynamics(dynamics), history=3, horizon=2)
 
 
+def fit(policy: DiffusionPolicy, dataset: WindowDataset, rng: np.random.Generator, steps: int) -> dict:
+    """``steps`` Adam steps on batches of 128 windows; the last step's loss parts."""
+    optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(steps):
+        loss, parts = policy(dataset.sample_batch(rng, 128))
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    return parts
+
+
 def test_the_estimator_encoding_reads_eps_from_transitions_alone():
     """The estimator sees only (command, state change) pairs; on toy transitions it learns eps."""
     rng = np.random.default_rng(0)
@@ -29,12 +40,7 @@ def test_the_estimator_encoding_reads_eps_from_transitions_alone():
     cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
                        history_encoding="estimator", dropout=0.0)
     policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 2000), action_dim=2, state_dim=2)
-    optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(300):
-        loss, parts = policy(dataset.sample_batch(rng, 128))
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
+    parts = fit(policy, dataset, rng, 300)
     batch = dataset.windows(np.arange(5, 240, 8)[:30], np.linspace(-0.5, 0.5, 30)[:, None])
     estimate = policy.eval().estimate_dynamics(batch)
     b_x = estimate[:, 2].numpy()  # [k-1 (2 dims), b (2 dims)]: executed = commanded - eps, so b = -eps
@@ -136,12 +142,7 @@ def test_the_least_squares_estimator_tells_gain_from_bias():
     cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state", dropout=0.0,
                        history_encoding="estimator", estimator="least-squares", compensation="inverse")
     policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 2000), action_dim=2, state_dim=2)
-    optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    for _ in range(400):
-        loss, _ = policy(dataset.sample_batch(rng, 128))
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
+    fit(policy, dataset, rng, 400)
     theta = np.stack([np.linspace(0.5, 1.5, 40), np.random.default_rng(3).uniform(-0.5, 0.5, 40)], 1)
     estimate = policy.eval().estimate_dynamics(dataset.windows(np.arange(5, 205, 5), theta)).numpy()
     assert np.corrcoef(estimate[:, 0], theta[:, 0])[0, 1] > 0.7  # [k - 1 (2 dims), b (2 dims)]
