@@ -13,6 +13,7 @@ import pytest
 from icadapt.cli import main
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.data.episodes import read_episodes
+from icadapt.provenance import environment, git_commit
 
 
 def test_collect_writes_successful_episodes_that_read_back(tmp_path):
@@ -28,6 +29,9 @@ def test_collect_writes_successful_episodes_that_read_back(tmp_path):
         assert "privileged" not in ep.obs
         assert ep.dones[-1] and not ep.dones[:-1].any()
         assert ep.labels is None and ep.attrs["success"]
+    # Noisy rollouts are machine-bound (icadapt.provenance): the file says where it was collected.
+    assert ef.attrs["git_commit"] == git_commit() and ef.attrs["environment"]["cpu"] == environment()["cpu"]
+    assert ef.attrs["environment"]["packages"] == environment()["packages"]
 
 
 def test_collect_is_deterministic_for_a_seed(tmp_path):

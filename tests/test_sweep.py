@@ -15,6 +15,7 @@ import pytest
 
 from icadapt.envs import make_task
 from icadapt.evaluate import EpisodeResult, PolicySpec
+from icadapt.provenance import environment, git_commit
 from icadapt.sweep import (
     CELLS_FILE,
     CSV_FILE,
@@ -24,9 +25,7 @@ from icadapt.sweep import (
     LocalExecutor,
     RayExecutor,
     SweepSpec,
-    checkout_commit,
     format_table,
-    git_commit,
     grid_cells,
     load_cells,
     run_sweep,
@@ -117,6 +116,17 @@ def test_a_directory_holding_a_different_sweep_is_refused(reference):
         quiet(tiny_sweep(episodes=3), reference.out_dir)
     with pytest.raises(ValueError, match="policy"):
         quiet(tiny_sweep(policy=PolicySpec(noise=0.1)), reference.out_dir)
+
+
+def test_a_sweep_records_its_machine_and_warns_when_resumed_on_another(reference, tmp_path):
+    recorded = json.loads((reference.out_dir / SWEEP_FILE).read_text())
+    assert recorded["environment"] == environment() and recorded["git_commit"] == git_commit()
+    elsewhere = {**recorded["environment"], "cpu": "another CPU"}
+    (tmp_path / SWEEP_FILE).write_text(json.dumps({**recorded, "environment": elsewhere}))
+    (tmp_path / CELLS_FILE).write_text((reference.out_dir / CELLS_FILE).read_text())
+    with pytest.warns(UserWarning, match=r"its first cells ran elsewhere \(machine: another CPU; OpenBLAS"):
+        resumed = quiet(tiny_sweep(), tmp_path)
+    assert resumed.skipped == 3  # a warning, not a refusal: the finished cells stand
 
 
 def test_a_corrupt_cells_file_is_named_with_its_line(reference, tmp_path):
@@ -214,23 +224,3 @@ def test_the_training_range_is_in_env_units_for_a_run_with_scaled_actions(tmp_pa
         write_run_config(run, {"train_dynamics": "additive:x:U(-0.5,0.5)"}, PolicyConfig(action_scale=scale),
                          {"action_dim": 4, "state_dim": 21, "image_shape": None})
         assert training_delta(PolicySpec(str(run))) == pytest.approx(delta)
-
-
-def test_a_sweep_records_its_commit_and_whether_its_code_differs_from_it(tmp_path):
-    def git(*args):
-        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
-
-    assert checkout_commit(tmp_path) is None  # not a checkout
-    git("init", "-q")
-    (tmp_path / "pkg").mkdir()
-    (tmp_path / "pkg" / "code.py").write_text("x = 1\n")
-    (tmp_path / "notes.md").write_text("results\n")
-    git("add", ".")
-    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True, text=True).stdout.strip()
-    assert checkout_commit(tmp_path / "pkg") == head
-    (tmp_path / "notes.md").write_text("results being written\n")  # outside the code: still clean
-    assert checkout_commit(tmp_path / "pkg") == head
-    (tmp_path / "pkg" / "code.py").write_text("x = 2\n")
-    assert checkout_commit(tmp_path / "pkg") == head + "-dirty"
-    assert git_commit() is git_commit()  # asked once per process: the code it imported

@@ -15,6 +15,7 @@ from diffusers import DDPMScheduler
 
 import icadapt.train
 from icadapt.checkpoint import (
+    CONFIG_FILE,
     CheckpointError,
     latest_checkpoint,
     load_policy,
@@ -27,6 +28,7 @@ from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
+from icadapt.provenance import environment, git_commit
 from icadapt.train import TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
@@ -290,6 +292,16 @@ def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):
     assert policy.config.obs_encoder == "conv" and read_run_config(run)["shapes"]["obs_keys"] == ["pixels"]
     action = policy.select_action({"pixels": rng.integers(0, 256, (2, 24, 24, 3), dtype=np.uint8)})
     assert action.shape == (2, 2) and np.isfinite(action).all()
+
+
+def test_a_run_keeps_the_machine_it_started_on_and_warns_when_resumed_on_another(data, tmp_path):
+    run = train(config(data, tmp_path / "a", steps=10))
+    saved = read_run_config(run)
+    assert saved["environment"] == environment() and saved["git_commit"] == git_commit()
+    (run / CONFIG_FILE).write_text(json.dumps({**saved, "environment": {**saved["environment"], "cpu": "another CPU"}}))
+    with pytest.warns(UserWarning, match=r"resuming a run started elsewhere \(machine: another CPU;"):
+        train(config(data, run, steps=20, resume=True))
+    assert read_run_config(run)["environment"]["cpu"] == "another CPU"  # its first session's, still
 
 
 def test_a_copied_run_resumes_where_it_now_lies(data, tmp_path):

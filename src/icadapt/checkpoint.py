@@ -38,6 +38,7 @@ from safetensors.torch import load_file, save_file
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
+from icadapt.provenance import environment, git_commit
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -82,10 +83,16 @@ def read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig, shapes: dict[str, Any]) -> None:
-    """``config.json``: the TrainConfig (as a dict), the resolved PolicyConfig and the data shapes."""
+def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig, shapes: dict[str, Any],
+                     provenance: dict[str, Any] | None = None) -> None:
+    """``config.json``: the TrainConfig (as a dict), the resolved PolicyConfig, the data shapes, and the
+    commit and machine the run was started with (`icadapt.provenance`: the same seed gives the same weights
+    only where the kernels are the same). ``provenance`` (``git_commit``, ``environment``) defaults to this
+    process's; a resumed run passes its first session's."""
+    provenance = provenance or {"git_commit": git_commit(), "environment": environment()}
     write_json_atomic(Path(run_dir) / CONFIG_FILE, {
         "format_version": FORMAT_VERSION, "train": train, "policy": policy.to_dict(), "shapes": shapes,
+        "git_commit": provenance.get("git_commit"), "environment": provenance.get("environment"),
     })
 
 

@@ -29,6 +29,7 @@ from icadapt.evaluate import PolicySpec
 from icadapt.metrics import relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
+from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
 from icadapt.sweep import sweep_cells, training_delta
 
@@ -154,10 +155,13 @@ def _probes(sweeps: Sequence[_Sweep]) -> list[str]:
 
 
 def _provenance(sweeps: Sequence[tuple[str, _Sweep]]) -> list[str]:
-    lines = ["## Provenance", "", "| policy | task | episodes per cell | commit |", "| --- | --- | --- | --- |"]
+    lines = ["## Provenance", "", "Same code and seeds give the same episodes only on the same kernels "
+             "(`icadapt.provenance`).", "",
+             "| policy | task | episodes per cell | commit | machine |", "| --- | --- | --- | --- | --- |"]
     for name, s in sweeps:
         d = s.description
-        lines.append(f"| {name} | {d['task']['name']} | {d['episodes']} | {d.get('git_commit') or 'unknown'} |")
+        lines.append(f"| {name} | {d['task']['name']} | {d['episodes']} | {d.get('git_commit') or 'unknown'} | "
+                     f"{machine(d.get('environment'))} |")
     return lines
 
 

@@ -33,9 +33,10 @@ from typing import Any
 from icadapt import __version__
 from icadapt.checkpoint import CONFIG_FILE, write_json_atomic
 from icadapt.data.collect import collect
+from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
 from icadapt.report import ReportConfig, write_report
-from icadapt.sweep import SWEEP_FILE, LocalExecutor, git_commit, run_sweep
+from icadapt.sweep import SWEEP_FILE, LocalExecutor, run_sweep
 from icadapt.train import train_or_reuse
 
 
@@ -193,7 +194,8 @@ class _Manifest:
         commit = git_commit()
         data.update(command=cfg.command, out=str(out), git_commit=commit, icadapt=__version__, seeds=plan.seeds(),
                     resolved=plan.describe())
-        data["invocations"].append({"started": now, "command": cfg.command, "git_commit": commit})
+        data["invocations"].append({"started": now, "command": cfg.command, "git_commit": commit,
+                                    "environment": environment()})
         out.mkdir(parents=True, exist_ok=True)
         return cls(out, data)
 

@@ -26,14 +26,13 @@ and a resumed sweep's cells are those an uninterrupted run would have given.
 from __future__ import annotations
 
 import csv
-import functools
 import io
 import json
 import os
 import re
-import subprocess
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -46,6 +45,7 @@ from icadapt.envs import Task, make_task
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
 from icadapt.metrics import REDResult, SuccessRate, relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
+from icadapt.provenance import environment, git_commit, kernel_differences
 
 SWEEP_FILE = "sweep.json"
 CELLS_FILE = "cells.jsonl"
@@ -336,29 +336,6 @@ def _write_atomic(path: Path, text: str) -> None:
         os.close(dir_fd)
 
 
-def checkout_commit(directory: Path) -> str | None:
-    """HEAD of the git checkout holding ``directory``, with ``-dirty`` when files under ``directory`` differ
-    from it; None outside a git checkout."""
-    def git(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(["git", *args], cwd=directory, capture_output=True, text=True, timeout=10)
-
-    try:
-        head = git("rev-parse", "HEAD")
-        if head.returncode != 0 or not head.stdout.strip():
-            return None
-        changed = git("diff", "--quiet", "HEAD", "--", ".").returncode != 0
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head.stdout.strip() + ("-dirty" if changed else "")
-
-
-@functools.cache
-def git_commit() -> str | None:
-    """The commit of the icadapt code this process runs, as the checkout stood when first asked: a long
-    run keeps the code it imported, so a commit made while it runs must not be recorded as its own."""
-    return checkout_commit(Path(__file__).resolve().parent)
-
-
 def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
     path = out / SWEEP_FILE
     want = spec.describe()
@@ -366,6 +343,7 @@ def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
         if (out / CELLS_FILE).exists():
             raise ValueError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
         _write_atomic(path, json.dumps({**want, "git_commit": git_commit(), "icadapt": __version__,
+                                        "environment": environment(),
                                         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
         return
     try:
@@ -382,6 +360,9 @@ def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
             f"{path} describes a different sweep ({details}); resume only the same sweep, "
             "or write to another output directory"
         )
+    if moved := kernel_differences(have.get("environment"), environment()):
+        warnings.warn(f"{path}: its first cells ran elsewhere ({'; '.join(moved)}); the cells run now may differ "
+                      "from what that machine would have given (icadapt.provenance)", stacklevel=3)
 
 
 def load_cells(out_dir: str | Path, spec: SweepSpec) -> dict[str, CellResult]:

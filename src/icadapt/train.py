@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ from icadapt.envs import make_task
 from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
+from icadapt.provenance import environment, kernel_differences
 
 # Fields that may differ when a run is resumed: how long and how verbosely it goes on, and where its
 # directory now lies (a run copied or moved elsewhere resumes there).
@@ -305,10 +307,16 @@ def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfi
                      if saved["policy"].get(k) != policy[k])
 
 
-def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> None:
-    diff = config_differences(read_run_config(run_dir), cfg, policy_cfg)
+def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> dict[str, Any]:
+    """Refuse a changed config; returns the run's provenance (its first session's commit and machine)."""
+    saved = read_run_config(run_dir)
+    diff = config_differences(saved, cfg, policy_cfg)
     if diff:
         raise CheckpointError(f"{run_dir / CONFIG_FILE}: cannot resume with a different config ({'; '.join(diff)})")
+    if moved := kernel_differences(saved.get("environment"), environment()):
+        warnings.warn(f"{run_dir / CONFIG_FILE}: resuming a run started elsewhere ({'; '.join(moved)}); its "
+                      "weights will not be those an uninterrupted run on either machine gives", stacklevel=3)
+    return {key: saved.get(key) for key in ("git_commit", "environment")}
 
 
 def _trim_log(path: Path, step: int) -> None:
@@ -345,8 +353,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
     proprio = make_task(episodes.task).proprio_dims if reads_transitions(cfg) and cfg.transition_state == "proprio" else ()
     policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, proprio)
-    if resume_from is not None:
-        _check_resumable(run_dir, cfg, policy_cfg)
+    provenance = _check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
     obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
     dataset = WindowDataset(episodes, parse_dynamics(cfg.train_dynamics), policy_cfg.history, policy_cfg.horizon,
                             obs_keys, policy_cfg.drop_past_actions, policy_cfg.drop_past_obs, policy_cfg.action_scale)
@@ -376,7 +383,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     log_file = writer = None
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        write_run_config(run_dir, cfg.to_dict(), policy_cfg, shapes)
+        write_run_config(run_dir, cfg.to_dict(), policy_cfg, shapes, provenance)
         _trim_log(run_dir / LOG_FILE, start)
         log_file = stack.enter_context(open(run_dir / LOG_FILE, "a"))
         if cfg.tensorboard:
