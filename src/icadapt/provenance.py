@@ -60,12 +60,17 @@ def _cpu_model() -> str:
 def environment() -> dict[str, Any]:
     """The machine and numeric libraries this process computes with, JSON-able.
 
-    ``blas`` lists each BLAS library loaded now (numpy's; scipy's once a simulator has imported it) with the kernel family OpenBLAS chose
+    ``blas`` lists each BLAS library (numpy's, and scipy's where it is installed) with the kernel family OpenBLAS chose
     for this CPU (``architecture``), and ``torch_cpu`` the instruction set torch's CPU kernels use.
     """
     import numpy  # noqa: F401  (loads its BLAS, so that threadpoolctl sees it)
     import threadpoolctl
     import torch
+
+    try:  # the simulators' controllers use scipy's BLAS, a second OpenBLAS: load it, so every record lists it
+        import scipy.linalg  # noqa: F401
+    except ImportError:
+        pass
 
     blas = [{key: lib.get(key) for key in ("internal_api", "version", "architecture", "prefix")}
             for lib in threadpoolctl.threadpool_info() if lib.get("user_api") == "blas"]
