@@ -7,7 +7,8 @@ hundred steps. Collecting LIBERO #60's 60 demonstrations at seed 1000 kept 45 on
 published docs/results/fig3-libero-60, 48 on an AVX2 AMD EPYC (OpenBLAS's Haswell kernels) and 51
 on the same EPYC forced to OpenBLAS's Sandybridge kernels (``OPENBLAS_CORETYPE``). So every file
 that holds a result (demonstrations, run configs, sweeps, a reproduction's manifest) records
-`environment()` beside its commit.
+`environment()` beside its commit. A sweep fanned out over Ray records the machine that ran
+``icadapt eval``; its workers' machines are not recorded.
 """
 
 from __future__ import annotations
