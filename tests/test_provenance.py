@@ -6,6 +6,7 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 
 from icadapt.provenance import checkout_commit, environment, git_commit, kernel_differences, machine
 
@@ -18,6 +19,12 @@ def test_the_environment_names_the_cpu_the_blas_kernels_and_the_numeric_librarie
     openblas = [lib for lib in env["blas"] if lib["internal_api"] == "openblas"]
     assert openblas and all(lib["architecture"] for lib in openblas)  # numpy's wheels ship OpenBLAS
     assert machine(env).startswith(f"{env['cpu']}; OpenBLAS ") and machine(None) == "unknown"
+
+
+def test_the_record_does_not_depend_on_which_other_wheels_bundled_a_blas_were_imported():
+    before = environment()
+    pytest.importorskip("cv2")  # opencv-python ships its own, older OpenBLAS (LIBERO imports it)
+    assert environment() == before
 
 
 def test_kernel_differences_name_what_changed_and_nothing_else():

@@ -61,8 +61,9 @@ def _cpu_model() -> str:
 def environment() -> dict[str, Any]:
     """The machine and numeric libraries this process computes with, JSON-able.
 
-    ``blas`` lists each BLAS library (numpy's, and scipy's where it is installed) with the kernel family OpenBLAS chose
-    for this CPU (``architecture``), and ``torch_cpu`` the instruction set torch's CPU kernels use.
+    ``blas`` lists numpy's and scipy's BLAS libraries (as their PyPI wheels ship them) with the kernel
+    family OpenBLAS chose for this CPU (``architecture``), and ``torch_cpu`` the instruction set torch's
+    CPU kernels use.
     """
     import numpy  # noqa: F401  (loads its BLAS, so that threadpoolctl sees it)
     import threadpoolctl
@@ -73,8 +74,11 @@ def environment() -> dict[str, Any]:
     except ImportError:
         pass
 
+    # Only numpy's and scipy's own: other wheels bundle theirs (opencv's OpenBLAS, loaded by LIBERO, names
+    # this CPU "Zen" where numpy's says "Haswell"), and which of those are loaded depends on imports.
     blas = [{key: lib.get(key) for key in ("internal_api", "version", "architecture", "prefix")}
-            for lib in threadpoolctl.threadpool_info() if lib.get("user_api") == "blas"]
+            for lib in threadpoolctl.threadpool_info()
+            if lib.get("user_api") == "blas" and Path(lib["filepath"]).parent.name in ("numpy.libs", "scipy.libs")]
     packages = {}
     for name in PACKAGES:
         try:
