@@ -69,7 +69,7 @@ def environment() -> dict[str, Any]:
     import threadpoolctl
     import torch
 
-    try:  # the simulators' controllers use scipy's BLAS, a second OpenBLAS: load it, so every record lists it
+    try:  # scipy, which the simulators import, ships a second OpenBLAS: load it, so every record lists it
         import scipy.linalg  # noqa: F401
     except ImportError:
         pass
