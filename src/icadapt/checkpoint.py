@@ -38,7 +38,7 @@ from safetensors.torch import load_file, save_file
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
-from icadapt.provenance import environment, git_commit
+from icadapt.provenance import record
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -89,7 +89,7 @@ def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig,
     commit and machine the run was started with (`icadapt.provenance`: the same seed gives the same weights
     only where the kernels are the same). ``provenance`` (``git_commit``, ``environment``) defaults to this
     process's; a resumed run passes its first session's."""
-    provenance = provenance or {"git_commit": git_commit(), "environment": environment()}
+    provenance = provenance or record()
     write_json_atomic(Path(run_dir) / CONFIG_FILE, {
         "format_version": FORMAT_VERSION, "train": train, "policy": policy.to_dict(), "shapes": shapes,
         "git_commit": provenance.get("git_commit"), "environment": provenance.get("environment"),

@@ -95,6 +95,11 @@ def environment() -> dict[str, Any]:
     }
 
 
+def record() -> dict[str, Any]:
+    """What a result file stores of where it came from: ``git_commit`` and ``environment``."""
+    return {"git_commit": git_commit(), "environment": environment()}
+
+
 def machine(env: dict[str, Any] | None) -> str:
     """One line naming what decides the kernels: the CPU, OpenBLAS's choice for it and torch's ("unknown" for
     a file written before environments were recorded)."""

@@ -45,7 +45,7 @@ from icadapt.envs import Task, make_task
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
 from icadapt.metrics import REDResult, SuccessRate, relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
-from icadapt.provenance import environment, git_commit, kernel_differences
+from icadapt.provenance import environment, kernel_differences, record
 
 SWEEP_FILE = "sweep.json"
 CELLS_FILE = "cells.jsonl"
@@ -342,8 +342,7 @@ def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
     if not path.exists():
         if (out / CELLS_FILE).exists():
             raise ValueError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
-        _write_atomic(path, json.dumps({**want, "git_commit": git_commit(), "icadapt": __version__,
-                                        "environment": environment(),
+        _write_atomic(path, json.dumps({**want, **record(), "icadapt": __version__,
                                         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
         return
     try:

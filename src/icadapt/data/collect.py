@@ -22,7 +22,7 @@ from tqdm import tqdm
 from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import Task, make_task
-from icadapt.provenance import environment, git_commit
+from icadapt.provenance import record
 
 
 @dataclass(frozen=True)
@@ -127,7 +127,7 @@ def collect(cfg: CollectConfig) -> CollectReport:
     expert = task.make_expert(noise=cfg.noise, seed=cfg.seed)
     try:
         Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        provenance = {"git_commit": git_commit(), "environment": environment()}  # noisy rollouts are machine-bound
+        provenance = record()  # noisy rollouts are machine-bound
         with EpisodeWriter(cfg.out, task=task.name, settings=settings, attrs=provenance,
                            overwrite=cfg.overwrite) as writer:
             bar = tqdm(range(cfg.episodes), desc=f"collect {task.name}", unit="ep", disable=not cfg.progress)
