@@ -30,6 +30,7 @@ from icadapt.data.episodes import Episode
 from icadapt.dynamics import Dynamics
 from icadapt.envs.base import EpisodeSeeded, Policy
 # The smallest estimated gain a command divides by, as in the policy's own inverse compensation.
+from icadapt.errors import InputError, MissingKeyError, StateError
 from icadapt.policy.policy import MIN_GAIN
 
 
@@ -52,11 +53,11 @@ class InverseDynamics:
             key: str = "state") -> InverseDynamics:
         """Ridge regression of the executed ``actions`` on the state changes that followed them."""
         if steps < 1:
-            raise ValueError(f"inverse dynamics needs steps >= 1, got {steps}")
+            raise InputError(f"inverse dynamics needs steps >= 1, got {steps}")
         rows, targets = [], []
         for i, ep in enumerate(episodes):
             if key not in ep.obs:
-                raise KeyError(f"episode {i} has no observation {key!r} (it has {sorted(ep.obs)})")
+                raise MissingKeyError(f"episode {i} has no observation {key!r} (it has {sorted(ep.obs)})")
             delta = np.diff(np.asarray(ep.obs[key], dtype=np.float64), axis=0)
             n = len(delta) - steps + 1  # actions whose next `steps` changes were all observed
             if n <= 0:
@@ -64,7 +65,7 @@ class InverseDynamics:
             rows.append(np.concatenate([delta[s:s + n] for s in range(steps)] + [np.ones((n, 1))], axis=1))
             targets.append(np.asarray(ep.actions[:n], dtype=np.float64))
         if not rows:
-            raise ValueError(f"no episode is longer than {steps + 1} steps: nothing to fit inverse dynamics on")
+            raise InputError(f"no episode is longer than {steps + 1} steps: nothing to fit inverse dynamics on")
         x, y = np.concatenate(rows), np.concatenate(targets)
         # Standardized ridge, so the penalty means the same for every state dimension.
         scale = x.std(0)
@@ -128,7 +129,7 @@ class OracleAdapter(_NominalWrapper):
         commands = nominal.copy()
         for slot in range(len(nominal)):
             if slot not in self._dynamics:
-                raise RuntimeError(f"the oracle was not told the dynamics of env slot {slot} (set_dynamics)")
+                raise StateError(f"the oracle was not told the dynamics of env slot {slot} (set_dynamics)")
             dynamics, theta = self._dynamics[slot]
             commands[slot] = dynamics.command_for(nominal[slot], theta, int(self._t[slot]))
         self._t += 1
@@ -155,9 +156,9 @@ class ExplicitEstimator(_NominalWrapper):
                  prior: float = 1.0, forgetting: float = 1.0, action_bound: float = 1.0,
                  key: str = "state") -> None:
         if not 0.0 < forgetting <= 1.0:
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
+            raise InputError(f"forgetting must be in (0, 1], got {forgetting}")
         if prior <= 0:
-            raise ValueError(f"prior must be > 0 (it keeps the fit defined before any evidence), got {prior}")
+            raise InputError(f"prior must be > 0 (it keeps the fit defined before any evidence), got {prior}")
         self.nominal = nominal
         self.model = model
         self.motion_dims = list(motion_dims)
@@ -189,7 +190,7 @@ class ExplicitEstimator(_NominalWrapper):
     def current_estimate(self) -> np.ndarray:
         """``(N, 2A)``: each slot's current model of the dynamics as ``[k - 1, b]`` (env units)."""
         if not self._n:
-            raise RuntimeError("current_estimate needs a context: call select_action first")
+            raise StateError("current_estimate needs a context: call select_action first")
         return np.concatenate([self.k - 1.0, self.b], axis=1)
 
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:

@@ -35,6 +35,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from icadapt.errors import IcadaptError
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
@@ -46,7 +47,7 @@ CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(IcadaptError, RuntimeError):
     """A checkpoint or run directory that cannot be used; the message names the file."""
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from icadapt.dynamics import parse_dynamics
+from icadapt.errors import InputError
 from icadapt.metrics import SuccessRate, relative_extrapolation_distance, wilson_interval
 
 MIN_EFFECT = 0.10
@@ -167,9 +168,9 @@ class Beats:
     def __post_init__(self) -> None:
         lo, hi = self.abs_eps
         if not 0 <= lo <= hi:
-            raise ValueError(f"abs_eps must be [lo, hi] with 0 <= lo <= hi, got {list(self.abs_eps)}")
+            raise InputError(f"abs_eps must be [lo, hi] with 0 <= lo <= hi, got {list(self.abs_eps)}")
         if not self.worse or self.policy in self.worse:
-            raise ValueError(f"worse must name at least one policy other than {self.policy!r}, got {list(self.worse)}")
+            raise InputError(f"worse must name at least one policy other than {self.policy!r}, got {list(self.worse)}")
 
     def references(self) -> list[tuple[str, str]]:
         return [(self.sweep, p) for p in (self.policy, *self.worse)]
@@ -203,7 +204,7 @@ class HistoryLength:
 
     def __post_init__(self) -> None:
         if not self.sweeps:
-            raise ValueError("sweeps must name at least one sweep")
+            raise InputError("sweeps must name at least one sweep")
 
     def references(self) -> list[tuple[str, str]]:
         return [(s, p) for s in self.sweeps for p in (self.short, self.long)]
@@ -347,34 +348,34 @@ def _value(value: Any, hint: Any, where: str) -> Any:
     if hint is str:
         if isinstance(value, str) and value:
             return value
-        raise ValueError(f"{where}: expected a non-empty string, got {value!r}")
+        raise InputError(f"{where}: expected a non-empty string, got {value!r}")
     if hint == tuple[str, ...]:
         if isinstance(value, list) and all(isinstance(v, str) and v for v in value):
             return tuple(value)
-        raise ValueError(f"{where}: expected a list of names, got {value!r}")
+        raise InputError(f"{where}: expected a list of names, got {value!r}")
     if hint == tuple[float, float]:
         if (isinstance(value, list) and len(value) == 2
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
             return (float(value[0]), float(value[1]))
-        raise ValueError(f"{where}: expected [lo, hi] (two numbers), got {value!r}")
+        raise InputError(f"{where}: expected [lo, hi] (two numbers), got {value!r}")
     raise TypeError(f"{where}: claim parameters of type {hint} are not supported")
 
 
 def parse_params(cls: type, data: Any, where: str) -> Any:
     """``cls`` (a parameter dataclass) from a TOML table; ValueError naming ``where`` and the key otherwise."""
     if not isinstance(data, Mapping):
-        raise ValueError(f"{where}: expected a table, got {data!r}")
+        raise InputError(f"{where}: expected a table, got {data!r}")
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     unknown, missing = sorted(set(data) - set(names)), [n for n in names if n not in data]
     if unknown or missing:
-        raise ValueError(f"{where}: expected exactly the keys {names}"
+        raise InputError(f"{where}: expected exactly the keys {names}"
                          + (f"; unknown {unknown}" if unknown else "") + (f"; missing {missing}" if missing else ""))
     values = {n: _value(data[n], hints[n], f"{where}.{n}") for n in names}
     try:
         return cls(**values)
     except ValueError as err:
-        raise ValueError(f"{where}: {err}") from None
+        raise InputError(f"{where}: {err}") from None
 
 
 @dataclass(frozen=True)
@@ -387,7 +388,7 @@ class ClaimBinding:
     @classmethod
     def parse(cls, claim_id: str, data: Any, where: str) -> ClaimBinding:
         if claim_id not in CLAIMS:
-            raise ValueError(f"{where}: unknown claim {claim_id!r}; known claims: {sorted(CLAIMS)}")
+            raise InputError(f"{where}: unknown claim {claim_id!r}; known claims: {sorted(CLAIMS)}")
         return cls(claim_id, parse_params(CLAIMS[claim_id].params, data, where))
 
     @property
@@ -422,28 +423,28 @@ class PaperNumber:
 
     def __post_init__(self) -> None:
         if self.metric not in METRICS:
-            raise ValueError(f"metric must be one of {METRICS}, got {self.metric!r}")
+            raise InputError(f"metric must be one of {METRICS}, got {self.metric!r}")
         if (self.metric == "cell") != bool(self.cell):
-            raise ValueError("cell names the measured cell exactly when metric is 'cell'")
+            raise InputError("cell names the measured cell exactly when metric is 'cell'")
         if not (math.isfinite(self.value) and self.value >= 0):
-            raise ValueError(f"value must be a fraction >= 0 (0.4 for 40%), got {self.value!r}")
+            raise InputError(f"value must be a fraction >= 0 (0.4 for 40%), got {self.value!r}")
         if self.cell:
             object.__setattr__(self, "cell", parse_dynamics(self.cell).spec)  # the sweep's own label
 
     @classmethod
     def parse(cls, data: Any, where: str) -> PaperNumber:
         if not isinstance(data, Mapping):
-            raise ValueError(f"{where}: expected a table, got {data!r}")
+            raise InputError(f"{where}: expected a table, got {data!r}")
         known = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(data) - set(known))
         if unknown:
-            raise ValueError(f"{where}: unknown keys {unknown}; expected {known}")
+            raise InputError(f"{where}: unknown keys {unknown}; expected {known}")
         try:
             return cls(**data)
         except TypeError as err:  # a required key is missing
-            raise ValueError(f"{where}: {err}; expected the keys {known[:-1]} (and cell for metric 'cell')") from None
+            raise InputError(f"{where}: {err}; expected the keys {known[:-1]} (and cell for metric 'cell')") from None
         except ValueError as err:
-            raise ValueError(f"{where}: {err}") from None
+            raise InputError(f"{where}: {err}") from None
 
     def _needs(self, result: Evaluated, label: str, value: float | None) -> bool:
         """Whether the cell ``label`` (grid value ``value``) is one this number is measured on."""

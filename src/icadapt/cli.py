@@ -2,18 +2,25 @@
 
 Every field of a command's frozen config dataclass becomes a flag
 (``--field-name``; booleans get ``--x/--no-x``; ``metadata={"positional": True}``
-makes a positional argument) with the field's ``metadata["help"]``. Bad input
-exits with status 2 and a message that names the flag or file.
+makes a positional argument) with the field's ``metadata["help"]``.
+
+One error boundary: an `icadapt.errors.IcadaptError`, or an OS error met on a user's file, is printed
+as one line naming the flag, file or key and exits with status 2; any other exception is a bug in
+icadapt, printed with its traceback, and exits with status 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
+import traceback
 import types
 import typing
 from typing import Any, Callable, Sequence
+
+from icadapt.errors import IcadaptError
 
 Command = tuple[type, Callable[[Any], Any], str]
 
@@ -138,6 +145,11 @@ def build_parser(commands: dict[str, Command]) -> argparse.ArgumentParser:
     return parser
 
 
+def _user_message(err: BaseException, config_cls: type) -> str:
+    """The error's message, with ``TrainConfig.steps`` (how a config names its field) read as ``--steps``."""
+    return re.sub(rf"\b{config_cls.__name__}\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"), str(err))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     commands = _commands()
     parser = build_parser(commands)
@@ -146,10 +158,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = config_from_args(config_cls, args)
         run(cfg)
-    except (ValueError, OSError, KeyError) as err:
-        message = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"icadapt {args.command}: error: {message}", file=sys.stderr)
+    except (IcadaptError, OSError) as err:
+        print(f"icadapt {args.command}: error: {_user_message(err, config_cls)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"icadapt {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception:
+        traceback.print_exc()
+        print(f"icadapt {args.command}: internal error: this is a bug in icadapt, not a problem with your input; "
+              "please report it with the command line and the traceback above", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
+from icadapt.errors import InputError
 from icadapt.evaluate import PolicySpec, record_videos
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
@@ -68,7 +69,7 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
-            raise ValueError(f"--profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
+            raise InputError(f"--profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
 
 
 def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainConfig]:

@@ -46,6 +46,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from icadapt.errors import InputError
+
 __all__ = [
     "DIM_NAMES",
     "FAMILIES",
@@ -138,19 +140,19 @@ def _fmt_range(low: float, high: float) -> str:
 def _finite(name: str, value: float) -> float:
     number = float(value)
     if not math.isfinite(number):
-        raise ValueError(f"{name} = {value!r} is not finite (expected a finite number)")
+        raise InputError(f"{name} = {value!r} is not finite (expected a finite number)")
     return number
 
 
 def _check_dims(dims: tuple[int, ...]) -> tuple[int, ...]:
     dims = tuple(dims)
     if not dims:
-        raise ValueError("dims is empty (expected at least one action dimension)")
+        raise InputError("dims is empty (expected at least one action dimension)")
     for d in dims:
         if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
-            raise ValueError(f"dims {dims} holds {d!r} (expected non-negative integer indices)")
+            raise InputError(f"dims {dims} holds {d!r} (expected non-negative integer indices)")
     if len(set(dims)) != len(dims):
-        raise ValueError(f"dims {dims} repeat a dimension (expected each at most once)")
+        raise InputError(f"dims {dims} repeat a dimension (expected each at most once)")
     return tuple(int(d) for d in dims)
 
 
@@ -202,7 +204,7 @@ class Dynamics(ABC):
     def sample(self, rng: np.random.Generator, size: int | None = None) -> np.ndarray:
         """One theta ``(P,)``, or ``size`` of them ``(size, P)``, float64."""
         if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 0):
-            raise ValueError(f"dynamics {self.spec!r}: size = {size!r} (expected None or an integer >= 0)")
+            raise InputError(f"dynamics {self.spec!r}: size = {size!r} (expected None or an integer >= 0)")
         shape = () if size is None else (int(size),)
         return np.asarray(self._draw(rng, shape), dtype=np.float64).reshape(shape + (self.param_dim,))
 
@@ -247,18 +249,18 @@ class Dynamics(ABC):
             integral = not (t.is_floating_point() or t.is_complex() or t.dtype == xp.bool)
         p = self.param_dim
         if theta.ndim not in (1, 2) or theta.shape[-1] != p:
-            raise ValueError(
+            raise InputError(
                 f"dynamics {self.spec!r}: theta has shape {tuple(theta.shape)} (expected ({p},) or (batch, {p}))"
             )
         if not integral:
-            raise ValueError(f"dynamics {self.spec!r}: t has dtype {t.dtype} (expected integer steps)")
+            raise InputError(f"dynamics {self.spec!r}: t has dtype {t.dtype} (expected integer steps)")
         t = t.astype(np.int64) if xp is np else t.to(xp.int64)
         if math.prod(t.shape) > 0:
             first, last = int(t.min()), int(t.max())
             if first < 0:
-                raise ValueError(f"dynamics {self.spec!r}: t = {first} (expected t >= 0, 0 being the first action)")
+                raise InputError(f"dynamics {self.spec!r}: t = {first} (expected t >= 0, 0 being the first action)")
             if self.table_length is not None and last >= self.table_length:
-                raise ValueError(
+                raise InputError(
                     f"dynamics {self.spec!r}: t = {last} is past the pre-drawn table of {self.table_length} steps "
                     f"(expected 0 <= t < {self.table_length})"
                 )
@@ -266,11 +268,11 @@ class Dynamics(ABC):
         if lead_ndim is None:
             lead_ndim = max(t.ndim, int(batched))
         if batched and lead_ndim < 1:
-            raise ValueError(
+            raise InputError(
                 f"dynamics {self.spec!r}: a batch of thetas {tuple(theta.shape)} needs actions with a batch axis"
             )
         if t.ndim > lead_ndim:
-            raise ValueError(
+            raise InputError(
                 f"dynamics {self.spec!r}: t has shape {tuple(t.shape)}, more axes than the {lead_ndim} "
                 "leading axes of the actions (expected t broadcastable to commanded.shape[:-1])"
             )
@@ -282,7 +284,7 @@ class Dynamics(ABC):
         try:
             lead = np.broadcast_shapes(tuple(theta.shape[:-1]), tuple(t.shape[:-1]))
         except ValueError:
-            raise ValueError(
+            raise InputError(
                 f"dynamics {self.spec!r}: theta batch axis {tuple(theta.shape[:-1])} and t of shape "
                 f"{tuple(t.shape[:-1])} do not broadcast (theta's batch axis is the actions' first axis, "
                 "t is right-aligned with the actions' leading axes)"
@@ -296,9 +298,9 @@ class Dynamics(ABC):
             x = np.asarray(x)
             out = x.astype(x.dtype if np.issubdtype(x.dtype, np.floating) else np.float64, copy=True)
         if out.ndim < 1:
-            raise ValueError(f"dynamics {self.spec!r}: actions have shape {tuple(out.shape)} (expected (..., A))")
+            raise InputError(f"dynamics {self.spec!r}: actions have shape {tuple(out.shape)} (expected (..., A))")
         if self.dims and max(self.dims) >= out.shape[-1]:
-            raise ValueError(
+            raise InputError(
                 f"dynamics {self.spec!r} acts on action dim {max(self.dims)} but the actions have "
                 f"{out.shape[-1]} dims (shape {tuple(out.shape)})"
             )
@@ -309,7 +311,7 @@ class Dynamics(ABC):
         except ValueError:
             fits = False
         if not fits:
-            raise ValueError(
+            raise InputError(
                 f"dynamics {self.spec!r}: theta and t give shape {lead}, which does not fit actions of shape "
                 f"{tuple(out.shape)} (expected theta (P,) or (B, P) with B = actions.shape[0], "
                 "t broadcastable to actions.shape[:-1])"
@@ -323,7 +325,7 @@ class Dynamics(ABC):
         chosen = out[..., index]
         if inverse:
             if bool((k == 0).any()):
-                raise ValueError(f"dynamics {self.spec!r}: theta gives k = 0, which command_for cannot invert")
+                raise InputError(f"dynamics {self.spec!r}: theta gives k = 0, which command_for cannot invert")
             out[..., index] = (chosen - b) / k
         else:
             out[..., index] = k * chosen + b
@@ -344,7 +346,7 @@ class NoDynamics(Dynamics):
 
     def __post_init__(self) -> None:
         if tuple(self.dims):
-            raise ValueError(f"'none' acts on no dims, got dims {self.dims}")
+            raise InputError(f"'none' acts on no dims, got dims {self.dims}")
         object.__setattr__(self, "dims", ())
 
     @property
@@ -375,7 +377,7 @@ class Additive(Dynamics):
         super().__post_init__()
         low, high = _finite("low", self.low), _finite("high", self.high)
         if not low < high:
-            raise ValueError(f"U({_fmt(low)},{_fmt(high)}) needs lo < hi (write '=v' for a fixed eps)")
+            raise InputError(f"U({_fmt(low)},{_fmt(high)}) needs lo < hi (write '=v' for a fixed eps)")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
 
@@ -406,7 +408,7 @@ class AdditiveFixed(Dynamics):
         super().__post_init__()
         eps = tuple(_finite("eps", v) for v in self.eps)
         if len(eps) != len(self.dims):
-            raise ValueError(
+            raise InputError(
                 f"{len(eps)} eps values for {len(self.dims)} dims {_fmt_dims(self.dims)!r} (expected one per dim)"
             )
         object.__setattr__(self, "eps", eps)
@@ -444,12 +446,12 @@ class Affine(Dynamics):
         for name in ("k_low", "k_high", "b_low", "b_high"):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
         if self.k_low > self.k_high or self.b_low > self.b_high:
-            raise ValueError(
+            raise InputError(
                 f"k in [{_fmt(self.k_low)}, {_fmt(self.k_high)}], b in [{_fmt(self.b_low)}, {_fmt(self.b_high)}] "
                 "(expected low <= high)"
             )
         if self.k_low <= 0:
-            raise ValueError(
+            raise InputError(
                 f"k = {_fmt_range(self.k_low, self.k_high)} admits k <= 0 (expected k > 0 throughout, "
                 "so that command_for = (executed - b) / k exists and keeps the direction)"
             )
@@ -498,7 +500,7 @@ class Gaussian(_PerStepTable):
         super().__post_init__()
         sigma = _finite("sigma", self.sigma)
         if sigma <= 0:
-            raise ValueError(f"sigma = {_fmt(sigma)} (expected sigma > 0; use 'none' for no noise)")
+            raise InputError(f"sigma = {_fmt(sigma)} (expected sigma > 0; use 'none' for no noise)")
         object.__setattr__(self, "sigma", sigma)
 
     @property
@@ -561,7 +563,7 @@ class Sinusoid(Dynamics):
         object.__setattr__(self, "amplitude", _finite("amplitude", self.amplitude))
         period = _finite("period", self.period)
         if period <= 0:
-            raise ValueError(f"period = {_fmt(period)} (expected a period > 0, in steps)")
+            raise InputError(f"period = {_fmt(period)} (expected a period > 0, in steps)")
         object.__setattr__(self, "period", period)
         if self.phase is not None:
             object.__setattr__(self, "phase", _finite("phase", self.phase))
@@ -601,7 +603,7 @@ class RandomWalk(_PerStepTable):
         super().__post_init__()
         sigma, bound = _finite("sigma", self.sigma), _finite("bound", self.bound)
         if sigma <= 0 or bound <= 0:
-            raise ValueError(f"sigma = {_fmt(sigma)}, bound = {_fmt(bound)} (expected both > 0)")
+            raise InputError(f"sigma = {_fmt(sigma)}, bound = {_fmt(bound)} (expected both > 0)")
         object.__setattr__(self, "sigma", sigma)
         object.__setattr__(self, "bound", bound)
 
@@ -638,7 +640,7 @@ class Step(Dynamics):
         object.__setattr__(self, "before", _finite("before", self.before))
         object.__setattr__(self, "after", _finite("after", self.after))
         if isinstance(self.t0, bool) or not isinstance(self.t0, (int, np.integer)) or self.t0 < 0:
-            raise ValueError(f"t0 = {self.t0!r} (expected an integer step >= 0)")
+            raise InputError(f"t0 = {self.t0!r} (expected an integer step >= 0)")
         object.__setattr__(self, "t0", int(self.t0))
 
     @property
@@ -751,7 +753,7 @@ def parse_dynamics(spec: str) -> Dynamics:
         return ValueError(f"dynamics spec {spec!r}: {problem}")
 
     if not isinstance(spec, str):
-        raise TypeError(f"dynamics spec must be a str, got {type(spec).__name__}")
+        raise InputError(f"dynamics spec must be a str, got {type(spec).__name__}")
     text = spec.strip()
     family, _, rest = text.partition(":")
     if family not in FAMILIES:

@@ -42,6 +42,7 @@ import torch
 from icadapt.dynamics import Dynamics
 from icadapt.envs import DynamicsAware, EpisodeSeeded, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
+from icadapt.errors import InputError, MissingError, StateError
 
 if TYPE_CHECKING:
     from icadapt.policy import PolicyConfig
@@ -79,25 +80,25 @@ class PolicySpec:
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
-            raise ValueError(f"policy source must be 'expert' or a run directory, got {self.source!r}")
+            raise InputError(f"policy source must be 'expert' or a run directory, got {self.source!r}")
         if self.noise < 0:
-            raise ValueError(f"policy noise must be >= 0, got {self.noise}")
+            raise InputError(f"policy noise must be >= 0, got {self.noise}")
         if self.noise and not self.is_expert:
-            raise ValueError(f"policy noise applies to the scripted expert only, not to run {self.source!r}")
+            raise InputError(f"policy noise applies to the scripted expert only, not to run {self.source!r}")
         if self.n_act_warmup is not None and (self.is_expert or self.n_act_warmup < 0):
-            raise ValueError(f"policy n_act_warmup applies to a run and must be >= 0, got {self.n_act_warmup} "
+            raise InputError(f"policy n_act_warmup applies to a run and must be >= 0, got {self.n_act_warmup} "
                              f"for {self.source!r}")
         if self.n_act is not None and (self.is_expert or self.n_act < 1):
-            raise ValueError(f"policy n_act applies to a run and must be >= 1, got {self.n_act} for {self.source!r}")
+            raise InputError(f"policy n_act applies to a run and must be >= 1, got {self.n_act} for {self.source!r}")
         if self.adapter not in ADAPTERS:
-            raise ValueError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
+            raise InputError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
         if self.adapter == "explicit" and self.is_expert and not self.data:
-            raise ValueError("the explicit estimator around the scripted expert needs demonstrations (data) "
+            raise InputError("the explicit estimator around the scripted expert needs demonstrations (data) "
                              "to fit its inverse-dynamics model")
         if not 0.0 < self.forgetting <= 1.0:
-            raise ValueError(f"policy forgetting must be in (0, 1], got {self.forgetting}")
+            raise InputError(f"policy forgetting must be in (0, 1], got {self.forgetting}")
         if self.forgetting != 1.0 and self.adapter != "explicit":
-            raise ValueError(f"policy forgetting applies to the explicit adapter only, not to {self.adapter!r}")
+            raise InputError(f"policy forgetting applies to the explicit adapter only, not to {self.adapter!r}")
 
     @classmethod
     def of_run(cls, run: str, policy: PolicyConfig) -> PolicySpec:
@@ -136,7 +137,7 @@ class PolicySpec:
 
             run = Path(self.source)
             if not run.is_dir():
-                raise FileNotFoundError(f"policy run directory {str(run)!r} does not exist")
+                raise MissingError(f"policy run directory {str(run)!r} does not exist")
             nominal = load_policy(run, **self.inference)
         if self.adapter == "none":
             return nominal
@@ -180,7 +181,7 @@ class EpisodeJob:
 def episode_jobs(dynamics: Dynamics, episodes: int, base_seed: int = 0, cell: int = 0) -> list[EpisodeJob]:
     """The ``episodes`` jobs of one cell: episode k gets env seed ``base_seed + k``."""
     if episodes <= 0:
-        raise ValueError(f"episodes must be positive, got {episodes}")
+        raise InputError(f"episodes must be positive, got {episodes}")
     return [EpisodeJob(index=k, seed=base_seed + k, dynamics=dynamics, cell=cell) for k in range(episodes)]
 
 
@@ -439,7 +440,7 @@ class _Worker:
             ready = None
         if ready != _READY:
             self.process.join(_JOIN_TIMEOUT)
-            raise RuntimeError(
+            raise StateError(
                 f"env worker process exited with code {self.process.exitcode} while starting; see its traceback "
                 "above (a script that runs rollouts needs an `if __name__ == '__main__':` guard, because "
                 "spawned workers import the main module)"
@@ -549,9 +550,9 @@ def rollout(
     """
     jobs = list(jobs)
     if slots <= 0:
-        raise ValueError(f"slots must be positive, got {slots}")
+        raise InputError(f"slots must be positive, got {slots}")
     if workers < 0:
-        raise ValueError(f"workers must be >= 0, got {workers}")
+        raise InputError(f"workers must be >= 0, got {workers}")
     if not jobs:
         return []
     n = min(slots, len(jobs))
@@ -636,7 +637,7 @@ def rollout(
                 fill = last_obs[stepping[0]]
                 actions = np.asarray(policy.select_action(_stack([fill if o is None else o for o in last_obs])))
                 if actions.shape[0] != n:
-                    raise ValueError(f"policy returned {actions.shape[0]} actions for a batch of {n} slots")
+                    raise InputError(f"policy returned {actions.shape[0]} actions for a batch of {n} slots")
                 for slot in stepping:
                     requests[slot] = _Step(np.asarray(actions[slot], dtype=np.float64))
     finally:
@@ -699,7 +700,7 @@ def record_videos(
     paths = []
     for res in results:
         if res.frames is None:
-            raise RuntimeError(f"no frames for episode {res.index} of {dynamics.spec!r}: {res.error}")
+            raise StateError(f"no frames for episode {res.index} of {dynamics.spec!r}: {res.error}")
         path = out / f"{stem}_ep{res.index}.mp4"
         tmp = path.with_name(f".{path.name}.tmp.mp4")
         # macro_block_size=1: keep the env's frame size (64x64 is not what ffmpeg would pick).

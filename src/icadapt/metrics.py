@@ -42,6 +42,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from icadapt.errors import InputError
+
 # Grids are often built as multiples of a float step (0.1 * 5 != 0.5 exactly).
 _IN_DIST_TOL = 1e-9
 # A rate equal to the threshold up to float round-off is not "below" it.
@@ -50,11 +52,11 @@ _THRESHOLD_TOL = 1e-12
 
 def _count(value: Any, name: str) -> int:
     if isinstance(value, bool):
-        raise TypeError(f"{name} must be an integer count, got bool {value!r}")
+        raise InputError(f"{name} must be an integer count, got bool {value!r}")
     try:
         return operator.index(value)
     except TypeError:
-        raise TypeError(f"{name} must be an integer count, got {type(value).__name__} {value!r}") from None
+        raise InputError(f"{name} must be an integer count, got {type(value).__name__} {value!r}") from None
 
 
 def wilson_interval(successes: int, episodes: int, z: float = 1.96) -> tuple[float, float]:
@@ -65,11 +67,11 @@ def wilson_interval(successes: int, episodes: int, z: float = 1.96) -> tuple[flo
     s = _count(successes, "successes")
     n = _count(episodes, "episodes")
     if n < 0:
-        raise ValueError(f"episodes must be >= 0, got {n}")
+        raise InputError(f"episodes must be >= 0, got {n}")
     if not 0 <= s <= n:
-        raise ValueError(f"successes must satisfy 0 <= successes <= episodes, got {s}/{n}")
+        raise InputError(f"successes must satisfy 0 <= successes <= episodes, got {s}/{n}")
     if not (math.isfinite(z) and z > 0):
-        raise ValueError(f"z must be a positive finite number, got {z!r}")
+        raise InputError(f"z must be a positive finite number, got {z!r}")
     if n == 0:
         return (0.0, 1.0)
     p = s / n
@@ -114,23 +116,23 @@ def _validated_curve(
     e = np.asarray(eps, dtype=np.float64)
     r = np.asarray(rate, dtype=np.float64)
     if e.ndim != 1 or r.ndim != 1:
-        raise ValueError(f"eps and rate must be 1-d sequences, got shapes {e.shape} and {r.shape}")
+        raise InputError(f"eps and rate must be 1-d sequences, got shapes {e.shape} and {r.shape}")
     if e.size != r.size:
-        raise ValueError(f"eps and rate must have the same length, got {e.size} and {r.size}")
+        raise InputError(f"eps and rate must have the same length, got {e.size} and {r.size}")
     if e.size == 0:
-        raise ValueError("eps and rate are empty: a success curve needs at least one grid cell")
+        raise InputError("eps and rate are empty: a success curve needs at least one grid cell")
     if not np.all(np.isfinite(e)):
-        raise ValueError(f"eps must be finite, got {e.tolist()}")
+        raise InputError(f"eps must be finite, got {e.tolist()}")
     if not np.all(np.isfinite(r)) or np.any(r < 0.0) or np.any(r > 1.0):
-        raise ValueError(f"rate must be success fractions in [0, 1], got {r.tolist()}")
+        raise InputError(f"rate must be success fractions in [0, 1], got {r.tolist()}")
     d = float(delta)
     if not (math.isfinite(d) and d > 0):
-        raise ValueError(f"delta (the training range half-width) must be a positive finite number, got {delta!r}")
+        raise InputError(f"delta (the training range half-width) must be a positive finite number, got {delta!r}")
     order = np.argsort(e, kind="stable")
     e, r = e[order], r[order]
     if np.any(np.diff(e) == 0):
         dup = np.unique(e[1:][np.diff(e) == 0]).tolist()
-        raise ValueError(f"eps has duplicate grid values {dup}; pool the episodes of each cell first")
+        raise InputError(f"eps has duplicate grid values {dup}; pool the episodes of each cell first")
     return e, r, d
 
 
@@ -143,7 +145,7 @@ def in_distribution_mean(eps: Sequence[float], rate: Sequence[float], delta: flo
     e, r, d = _validated_curve(eps, rate, delta)
     mask = _in_dist_mask(e, d)
     if not mask.any():
-        raise ValueError(f"no grid cell lies in the training range |eps| <= {d}; grid is {e.tolist()}")
+        raise InputError(f"no grid cell lies in the training range |eps| <= {d}; grid is {e.tolist()}")
     return float(r[mask].mean())
 
 
@@ -217,7 +219,7 @@ def relative_extrapolation_distance(eps: Sequence[float], rate: Sequence[float],
     e, r, d = _validated_curve(eps, rate, delta)
     s_in = in_distribution_mean(e, r, d)
     if s_in <= 0.0:
-        raise ValueError(
+        raise InputError(
             "RED is undefined when in-distribution success is 0: "
             f"every cell with |eps| <= {d} has rate 0, so there is no 50 % level to fall to"
         )

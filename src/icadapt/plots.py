@@ -33,6 +33,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from icadapt.errors import InputError
 from icadapt.metrics import REDResult, in_distribution_mean, relative_extrapolation_distance, wilson_interval
 
 _DPI = 120
@@ -50,7 +51,7 @@ def _cell(successes: Any, episodes: Any, where: str) -> tuple[int, int]:
     except (TypeError, ValueError) as err:
         raise type(err)(f"{where}: {err}") from None
     if episodes == 0:
-        raise ValueError(f"{where}: episodes must be > 0 for a plotted cell, got 0")
+        raise InputError(f"{where}: episodes must be > 0 for a plotted cell, got 0")
     return operator.index(successes), operator.index(episodes)
 
 
@@ -71,27 +72,27 @@ class Curve:
 
     def __post_init__(self) -> None:
         if not isinstance(self.label, str) or not self.label:
-            raise ValueError(f"Curve.label must be a non-empty string, got {self.label!r}")
+            raise InputError(f"Curve.label must be a non-empty string, got {self.label!r}")
         where = f"Curve {self.label!r}"
         eps = tuple(float(e) for e in self.eps)
         if not (len(eps) == len(self.successes) == len(self.episodes)):
-            raise ValueError(
+            raise InputError(
                 f"{where}: eps, successes and episodes must have the same length, "
                 f"got {len(eps)}, {len(self.successes)} and {len(self.episodes)}"
             )
         if not eps:
-            raise ValueError(f"{where}: eps is empty; a curve needs at least one grid cell")
+            raise InputError(f"{where}: eps is empty; a curve needs at least one grid cell")
         if not all(math.isfinite(e) for e in eps):
-            raise ValueError(f"{where}: eps must be finite, got {list(eps)}")
+            raise InputError(f"{where}: eps must be finite, got {list(eps)}")
         if len(set(eps)) != len(eps):
-            raise ValueError(f"{where}: eps has duplicate grid values; pool the episodes of each cell first")
+            raise InputError(f"{where}: eps has duplicate grid values; pool the episodes of each cell first")
         cells = [_cell(s, n, f"{where} at eps={e:g}") for e, s, n in zip(eps, self.successes, self.episodes)]
         successes = tuple(c[0] for c in cells)
         episodes = tuple(c[1] for c in cells)
         if self.delta is not None:
             delta = float(self.delta)
             if not (math.isfinite(delta) and delta > 0):
-                raise ValueError(f"{where}: delta must be a positive finite number or None, got {self.delta!r}")
+                raise InputError(f"{where}: delta must be a positive finite number or None, got {self.delta!r}")
             object.__setattr__(self, "delta", delta)
         # Accept any sequences (lists, numpy arrays) but store hashable, immutable tuples.
         object.__setattr__(self, "eps", eps)
@@ -102,7 +103,7 @@ class Curve:
 def _png_path(out_png: str | Path) -> Path:
     path = Path(out_png)
     if path.suffix.lower() != ".png":
-        raise ValueError(f"out_png must be a path ending in .png (the CSV goes beside it), got {str(path)!r}")
+        raise InputError(f"out_png must be a path ending in .png (the CSV goes beside it), got {str(path)!r}")
     return path
 
 
@@ -176,7 +177,7 @@ def _annotate_red(ax: Axes, label: str, delta: float, e: np.ndarray, rate: np.nd
     try:
         s_in = in_distribution_mean(e, rate, delta)
     except ValueError as err:
-        raise ValueError(f"Curve {label!r}: {err}") from None
+        raise InputError(f"Curve {label!r}: {err}") from None
     if s_in == 0.0:
         # A policy that fails everywhere in distribution is a legitimate result to plot.
         return "RED n/a (0% in distribution)"
@@ -218,16 +219,16 @@ def plot_success_curves(
     """
     curves = list(curves)
     if not curves:
-        raise ValueError("curves is empty: plot_success_curves needs at least one Curve")
+        raise InputError("curves is empty: plot_success_curves needs at least one Curve")
     for c in curves:
         if not isinstance(c, Curve):
             raise TypeError(f"curves must hold Curve objects, got {type(c).__name__}")
     labels = [c.label for c in curves]
     if len(set(labels)) != len(labels):
-        raise ValueError(f"curve labels must be unique (they key the CSV rows), got {labels}")
+        raise InputError(f"curve labels must be unique (they key the CSV rows), got {labels}")
     shade = shade_delta if shade_delta is not None else shared_delta(curves)
     if shade is not None and not (math.isfinite(shade) and shade > 0):
-        raise ValueError(f"shade_delta must be a positive finite number or None, got {shade!r}")
+        raise InputError(f"shade_delta must be a positive finite number or None, got {shade!r}")
     png = _png_path(out_png)
 
     # Constrained layout makes room for the legend outside the axes, clear of the data.
@@ -290,20 +291,20 @@ def plot_schedule_bars(
     """
     labels = list(labels)
     if not labels:
-        raise ValueError("labels is empty: plot_schedule_bars needs at least one schedule")
+        raise InputError("labels is empty: plot_schedule_bars needs at least one schedule")
     if not all(isinstance(lab, str) and lab for lab in labels):
-        raise ValueError(f"labels must be non-empty strings, got {labels}")
+        raise InputError(f"labels must be non-empty strings, got {labels}")
     if len(set(labels)) != len(labels):
-        raise ValueError(f"schedule labels must be unique, got {labels}")
+        raise InputError(f"schedule labels must be unique, got {labels}")
     if not groups:
-        raise ValueError("groups is empty: plot_schedule_bars needs at least one policy")
+        raise InputError("groups is empty: plot_schedule_bars needs at least one policy")
     cells: dict[str, list[tuple[int, int]]] = {}
     for policy, counts in groups.items():
         if not isinstance(policy, str) or not policy:
-            raise ValueError(f"groups keys must be non-empty policy names, got {policy!r}")
+            raise InputError(f"groups keys must be non-empty policy names, got {policy!r}")
         counts = list(counts)
         if len(counts) != len(labels):
-            raise ValueError(
+            raise InputError(
                 f"groups[{policy!r}] has {len(counts)} (successes, episodes) pairs but there are "
                 f"{len(labels)} schedule labels; they must align"
             )
@@ -311,7 +312,7 @@ def plot_schedule_bars(
         for lab, pair in zip(labels, counts):
             where = f"groups[{policy!r}] at schedule {lab!r}"
             if len(pair) != 2:
-                raise ValueError(f"{where}: expected a (successes, episodes) pair, got {pair!r}")
+                raise InputError(f"{where}: expected a (successes, episodes) pair, got {pair!r}")
             parsed.append(_cell(pair[0], pair[1], where))
         cells[policy] = parsed
     png = _png_path(out_png)

@@ -40,6 +40,7 @@ from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_sweep
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.wrappers import DynamicsWrapper
+from icadapt.errors import InputError
 
 # The gap (teacher-forced R² minus closed-loop R², averaged over the first steps) above which a
 # policy is called self-deluded: it reads eps from demonstrations but not from its own history.
@@ -77,7 +78,7 @@ def readout_stats(true: np.ndarray, implied: np.ndarray) -> tuple[float, float, 
     implied = np.asarray(implied, dtype=np.float64)
     spread = np.sum((true - true.mean()) ** 2)
     if len(true) < 2 or spread == 0:
-        raise ValueError("readout statistics need at least two distinct true values")
+        raise InputError("readout statistics need at least two distinct true values")
     slope = float(np.sum((true - true.mean()) * (implied - implied.mean())) / spread)
     bias = float(np.mean(implied - true))
     r2 = float(1.0 - np.sum((implied - true) ** 2) / spread)
@@ -91,7 +92,7 @@ def _readout(step: np.ndarray, true: np.ndarray, implied: np.ndarray, max_steps:
         if sel.sum() >= 2 and np.ptp(true[sel]) > 0:
             rows.append((s, *readout_stats(true[sel], implied[sel]), int(sel.sum())))
     if not rows:
-        raise ValueError("no step had enough samples to compute a read-out")
+        raise InputError("no step had enough samples to compute a read-out")
     return Readout(*(tuple(c) for c in zip(*rows)))
 
 
@@ -114,7 +115,7 @@ def linear_probe(features: np.ndarray, true: np.ndarray, step: np.ndarray, fit: 
     """
     train, test = np.flatnonzero(fit), np.flatnonzero(~fit)
     if len(train) < 4 or len(test) < 2:
-        raise ValueError("a linear probe needs fitting and held-out episodes")
+        raise InputError("a linear probe needs fitting and held-out episodes")
     inner_fit, inner_val = train[::2], train[1::2]
 
     def predict(rows: np.ndarray, on: np.ndarray, lam: float) -> np.ndarray:
@@ -129,7 +130,7 @@ def linear_probe(features: np.ndarray, true: np.ndarray, step: np.ndarray, fit: 
 def _additive_dim(spec: str) -> int:
     dyn = parse_dynamics(spec)
     if not isinstance(dyn, (Additive, AdditiveFixed)) or len(dyn.dims) != 1:
-        raise ValueError(f"the probe reads one additive dimension; got dynamics {spec!r}")
+        raise InputError(f"the probe reads one additive dimension; got dynamics {spec!r}")
     return dyn.dims[0]
 
 
@@ -243,7 +244,7 @@ class ProbeConfig:
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.windows < 2 or self.steps < 2:
-            raise ValueError("--episodes must be >= 1, --windows >= 2 and --steps >= 2")
+            raise InputError("--episodes must be >= 1, --windows >= 2 and --steps >= 2")
         _additive_dim(parse_sweep(self.grid)[0].spec)
 
 

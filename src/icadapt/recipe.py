@@ -33,6 +33,7 @@ from typing import Any
 from icadapt.claims import ClaimBinding, PaperNumber
 from icadapt.data.collect import CollectConfig
 from icadapt.envs import Task, make_task
+from icadapt.errors import InputError
 from icadapt.evaluate import ADAPTERS, EXPERT, PolicySpec
 from icadapt.policy.config import PRESETS, PolicyConfig
 from icadapt.sweep import SweepSpec
@@ -61,7 +62,7 @@ _SET_BY_TRAIN = ("history", "obs_encoder", "drop_past_actions", "drop_past_obs",
                  "theta_loss_weight", "history_dropout", "compensation")
 
 
-class RecipeError(ValueError):
+class RecipeError(InputError):
     """A recipe that cannot be run; the message names the file and the key."""
 
 
@@ -76,11 +77,11 @@ class EvalSettings:
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
-            raise ValueError(f"eval.episodes must be >= 1, got {self.episodes}")
+            raise InputError(f"eval.episodes must be >= 1, got {self.episodes}")
         if self.grid_points is not None and self.grid_points < 2:
-            raise ValueError(f"eval.grid_points must be >= 2, got {self.grid_points}")
+            raise InputError(f"eval.grid_points must be >= 2, got {self.grid_points}")
         if self.slots < 1:
-            raise ValueError(f"eval.slots must be >= 1, got {self.slots}")
+            raise InputError(f"eval.slots must be >= 1, got {self.slots}")
 
 
 @dataclass(frozen=True)

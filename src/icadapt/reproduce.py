@@ -33,6 +33,7 @@ from typing import Any
 from icadapt import __version__
 from icadapt.checkpoint import CONFIG_FILE, write_json_atomic
 from icadapt.data.collect import collect
+from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
 from icadapt.report import ReportConfig, write_report
@@ -56,7 +57,7 @@ class ReproduceConfig:
 
     def __post_init__(self) -> None:
         if self.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+            raise InputError(f"--workers must be >= 0, got {self.workers}")
 
     @property
     def command(self) -> str:
@@ -112,7 +113,7 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
     if not out.exists() or not any(out.iterdir()):
         return None
     if not path.exists():
-        raise ValueError(f"{out} is not empty and holds no {MANIFEST_FILE}, so it is not an icadapt reproduce "
+        raise InputError(f"{out} is not empty and holds no {MANIFEST_FILE}, so it is not an icadapt reproduce "
                          "directory; choose another --out")
     if fresh:
         shutil.rmtree(out)
@@ -120,7 +121,7 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
     try:
         have = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err}); pass --fresh to start over") from None
+        raise InputError(f"{path}: not valid JSON ({err}); pass --fresh to start over") from None
     recorded, want = have.get("recipe", {}), identity["recipe"]
     differ = [f"{k} {have.get(k)!r} there, {identity[k]!r} now"
               for k in ("profile", "task") if have.get(k) != identity[k]]
@@ -131,13 +132,13 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
             there = _resolved(Recipe.from_dict(recorded["contents"], name=want["name"], source=str(path)),
                               identity["task"], identity["profile"])
         except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{path}: the recipe it records no longer resolves ({err}); "
+            raise InputError(f"{path}: the recipe it records no longer resolves ({err}); "
                              "pass --fresh to start over, or choose another --out") from None
         change = _first_difference(there, _within(_resolved(recipe, identity["task"], identity["profile"]), there))
         if change:
             differ.append(f"recipe {want['name']!r} resolves to other configs than that run's ({change})")
     if differ:
-        raise ValueError(f"{path} describes another reproduction ({'; '.join(differ)}); "
+        raise InputError(f"{path} describes another reproduction ({'; '.join(differ)}); "
                          "pass --fresh to start over, or choose another --out")
     return have
 

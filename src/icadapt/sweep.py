@@ -42,6 +42,7 @@ import numpy as np
 from icadapt import __version__
 from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
 from icadapt.envs import Task, make_task
+from icadapt.errors import InputError, StateError
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
 from icadapt.metrics import REDResult, SuccessRate, relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
@@ -79,12 +80,12 @@ def _grid_numbers(families: Sequence[Dynamics]) -> list[float]:
     numbers = [[float(m) for m in _NUMBER.findall(d.spec)] for d in families]
     width = len(numbers[0])
     if any(len(n) != width for n in numbers):
-        raise ValueError(f"sweep families {[d.spec for d in families]} do not share one shape")
+        raise InputError(f"sweep families {[d.spec for d in families]} do not share one shape")
     for i in range(width):
         column = [n[i] for n in numbers]
         if len(set(column)) > 1:
             return column
-    raise ValueError(f"sweep families {[d.spec for d in families]} do not vary")
+    raise InputError(f"sweep families {[d.spec for d in families]} do not vary")
 
 
 def grid_cells(spec: str) -> tuple[Cell, ...]:
@@ -99,7 +100,7 @@ def schedule_cells(specs: Sequence[str]) -> tuple[Cell, ...]:
     cells = tuple(Cell(d.spec, None, d) for d in (parse_dynamics(s) for s in specs))
     labels = [c.label for c in cells]
     if len(set(labels)) != len(labels):
-        raise ValueError(f"schedules repeat a dynamics spec: {labels}")
+        raise InputError(f"schedules repeat a dynamics spec: {labels}")
     return cells
 
 
@@ -123,9 +124,9 @@ class SweepSpec:
 
     def __post_init__(self) -> None:
         if (self.grid is None) == (not self.schedules):
-            raise ValueError("a sweep needs exactly one of grid (e.g. 'additive:x:-1.0..1.0:21') and schedules")
+            raise InputError("a sweep needs exactly one of grid (e.g. 'additive:x:-1.0..1.0:21') and schedules")
         if self.episodes <= 0:
-            raise ValueError(f"sweep episodes must be positive, got {self.episodes}")
+            raise InputError(f"sweep episodes must be positive, got {self.episodes}")
         object.__setattr__(self, "schedules", tuple(self.schedules))
         object.__setattr__(self, "cells", sweep_cells(self.grid, self.schedules))
 
@@ -249,7 +250,7 @@ class LocalExecutor:
 
     def __post_init__(self) -> None:
         if self.workers < 0 or self.slots <= 0:
-            raise ValueError(f"local executor needs workers >= 0 and slots > 0, got {self.workers}, {self.slots}")
+            raise InputError(f"local executor needs workers >= 0 and slots > 0, got {self.workers}, {self.slots}")
 
     def run(
         self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
@@ -283,7 +284,7 @@ class RayExecutor:
 
     def __post_init__(self) -> None:
         if self.batch <= 0 or self.slots <= 0 or self.num_cpus <= 0:
-            raise ValueError(f"ray executor needs batch, slots and num_cpus > 0, got {self.batch}, {self.slots}, {self.num_cpus}")
+            raise InputError(f"ray executor needs batch, slots and num_cpus > 0, got {self.batch}, {self.slots}, {self.num_cpus}")
 
     def run(
         self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
@@ -291,7 +292,7 @@ class RayExecutor:
         try:
             import ray
         except ImportError:
-            raise RuntimeError("the ray executor needs Ray: pip install 'icadapt[ray]'") from None
+            raise StateError("the ray executor needs Ray: pip install 'icadapt[ray]'") from None
         owns = not ray.is_initialized()
         if owns:
             ray.init(address=self.address)
@@ -341,21 +342,21 @@ def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
     want = spec.describe()
     if not path.exists():
         if (out / CELLS_FILE).exists():
-            raise ValueError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
+            raise InputError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
         _write_atomic(path, json.dumps({**want, **record(), "icadapt": __version__,
                                         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
         return
     try:
         have = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err}); it should describe the sweep in {out}") from None
+        raise InputError(f"{path}: not valid JSON ({err}); it should describe the sweep in {out}") from None
     if isinstance(have.get("policy"), dict):
         # Written before PolicySpec grew a field: compare it with that field at its default.
         have["policy"] = PolicySpec.from_dict(have["policy"]).to_dict()
     differ = [key for key in want if have.get(key) != want[key]]
     if differ:
         details = "; ".join(f"{k}: {have.get(k)!r} there, {want[k]!r} now" for k in differ)
-        raise ValueError(
+        raise InputError(
             f"{path} describes a different sweep ({details}); resume only the same sweep, "
             "or write to another output directory"
         )
@@ -378,12 +379,12 @@ def load_cells(out_dir: str | Path, spec: SweepSpec) -> dict[str, CellResult]:
             data = json.loads(line)
             label = data["cell"]
             if label not in index:
-                raise ValueError(f"cell {label!r} is not in this sweep")
+                raise InputError(f"cell {label!r} is not in this sweep")
             result = CellResult.from_dict(data, index[label])
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{path}, line {number}: not a finished cell of this sweep ({err})") from None
+            raise InputError(f"{path}, line {number}: not a finished cell of this sweep ({err})") from None
         if len(result.records) != spec.episodes:
-            raise ValueError(f"{path}, line {number}: cell {label!r} has {len(result.records)} episodes, "
+            raise InputError(f"{path}, line {number}: cell {label!r} has {len(result.records)} episodes, "
                              f"the sweep has {spec.episodes}")
         done[label] = result
     return done
@@ -473,7 +474,7 @@ def _select(cells: Sequence[Cell], wanted: Sequence[str]) -> list[Cell]:
     for name in wanted:
         match = [c for c in cells if c.label == name or (c.value is not None and _same_number(name, c.value))]
         if not match:
-            raise ValueError(f"video cell {name!r} is not in this sweep; cells are {[c.label for c in cells]}")
+            raise InputError(f"video cell {name!r} is not in this sweep; cells are {[c.label for c in cells]}")
         chosen.extend(match)
     return chosen
 
@@ -547,7 +548,7 @@ def run_sweep(
         bar.close()
     missing = [c.label for c in spec.cells if c.label not in done]
     if missing:
-        raise RuntimeError(f"the executor finished without the cells {missing}")
+        raise StateError(f"the executor finished without the cells {missing}")
 
     cells = tuple(done[c.label] for c in spec.cells)
     title = f"{spec.task.name}: {spec.policy.label}"
@@ -622,9 +623,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.executor not in ("local", "ray"):
-            raise ValueError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
+            raise InputError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
         if (self.sweep is None) == (not self.schedules):
-            raise ValueError("give exactly one of --sweep (a grid) and --schedules")
+            raise InputError("give exactly one of --sweep (a grid) and --schedules")
 
 
 def run_eval(cfg: EvalConfig) -> SweepResult:

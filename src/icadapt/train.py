@@ -48,6 +48,7 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
+from icadapt.errors import ExistsError, InputError, MissingError
 from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
@@ -126,7 +127,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, expected: str) -> None:
             if not ok:
-                raise ValueError(f"TrainConfig.{name} must be {expected}, got {getattr(self, name)!r}")
+                raise InputError(f"TrainConfig.{name} must be {expected}, got {getattr(self, name)!r}")
 
         need(bool(self.data), "data", "the path of an episode file")
         need(bool(self.out), "out", "a directory path")
@@ -254,7 +255,7 @@ def calibration_windows(dataset: WindowDataset, generator: np.random.Generator, 
     """Windows whose history is full (every past command and the change after it observed), with fresh theta."""
     full = np.flatnonzero(dataset.window_steps > dataset.history)
     if not len(full):
-        raise ValueError(f"no demonstration is longer than the history ({dataset.history} steps): nothing to calibrate on")
+        raise InputError(f"no demonstration is longer than the history ({dataset.history} steps): nothing to calibrate on")
     index = generator.choice(full, size=num_windows)
     keys = [k for k in dataset.obs_keys if k != "pixels"]  # the estimator reads state changes, never images
     return dataset.windows(index, dataset.dynamics.sample(generator, size=num_windows), keys)
@@ -342,9 +343,9 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     run_dir = Path(cfg.out)
     resume_from = latest_checkpoint(run_dir) if (run_dir / CONFIG_FILE).exists() else None
     if cfg.resume and resume_from is None:
-        raise FileNotFoundError(f"{run_dir}: nothing to resume (no {CONFIG_FILE} with a checkpoint)")
+        raise MissingError(f"{run_dir}: nothing to resume (no {CONFIG_FILE} with a checkpoint)")
     if not cfg.resume and (run_dir / CONFIG_FILE).exists():
-        raise FileExistsError(f"{run_dir} already holds a run; pass resume=True to continue it or choose another out")
+        raise ExistsError(f"{run_dir} already holds a run; pass resume=True to continue it or choose another out")
     accelerator.wait_for_everyone()  # every process has looked before the main one writes config.json
     set_seed(cfg.seed)
 
@@ -460,7 +461,7 @@ def train_or_reuse(cfg: TrainConfig, policy_cfg: PolicyConfig, base_policy: Poli
         saved = read_run_config(run)
         diff = config_differences(saved, cfg, policy_cfg)
         if diff:
-            raise ValueError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
+            raise InputError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
                              "start over in a fresh directory")
         last = latest_checkpoint(run)
         if last is not None and last.name == f"step_{cfg.steps:08d}":

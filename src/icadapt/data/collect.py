@@ -22,6 +22,7 @@ from tqdm import tqdm
 from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import Task, make_task
+from icadapt.errors import InputError, StateError
 from icadapt.provenance import record
 
 
@@ -39,9 +40,9 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         if self.episodes <= 0:
-            raise ValueError(f"--episodes must be positive, got {self.episodes}")
+            raise InputError(f"--episodes must be positive, got {self.episodes}")
         if self.noise < 0:
-            raise ValueError(f"--noise must be >= 0, got {self.noise}")
+            raise InputError(f"--noise must be >= 0, got {self.noise}")
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,7 @@ def collect(cfg: CollectConfig) -> CollectReport:
                 lengths.append(len(episode))
                 bar.set_postfix(kept=kept)
             if kept == 0:
-                raise RuntimeError(f"the expert of {task.name} succeeded in none of {cfg.episodes} episodes")
+                raise StateError(f"the expert of {task.name} succeeded in none of {cfg.episodes} episodes")
     finally:
         env.close()
     return CollectReport(

@@ -38,6 +38,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from icadapt.errors import ExistsError, InputError, MissingError, StateError
+
 __all__ = [
     "FORMAT_VERSION",
     "Episode",
@@ -62,7 +64,7 @@ _FLAG = ("biu", "bool or integer 0/1")
 _GZIP_LEVEL = 4
 
 
-class EpisodeFileError(ValueError):
+class EpisodeFileError(InputError):
     """A problem found in an episode file; the message names the file, the demo and the key."""
 
 
@@ -265,27 +267,27 @@ class EpisodeWriter:
     ) -> None:
         self.path = Path(path)
         if not isinstance(task, str) or not task:
-            raise ValueError(f"{self.path}: task must be a non-empty string, got {task!r}")
+            raise InputError(f"{self.path}: task must be a non-empty string, got {task!r}")
         if not isinstance(settings, Mapping):
-            raise ValueError(f"{self.path}: settings must be a dict, got {type(settings).__name__}")
+            raise InputError(f"{self.path}: settings must be a dict, got {type(settings).__name__}")
         try:
             settings_json = json.dumps(dict(settings))
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{self.path}: settings are not JSON-serialisable ({exc})") from None
+            raise InputError(f"{self.path}: settings are not JSON-serialisable ({exc})") from None
         try:
             file_attrs = _encode_attrs(attrs or {}, _FILE_RESERVED)
         except _Invalid as exc:
-            raise ValueError(f"{self.path}: {exc}") from None
+            raise InputError(f"{self.path}: {exc}") from None
 
         if self.path.is_dir():
             raise IsADirectoryError(f"cannot write episode file {self.path}: it is a directory")
         if self.path.exists() and not overwrite:
-            raise FileExistsError(
+            raise ExistsError(
                 f"episode file {self.path} already exists; pass overwrite=True to replace it"
             )
         parent = self.path.parent
         if not parent.is_dir():
-            raise FileNotFoundError(
+            raise MissingError(
                 f"cannot write episode file {self.path}: {parent} is not an existing directory"
             )
         if not os.access(parent, os.W_OK | os.X_OK):
@@ -338,12 +340,12 @@ class EpisodeWriter:
     def add(self, episode: Episode) -> None:
         """Validate ``episode`` and append it as ``data/demo_<n>``, n counting from 0."""
         if self._state != "open":
-            raise RuntimeError(f"{self.path}: writer is {self._state}; cannot add episodes")
+            raise StateError(f"{self.path}: writer is {self._state}; cannot add episodes")
         demo = f"demo_{self._num_demos}"
         try:
             arrays, obs, attrs = self._validated(episode)
         except _Invalid as exc:
-            raise ValueError(f"{self.path}: episode {self._num_demos} ({demo}): {exc}") from None
+            raise InputError(f"{self.path}: episode {self._num_demos} ({demo}): {exc}") from None
         try:
             group = self._data.create_group(demo)
             for key, array in arrays.items():
@@ -437,7 +439,7 @@ class EpisodeWriter:
         if self._state == "closed":
             return self.path
         if self._state != "open":
-            raise RuntimeError(f"{self.path}: writer was {self._state}; nothing was written")
+            raise StateError(f"{self.path}: writer was {self._state}; nothing was written")
         try:
             self._data.attrs["num_demos"] = self._num_demos
             self._data.attrs["total"] = self._total
@@ -445,7 +447,7 @@ class EpisodeWriter:
             _fsync(self._tmp)
             # Re-checked because the file may have appeared while episodes were collected.
             if not self._overwrite and self.path.exists():
-                raise FileExistsError(
+                raise ExistsError(
                     f"episode file {self.path} appeared while writing; pass overwrite=True "
                     "to replace it"
                 )
@@ -625,7 +627,7 @@ def read_episodes(path: str | Path, obs_keys: Sequence[str] | None = None) -> Ep
     if isinstance(obs_keys, str):
         raise TypeError(f"obs_keys must be a sequence of keys, not the string {obs_keys!r}")
     if not path.is_file():
-        raise FileNotFoundError(f"episode file {path} does not exist")
+        raise MissingError(f"episode file {path} does not exist")
     try:
         handle = h5py.File(path, "r")
     except OSError as exc:

@@ -6,6 +6,8 @@ from typing import Sequence
 
 import numpy as np
 
+from icadapt.errors import InputError
+
 
 def remove_noops(
     actions: np.ndarray, motion_dims: Sequence[int], gripper_dims: Sequence[int], tol: float = 1e-4
@@ -19,7 +21,7 @@ def remove_noops(
     """
     actions = np.asarray(actions)
     if actions.ndim != 2:
-        raise ValueError(f"actions must have shape (T, A), got {actions.shape}")
+        raise InputError(f"actions must have shape (T, A), got {actions.shape}")
     motion = np.linalg.norm(actions[:, list(motion_dims)], axis=1)
     gripper = actions[:, list(gripper_dims)]
     keep: list[int] = []

@@ -25,6 +25,7 @@ from icadapt.data.episodes import Episode, EpisodeFile, EpisodeWriter, episode_f
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import make_task
 from icadapt.envs.libero import LiberoEnv, LiberoFiles, LiberoTask, task_files
+from icadapt.errors import ExistsError, InputError, StateError
 
 
 @dataclass(frozen=True)
@@ -50,22 +51,22 @@ def _check_source(source: EpisodeFile, names: list[str], task: LiberoTask, files
     """Refuse demos of another task, or whose states do not fit this task's simulator."""
     bddl = source.attrs.get("bddl_file_name")
     if isinstance(bddl, str) and Path(bddl).name != Path(files.bddl_file).name:
-        raise ValueError(
+        raise InputError(
             f"{source.path}: demos are of {Path(bddl).name!r}, but task {task.name} is {Path(files.bddl_file).name!r}"
         )
     if not source.episodes:
-        raise ValueError(f"{source.path}: holds no demos (expected data/demo_<i> groups)")
+        raise InputError(f"{source.path}: holds no demos (expected data/demo_<i> groups)")
     state_dim = files.init_states.shape[1]
     for name, episode in zip(names, source.episodes):
         if episode.states is None:
-            raise ValueError(f"{source.path}: {name}: has no 'states' dataset; a replay starts from states[0]")
+            raise InputError(f"{source.path}: {name}: has no 'states' dataset; a replay starts from states[0]")
         if episode.states.shape[1] != state_dim:
-            raise ValueError(
+            raise InputError(
                 f"{source.path}: {name}: states have {episode.states.shape[1]} columns, "
                 f"but {task.name}'s simulator state has {state_dim}"
             )
         if episode.actions.shape[1] != 7:
-            raise ValueError(f"{source.path}: {name}: actions have {episode.actions.shape[1]} dims, expected 7")
+            raise InputError(f"{source.path}: {name}: actions have {episode.actions.shape[1]} dims, expected 7")
 
 
 def _demo_names(path: Path) -> list[str]:
@@ -131,10 +132,10 @@ def import_libero(
     src, out = Path(src), Path(out)
     if out.exists() and not overwrite:
         # Checked before the replay env is built (seconds) and replayed into (minutes).
-        raise FileExistsError(f"{out} exists; pass overwrite=True to replace it")
+        raise ExistsError(f"{out} exists; pass overwrite=True to replace it")
     base = make_task(task) if isinstance(task, str) else task
     if not isinstance(base, LiberoTask):
-        raise ValueError(f"import_libero needs a LIBERO task (libero/<suite>/<index>), got {base.name!r}")
+        raise InputError(f"import_libero needs a LIBERO task (libero/<suite>/<index>), got {base.name!r}")
     replay_task = dataclasses.replace(base, obs_mode=obs_mode, image_size=image_size, wrist_camera=wrist_camera)
     source = read_episodes(src, obs_keys=())
     names = _demo_names(src)
@@ -160,7 +161,7 @@ def import_libero(
                 lengths.append(len(episode))
                 bar.set_postfix(kept=len(lengths))
             if not lengths:
-                raise RuntimeError(
+                raise StateError(
                     f"{src}: none of its {len(names)} demos succeeded when replayed in {replay_task.name}"
                 )
     finally:

@@ -40,6 +40,7 @@ import torch
 
 from icadapt.data.episodes import Episode, EpisodeFile
 from icadapt.dynamics import Dynamics
+from icadapt.errors import InputError, MissingKeyError
 
 
 class WindowDataset:
@@ -59,11 +60,11 @@ class WindowDataset:
         source = str(episodes.path) if isinstance(episodes, EpisodeFile) else "episodes"
         eps = list(episodes.episodes if isinstance(episodes, EpisodeFile) else episodes)
         if not eps:
-            raise ValueError(f"{source}: no episodes to build windows from")
+            raise InputError(f"{source}: no episodes to build windows from")
         if history < 0 or horizon < 1:
-            raise ValueError(f"need history >= 0 and horizon >= 1, got history={history}, horizon={horizon}")
+            raise InputError(f"need history >= 0 and horizon >= 1, got history={history}, horizon={horizon}")
         if not action_scale > 0:
-            raise ValueError(f"action_scale must be > 0, got {action_scale}")
+            raise InputError(f"action_scale must be > 0, got {action_scale}")
         self.dynamics = dynamics
         self.history = history
         self.horizon = horizon
@@ -74,21 +75,21 @@ class WindowDataset:
         self.action_dim = int(eps[0].actions.shape[1])
         bad_dims = [d for d in dynamics.dims if not 0 <= d < self.action_dim]
         if bad_dims:
-            raise ValueError(f"dynamics {dynamics.spec!r} acts on dims {bad_dims}; actions have {self.action_dim} dims")
+            raise InputError(f"dynamics {dynamics.spec!r} acts on dims {bad_dims}; actions have {self.action_dim} dims")
         for i, ep in enumerate(eps):
             if ep.actions.ndim != 2 or ep.actions.shape[1] != self.action_dim:
-                raise ValueError(
+                raise InputError(
                     f"{source}: episode {i} actions have shape {ep.actions.shape}, expected (T, {self.action_dim})"
                 )
             if ep.labels is not None and ep.labels.shape != ep.actions.shape:
-                raise ValueError(
+                raise InputError(
                     f"{source}: episode {i} labels have shape {ep.labels.shape}, actions {ep.actions.shape}"
                 )
             for k in self.obs_keys:
                 if k not in ep.obs:
-                    raise KeyError(f"{source}: episode {i} has no observation {k!r} (it has {sorted(ep.obs)})")
+                    raise MissingKeyError(f"{source}: episode {i} has no observation {k!r} (it has {sorted(ep.obs)})")
                 if ep.obs[k].shape[1:] != eps[0].obs[k].shape[1:] or len(ep.obs[k]) != len(ep):
-                    raise ValueError(f"{source}: episode {i} obs {k!r} has shape {ep.obs[k].shape}, expected "
+                    raise InputError(f"{source}: episode {i} obs {k!r} has shape {ep.obs[k].shape}, expected "
                                      f"({len(ep)}, *{eps[0].obs[k].shape[1:]})")
         self.lengths = np.array([len(ep) for ep in eps], dtype=np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])

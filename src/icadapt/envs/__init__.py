@@ -17,6 +17,7 @@ from typing import Any, Callable
 from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpert, Task
 from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.envs.libero import LiberoTask
+from icadapt.errors import InputError
 
 _FAMILIES: dict[str, Callable[..., Task]] = {"metaworld": MetaWorldTask}
 
@@ -33,15 +34,15 @@ def make_task(name: str, **settings: Any) -> Task:
     """Build a task from its registry name and settings (as `Task.settings` returns them)."""
     prefix, sep, rest = name.partition("/")
     if not sep or not rest:
-        raise ValueError(f"task name {name!r} must look like '<simulator>/<task>', e.g. 'metaworld/pick-place-v3'")
+        raise InputError(f"task name {name!r} must look like '<simulator>/<task>', e.g. 'metaworld/pick-place-v3'")
     if prefix not in _FAMILIES:
-        raise ValueError(f"unknown simulator {prefix!r} in task {name!r}; known: {', '.join(sorted(_FAMILIES))}")
+        raise InputError(f"unknown simulator {prefix!r} in task {name!r}; known: {', '.join(sorted(_FAMILIES))}")
     factory = _FAMILIES[prefix]
     known = {f.name for f in fields(factory)} if isinstance(factory, type) else None
     if known is not None:
         unknown = set(settings) - known
         if unknown:
-            raise ValueError(f"task {name!r}: unknown settings {sorted(unknown)}; known: {sorted(known - {'name'})}")
+            raise InputError(f"task {name!r}: unknown settings {sorted(unknown)}; known: {sorted(known - {'name'})}")
     return factory(name=name, **settings)
 
 

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Any, Protocol, Sequence, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
+from icadapt.errors import InputError
+
 if TYPE_CHECKING:
     from icadapt.dynamics import Dynamics
 
@@ -63,9 +65,9 @@ class Task(ABC):
 
     def __post_init__(self) -> None:
         if self.obs_mode not in OBS_MODES:
-            raise ValueError(f"task {self.name!r}: obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+            raise InputError(f"task {self.name!r}: obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
         if self.max_episode_steps <= 0:
-            raise ValueError(f"task {self.name!r}: max_episode_steps must be positive, got {self.max_episode_steps}")
+            raise InputError(f"task {self.name!r}: max_episode_steps must be positive, got {self.max_episode_steps}")
 
     @property
     @abstractmethod
@@ -109,7 +111,7 @@ class ScriptedExpert(ABC):
 
     def __init__(self, noise: float = 0.0, seed: int = 0) -> None:
         if noise < 0:
-            raise ValueError(f"expert noise must be >= 0, got {noise}")
+            raise InputError(f"expert noise must be >= 0, got {noise}")
         self.noise = noise
         self._rng = np.random.default_rng(seed)
 

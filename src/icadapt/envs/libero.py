@@ -32,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from icadapt.envs.base import ScriptedExpert, Task
+from icadapt.errors import InputError
 
 SETTLE_STEPS = 10
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
@@ -150,9 +151,9 @@ class PickPlaceRecipe:
     def __post_init__(self) -> None:
         for key in ("rim", "gain", "tol", "lost"):
             if getattr(self, key) <= 0:
-                raise ValueError(f"PickPlaceRecipe for {self.obj!r}: {key} must be positive, got {getattr(self, key)}")
+                raise InputError(f"PickPlaceRecipe for {self.obj!r}: {key} must be positive, got {getattr(self, key)}")
         if self.close_steps < 1:
-            raise ValueError(f"PickPlaceRecipe for {self.obj!r}: close_steps must be >= 1, got {self.close_steps}")
+            raise InputError(f"PickPlaceRecipe for {self.obj!r}: close_steps must be >= 1, got {self.close_steps}")
 
 
 EXPERT_RECIPES: dict[tuple[str, int], PickPlaceRecipe] = {
@@ -197,14 +198,14 @@ class LiberoExpert(ScriptedExpert):
             self._hold = np.zeros((n, 3))
             self._count = np.zeros(n, dtype=np.int64)
         elif len(self._phase) != n:
-            raise ValueError(
+            raise InputError(
                 f"expert holds phases for {len(self._phase)} env slots but got a batch of {n}; call reset()"
             )
 
     def clean_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         priv = np.asarray(obs["privileged"], dtype=np.float64)
         if priv.ndim != 2:
-            raise ValueError(f"obs['privileged'] must be a batch (N, P), got shape {priv.shape}")
+            raise InputError(f"obs['privileged'] must be a batch (N, P), got shape {priv.shape}")
         self._ensure_slots(len(priv))
         return np.stack([self._slot_action(i, p) for i, p in enumerate(priv)]).astype(np.float32)
 
@@ -272,11 +273,11 @@ def task_files(task: LiberoTask) -> LiberoFiles:
     benchmark, _, _ = _libero_modules()
     suites = benchmark.get_benchmark_dict()
     if task.suite not in suites:
-        raise ValueError(f"task {task.name!r}: unknown LIBERO suite {task.suite!r}; known: {', '.join(sorted(suites))}")
+        raise InputError(f"task {task.name!r}: unknown LIBERO suite {task.suite!r}; known: {', '.join(sorted(suites))}")
     with contextlib.redirect_stdout(io.StringIO()):  # libero prints the task order it uses
         bench = suites[task.suite]()
     if not 0 <= task.index < bench.n_tasks:
-        raise ValueError(f"task {task.name!r}: suite {task.suite} has tasks 0..{bench.n_tasks - 1}, got {task.index}")
+        raise InputError(f"task {task.name!r}: suite {task.suite} has tasks 0..{bench.n_tasks - 1}, got {task.index}")
     return LiberoFiles(
         problem=bench.get_task(task.index).name,
         instruction=bench.get_task(task.index).language,
@@ -436,14 +437,14 @@ class LiberoEnv(gym.Env):
         """Start an episode from a flattened simulator state (a demo's ``states[0]``), then settle."""
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (self.state_dim,):
-            raise ValueError(f"{self.task.name}: a simulator state has shape ({self.state_dim},), got {state.shape}")
+            raise InputError(f"{self.task.name}: a simulator state has shape ({self.state_dim},), got {state.shape}")
         obs = self._start_from(state)
         return obs, {**self._info(False), "init_state_index": -1}
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (7,):
-            raise ValueError(f"{self.task.name}: actions have shape (7,), got {action.shape}")
+            raise InputError(f"{self.task.name}: actions have shape (7,), got {action.shape}")
         self._make_current()
         raw, reward, success, _ = self._env.step(action)
         self._steps += 1
@@ -510,11 +511,11 @@ class LiberoTask(Task):
         super().__post_init__()
         parts = self.name.split("/")
         if len(parts) != 3 or parts[0] != "libero" or not parts[1] or not parts[2].isdigit():
-            raise ValueError(
+            raise InputError(
                 f"LIBERO task names look like 'libero/<suite>/<index>', e.g. 'libero/libero_90/60'; got {self.name!r}"
             )
         if self.image_size < 8:
-            raise ValueError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
+            raise InputError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
 
     @property
     def suite(self) -> str:
@@ -547,7 +548,7 @@ class LiberoTask(Task):
         recipe = EXPERT_RECIPES.get((self.suite, self.index))
         if recipe is None:
             known = ", ".join(f"libero/{s}/{i}" for s, i in sorted(EXPERT_RECIPES))
-            raise ValueError(f"no scripted expert for task {self.name!r}; experts exist for: {known}")
+            raise InputError(f"no scripted expert for task {self.name!r}; experts exist for: {known}")
         return LiberoExpert(recipe, noise, seed)
 
     def settings(self) -> dict[str, Any]:

@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from icadapt.envs.base import ScriptedExpert, Task
+from icadapt.errors import InputError
 
 STATE_SLICES = (slice(0, 18), slice(36, 39))
 PROPRIO = slice(0, 4)  # hand xyz and gripper opening
@@ -41,7 +42,7 @@ class MetaWorldEnv(gym.Env):
     def __init__(self, env_name: str, obs_mode: str, max_episode_steps: int, camera: str, image_size: int) -> None:
         classes = _env_classes()
         if env_name not in classes:
-            raise ValueError(f"unknown Meta-World task {env_name!r}; known: {', '.join(sorted(classes))}")
+            raise InputError(f"unknown Meta-World task {env_name!r}; known: {', '.join(sorted(classes))}")
         sim = classes[env_name]()
         # What metaworld's goal-observable constructor does, minus its global-rng juggling.
         sim._partially_observable = False
@@ -128,7 +129,7 @@ class MetaWorldExpert(ScriptedExpert):
         from metaworld.policies import ENV_POLICY_MAP
 
         if env_name not in ENV_POLICY_MAP:
-            raise ValueError(f"Meta-World task {env_name!r} has no scripted policy")
+            raise InputError(f"Meta-World task {env_name!r} has no scripted policy")
         self._policy = ENV_POLICY_MAP[env_name]()
 
     def clean_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -152,7 +153,7 @@ class MetaWorldTask(Task):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.image_size < 8:
-            raise ValueError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
+            raise InputError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
 
     @property
     def env_name(self) -> str:

@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from icadapt.dynamics import Dynamics
+from icadapt.errors import InputError
 
 
 class DynamicsWrapper(gym.Wrapper):
@@ -41,7 +42,7 @@ class DynamicsWrapper(gym.Wrapper):
             theta = self.dynamics.sample(np.random.default_rng(seed))
         theta = np.asarray(theta, dtype=np.float64)
         if theta.shape != (self.dynamics.param_dim,):
-            raise ValueError(
+            raise InputError(
                 f"theta for {self.dynamics.spec!r} must have shape ({self.dynamics.param_dim},), got {theta.shape}"
             )
         self.theta = theta

@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from icadapt.errors import InputError
+
 OBS_ENCODERS = ("state", "conv", "resnet18")
 SAMPLERS = ("ddim", "ddpm")
 HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
@@ -96,7 +98,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
             if not ok:
-                raise ValueError(f"PolicyConfig.{field} must be {expected}, got {getattr(self, field)!r}")
+                raise InputError(f"PolicyConfig.{field} must be {expected}, got {getattr(self, field)!r}")
 
         need(isinstance(self.history, int) and self.history >= 0, "history", "an int >= 0")
         need(isinstance(self.horizon, int) and self.horizon >= 1, "horizon", "an int >= 1")
@@ -170,7 +172,7 @@ class PolicyConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"{source}: unknown PolicyConfig keys {unknown}; expected a subset of {sorted(known)}")
+            raise InputError(f"{source}: unknown PolicyConfig keys {unknown}; expected a subset of {sorted(known)}")
         return cls(**data)
 
 

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from icadapt.errors import InputError
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.encoders import ObsEncoder
 
@@ -100,7 +101,7 @@ class Denoiser(nn.Module):
             self.action_proj = _mlp(action_dim, w, w)
         else:
             if any(d >= state_dim for d in config.transition_dims):
-                raise ValueError(f"transition_dims {config.transition_dims} index past the state's {state_dim} entries")
+                raise InputError(f"transition_dims {config.transition_dims} index past the state's {state_dim} entries")
             m, shown = config.transition_steps, len(config.transition_dims) or state_dim
             transition_dim = action_dim + m * shown + (m - 1)  # command, m state changes, m - 1 "seen" flags
         if enc == "transitions":
@@ -184,7 +185,7 @@ class Denoiser(nn.Module):
         obs_tok = self.obs_encoder(batch)
         n_obs = obs_tok.shape[1]
         if n_obs != cfg.obs_steps:
-            raise ValueError(f"context has {n_obs} observation steps, the policy expects {cfg.obs_steps}")
+            raise InputError(f"context has {n_obs} observation steps, the policy expects {cfg.obs_steps}")
         dev = obs_tok.device
         # Obs slot j of n_obs lies n_obs-1-j steps back; past action slot j of K lies K-j steps back.
         obs_off = torch.arange(n_obs - 1, -1, -1, device=dev).expand(obs_tok.shape[0], -1)
@@ -195,7 +196,7 @@ class Denoiser(nn.Module):
         if n_act:
             past = batch["past_actions"]
             if past.shape[1] != n_act:
-                raise ValueError(f"context has {past.shape[1]} past actions, the policy expects {n_act}")
+                raise InputError(f"context has {past.shape[1]} past actions, the policy expects {n_act}")
             act_off = torch.arange(n_act, 0, -1, device=dev).expand(past.shape[0], -1)
             if cfg.history_encoding == "actions":
                 tokens.append(self._tag(self.action_proj(past), KIND_ACTION, act_off))

@@ -14,6 +14,7 @@ import torch
 import torchvision
 from torch import nn
 
+from icadapt.errors import InputError
 from icadapt.policy.config import PolicyConfig
 
 
@@ -66,10 +67,10 @@ class ImageEncoder(nn.Module):
         super().__init__()
         h, w, c = image_shape
         if c != 3:
-            raise ValueError(f"image encoder expects (H, W, 3) frames, got {image_shape}")
+            raise InputError(f"image encoder expects (H, W, 3) frames, got {image_shape}")
         self.crop = (max(8, round(h * crop_ratio)), max(8, round(w * crop_ratio)))
         if self.crop[0] > h or self.crop[1] > w:
-            raise ValueError(f"images of {h}x{w} are too small for the encoder (need at least 8x8)")
+            raise InputError(f"images of {h}x{w} are too small for the encoder (need at least 8x8)")
         trunk, channels = _small_conv() if kind == "conv" else _resnet18_trunk()
         self.trunk = trunk
         self.pool = SpatialSoftmax(channels, keypoints)
@@ -111,12 +112,12 @@ class ObsEncoder(nn.Module):
         features = 0
         if config.uses_pixels:
             if image_shape is None:
-                raise ValueError(f"obs_encoder={config.obs_encoder!r} needs image observations ('pixels')")
+                raise InputError(f"obs_encoder={config.obs_encoder!r} needs image observations ('pixels')")
             self.image = ImageEncoder(config.obs_encoder, image_shape, config.crop_ratio)
             features += self.image.out_dim
         if self.uses_state:
             if not state_dim:
-                raise ValueError(f"obs_encoder={config.obs_encoder!r} needs state observations ('state')")
+                raise InputError(f"obs_encoder={config.obs_encoder!r} needs state observations ('state')")
             features += state_dim
         self.mlp = nn.Sequential(nn.Linear(features, config.width), nn.GELU(), nn.Linear(config.width, config.width))
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from icadapt.errors import InputError
+
 # A dimension whose fitted range is narrower than this is centred but not stretched.
 _MIN_RANGE = 1e-4
 _KEYS = ("action", "state", "delta")
@@ -31,7 +33,7 @@ class Normalizer(nn.Module):
         self._register("action", action_min, action_max)
         for key, lo, hi in (("state", state_min, state_max), ("delta", delta_min, delta_max)):
             if (lo is None) != (hi is None):
-                raise ValueError(f"Normalizer needs both {key}_min and {key}_max, or neither")
+                raise InputError(f"Normalizer needs both {key}_min and {key}_max, or neither")
             if lo is not None:
                 self._register(key, lo, hi)
 
@@ -40,7 +42,7 @@ class Normalizer(nn.Module):
         hi = torch.as_tensor(hi, dtype=torch.float32).flatten()
         finite = bool(torch.isfinite(lo).all() and torch.isfinite(hi).all())
         if lo.shape != hi.shape or not finite or not bool(torch.all(hi >= lo)):
-            raise ValueError(
+            raise InputError(
                 f"Normalizer {key}: need finite min <= max of one shape, got {lo.tolist()} / {hi.tolist()}"
             )
         centre = (hi + lo) / 2
@@ -62,7 +64,7 @@ class Normalizer(nn.Module):
         """
         actions = torch.as_tensor(actions, dtype=torch.float32).reshape(-1, actions.shape[-1])
         if actions.shape[0] == 0:
-            raise ValueError("Normalizer.fit: no action samples")
+            raise InputError("Normalizer.fit: no action samples")
         ranges = []
         for name, x in (("states", states), ("deltas", deltas)):
             if x is None:
@@ -70,7 +72,7 @@ class Normalizer(nn.Module):
                 continue
             x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, x.shape[-1])
             if x.shape[0] == 0:
-                raise ValueError(f"Normalizer.fit: no {name} samples")
+                raise InputError(f"Normalizer.fit: no {name} samples")
             ranges += [x.amin(0), x.amax(0)]
         return cls(actions.amin(0), actions.amax(0), *ranges)
 
@@ -93,7 +95,7 @@ class Normalizer(nn.Module):
         allowed = {f"{k}_{m}" for k in _KEYS for m in ("min", "max")}
         unknown = sorted(set(tensors) - allowed)
         if unknown or "action_min" not in tensors or "action_max" not in tensors:
-            raise ValueError(
+            raise InputError(
                 f"{source}: expected keys action_min, action_max[, state_min, state_max][, delta_min, delta_max], "
                 f"got {sorted(tensors)}"
             )

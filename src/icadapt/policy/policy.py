@@ -17,6 +17,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
+from icadapt.errors import InputError, MissingKeyError, StateError
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
 from icadapt.policy.denoiser import Denoiser, transition_mask
 from icadapt.policy.normalizer import Normalizer
@@ -99,7 +100,7 @@ class _ContextBuffer:
 
     def push_obs(self, obs: dict[str, torch.Tensor]) -> None:
         if set(obs) != set(self.obs):
-            raise ValueError(f"observation keys changed from {sorted(self.obs)} to {sorted(obs)}; call reset() first")
+            raise InputError(f"observation keys changed from {sorted(self.obs)} to {sorted(obs)}; call reset() first")
         for k, v in obs.items():
             self.obs[k] = torch.cat([self.obs[k][:, 1:], v[:, None].to(self.obs[k].dtype)], dim=1)
         self.obs_mask = torch.cat([self.obs_mask[:, 1:], torch.ones_like(self.obs_mask[:, :1])], dim=1)
@@ -132,15 +133,15 @@ class DiffusionPolicy(nn.Module):
                  state_dim: int | None = None, image_shape: tuple[int, int, int] | None = None) -> None:
         super().__init__()
         if normalizer.stats["action"] != (action_dim,):
-            raise ValueError(
+            raise InputError(
                 f"normalizer has action shape {normalizer.stats['action']}, policy action_dim is {action_dim}"
             )
         if config.uses_state and normalizer.stats.get("state") != (state_dim,):
-            raise ValueError(
+            raise InputError(
                 f"normalizer has state shape {normalizer.stats.get('state')}, policy state_dim is {state_dim}"
             )
         if config.history_encoding != "actions" and normalizer.stats.get("delta") != (state_dim,):
-            raise ValueError(
+            raise InputError(
                 f"history_encoding {config.history_encoding!r} needs state-change statistics of shape ({state_dim},) "
                 f"in the normalizer, got {normalizer.stats.get('delta')}"
             )
@@ -173,7 +174,7 @@ class DiffusionPolicy(nn.Module):
         ``n_act``); the context of every env slot is forgotten."""
         bad = sorted(set(changes) - set(INFERENCE_FIELDS))
         if bad:
-            raise ValueError(f"set_inference can change only {INFERENCE_FIELDS}, got {bad}")
+            raise InputError(f"set_inference can change only {INFERENCE_FIELDS}, got {bad}")
         self._config = self._config.replace(**changes)
         self.sampler = make_sampler(self._config)
         self._buffer = None
@@ -204,7 +205,7 @@ class DiffusionPolicy(nn.Module):
         target = self.normalizer.normalize("action", chunk.to(dev, torch.float32))
         mask = batch["action_mask"].to(dev, torch.float32)
         if target.shape[1] != self.config.horizon:
-            raise ValueError(f"target chunk has {target.shape[1]} steps, the policy's horizon is {self.config.horizon}")
+            raise InputError(f"target chunk has {target.shape[1]} steps, the policy's horizon is {self.config.horizon}")
         b = target.shape[0]
         gdev = generator.device if generator is not None else dev
         noise = torch.randn(target.shape, generator=generator, device=gdev).to(dev)
@@ -252,7 +253,7 @@ class DiffusionPolicy(nn.Module):
         collision) cannot turn into an enormous command.
         """
         if self.config.history_encoding != "estimator":
-            raise ValueError("calibrate_estimator needs history_encoding='estimator'")
+            raise InputError("calibrate_estimator needs history_encoding='estimator'")
         raw = self.denoiser.estimate(self.prepare_context(batch, pixels=False)).double()
         coef = batch["coefficients"].to(raw.device, torch.float64)
         a = self.action_dim
@@ -276,7 +277,7 @@ class DiffusionPolicy(nn.Module):
     def current_estimate(self) -> np.ndarray:
         """``(N, 2A)``: the estimator's run-time estimate of each env slot's dynamics from its context right now."""
         if self._buffer is None:
-            raise RuntimeError("current_estimate needs a context: call select_action first")
+            raise StateError("current_estimate needs a context: call select_action first")
         return self.estimate_dynamics(self._buffer.context_all()).cpu().numpy()
 
     @torch.no_grad()
@@ -284,7 +285,7 @@ class DiffusionPolicy(nn.Module):
         """``(N, (1 + S) * W)``: each env slot's context as the denoiser's action tokens see it (the memory at
         the last denoising step, hidden slots zeroed), flattened, for a linear probe of what it holds."""
         if self._buffer is None:
-            raise RuntimeError("context_embedding needs a context: call select_action first")
+            raise StateError("context_embedding needs a context: call select_action first")
         encoded = self.denoiser.encode(self.prepare_context(self._buffer.context_all()))
         memory, pad = self.denoiser.memory(torch.zeros((), dtype=torch.long, device=self.device), encoded)
         return memory.masked_fill(pad[..., None], 0.0).flatten(1).float().cpu().numpy()
@@ -294,7 +295,7 @@ class DiffusionPolicy(nn.Module):
         """The ``estimator`` encoding's run-time estimate of the dynamics, ``(B, 2A)`` as ``[k - 1, b]`` in model
         units (calibrated and bounded, `calibrate_estimator`)."""
         if self.config.history_encoding != "estimator":
-            raise ValueError(f"estimate_dynamics needs history_encoding='estimator', not {self.config.history_encoding!r}")
+            raise InputError(f"estimate_dynamics needs history_encoding='estimator', not {self.config.history_encoding!r}")
         return self._runtime_estimate(self.denoiser.estimate(self.prepare_context(context, pixels=False)))
 
     @torch.no_grad()
@@ -342,16 +343,16 @@ class DiffusionPolicy(nn.Module):
         keys = (["state"] if self.config.uses_state else []) + (["pixels"] if self.config.uses_pixels else [])
         missing = [k for k in keys if k not in obs_batch]
         if missing:
-            raise KeyError(f"observation batch lacks {missing}; it has {sorted(obs_batch)}")
+            raise MissingKeyError(f"observation batch lacks {missing}; it has {sorted(obs_batch)}")
         out = {k: obs_batch[k] if torch.is_tensor(obs_batch[k]) else torch.as_tensor(np.asarray(obs_batch[k]))
                for k in keys}
         n = out[keys[0]].shape[0]
         if "state" in out:
             if out["state"].shape != (n, self.state_dim):
-                raise ValueError(f"obs 'state' must have shape (N, {self.state_dim}), got {tuple(out['state'].shape)}")
+                raise InputError(f"obs 'state' must have shape (N, {self.state_dim}), got {tuple(out['state'].shape)}")
             out["state"] = out["state"].float()
         if "pixels" in out and tuple(out["pixels"].shape) != (n, *self.image_shape):
-            raise ValueError(f"obs 'pixels' must have shape (N, {self.image_shape}), got {tuple(out['pixels'].shape)}")
+            raise InputError(f"obs 'pixels' must have shape (N, {self.image_shape}), got {tuple(out['pixels'].shape)}")
         return {k: v.to(self.device) for k, v in out.items()}
 
     def _row_generators(self, rows: torch.Tensor) -> list[torch.Generator] | None:
@@ -387,7 +388,7 @@ class DiffusionPolicy(nn.Module):
         if self._buffer is None:
             self._buffer = _ContextBuffer(n, obs, cfg.obs_steps, cfg.action_tokens, self.action_dim, cfg.n_act)
         elif self._buffer.n != n:
-            raise ValueError(f"got {n} observations for {self._buffer.n} env slots; call reset() to change the number")
+            raise InputError(f"got {n} observations for {self._buffer.n} env slots; call reset() to change the number")
         buf = self._buffer
         buf.push_obs(obs)
         need = torch.nonzero(buf.queue_left == 0).flatten()

@@ -1,0 +1,153 @@
+"""Files icadapt writes and reads back: atomic writes, JSON objects checked on read, one writer per directory.
+
+Durability: `write_text_atomic` writes a temporary file beside the target, fsyncs it, renames it over
+the target and, with ``durable=True``, fsyncs the directory so that the rename itself survives a power
+cut. Results and run state (cells, configs, checkpoint pointers) need that; a report or plot that can be
+regenerated from them passes ``durable=False``. A crash at any moment leaves the old file or the new one,
+plus at most a hidden ``.NAME.*.tmp`` that `remove_temporaries` clears when the directory is next opened
+by its writer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import os
+import secrets
+import shutil
+from pathlib import Path
+from typing import Any
+
+from icadapt.errors import BusyError, InputError, MissingError
+
+LOCK_FILE = ".icadapt.lock"
+
+
+def fsync_directory(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def temporary_path(path: Path) -> Path:
+    """A hidden sibling of ``path`` that `remove_temporaries` recognises: ``.NAME.<random>.tmp``."""
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+
+
+def write_text_atomic(path: str | Path, text: str, *, durable: bool = True) -> None:
+    """Replace ``path`` by ``text`` in one rename (see the module docstring for ``durable``)."""
+    path = Path(path)
+    tmp = temporary_path(path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if durable:
+        fsync_directory(path.parent)
+
+
+def write_json_atomic(path: str | Path, data: Any, *, durable: bool = True) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True), durable=durable)
+
+
+def read_json(path: str | Path, what: str = "a JSON object") -> dict[str, Any]:
+    """The JSON object in ``path``; anything else is an `InputError` that names the file and says ``what``
+    it should hold."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise MissingError(f"{path}: missing (it should hold {what})") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a file holding {what}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc}); it should hold {what}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: holds a JSON {type(data).__name__}, expected {what}")
+    return data
+
+
+def remove_temporaries(directory: str | Path) -> list[Path]:
+    """Delete what an interrupted writer left in ``directory``: ``.*.tmp`` files and ``.tmp_*`` directories.
+
+    Only the directory's writer may call this (it holds the `DirectoryLock`), since another writer's
+    temporaries look the same. Returns what was removed.
+    """
+    removed = []
+    for entry in Path(directory).iterdir() if Path(directory).is_dir() else ():
+        name = entry.name
+        if name.startswith(".tmp_") and entry.is_dir():
+            shutil.rmtree(entry, ignore_errors=True)
+        elif name.startswith(".") and name.endswith(".tmp") and entry.is_file():
+            entry.unlink(missing_ok=True)
+        else:
+            continue
+        removed.append(entry)
+    return removed
+
+
+class DirectoryLock:
+    """An exclusive OS lock (``flock``) on ``directory/.icadapt.lock`` for as long as a run writes there.
+
+    A second icadapt process that tries to write the same directory is refused with `BusyError` naming
+    the holder's pid. The kernel drops the lock when its holder exits, however it exits, so a lock file
+    left by a killed process blocks nothing. The file is removed on release, and a lock taken on a file
+    that another process removed meanwhile is retaken on the new one, so two holders never coexist.
+    """
+
+    def __init__(self, directory: str | Path, what: str = "run") -> None:
+        self.directory = Path(directory)
+        self.what = what
+        self._fd: int | None = None
+
+    @property
+    def path(self) -> Path:
+        return self.directory / LOCK_FILE
+
+    def acquire(self) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                os.close(fd)
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise
+                raise BusyError(
+                    f"{self.directory}: another icadapt process (pid {holder or 'unknown'}) is writing this "
+                    f"{self.what}; wait for it to finish, or write to another directory"
+                ) from None
+            with contextlib.suppress(FileNotFoundError):
+                if os.fstat(fd).st_ino == os.stat(self.path).st_ino:
+                    break
+            os.close(fd)  # the holder before us removed the file between our open and our lock
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        os.close(self._fd)  # closing drops the flock
+        self._fd = None
+
+    def __enter__(self) -> DirectoryLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
