@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import pickle
+import re
 import secrets
 import shutil
 from pathlib import Path
@@ -35,6 +36,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from icadapt import fileio
 from icadapt.errors import IcadaptError
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
@@ -45,6 +47,8 @@ FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
+CHECKPOINT_FILES = frozenset({"model.safetensors", "ema.safetensors", "normalizer.safetensors", "training_state.pt"})
+_STEP_NAME = re.compile(r"step_\d{8,}")
 
 
 class CheckpointError(IcadaptError, RuntimeError):
@@ -66,22 +70,11 @@ def _fsync_write(path: Path, text: str) -> None:
         os.fsync(f.fileno())
 
 
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    _fsync_write(tmp, json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
-
-
 def read_json(path: Path) -> dict[str, Any]:
     try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: missing") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise CheckpointError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    return data
+        return fileio.read_json(path)
+    except IcadaptError as exc:
+        raise CheckpointError(str(exc)) from None
 
 
 def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig, shapes: dict[str, Any],
@@ -91,7 +84,7 @@ def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig,
     only where the kernels are the same). ``provenance`` (``git_commit``, ``environment``) defaults to this
     process's; a resumed run passes its first session's."""
     provenance = provenance or record()
-    write_json_atomic(Path(run_dir) / CONFIG_FILE, {
+    fileio.write_json_atomic(Path(run_dir) / CONFIG_FILE, {
         "format_version": FORMAT_VERSION, "train": train, "policy": policy.to_dict(), "shapes": shapes,
         "git_commit": provenance.get("git_commit"), "environment": provenance.get("environment"),
     })
@@ -104,7 +97,11 @@ def read_run_config(run_dir: Path) -> dict[str, Any]:
     if missing:
         raise CheckpointError(f"{path}: lacks {missing}; is this a run directory written by icadapt train?")
     if data["format_version"] != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format_version {data['format_version']}, this code reads {FORMAT_VERSION}")
+        raise CheckpointError(f"{path}: format_version {data['format_version']!r}, this code reads {FORMAT_VERSION!r}")
+    wrong = [k for k in ("train", "policy", "shapes") if not isinstance(data[k], dict)]
+    if wrong:
+        raise CheckpointError(f"{path}: {wrong} must each be a JSON object, got "
+                              f"{[type(data[k]).__name__ for k in wrong]}")
     return data
 
 
@@ -113,9 +110,13 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     pointer = Path(run_dir) / CHECKPOINTS / LATEST
     if not pointer.exists():
         return None
-    name = pointer.read_text().strip()
+    try:
+        name = pointer.read_text().strip()
+    except UnicodeDecodeError:
+        raise CheckpointError(f"{pointer}: not text; it should name a checkpoint directory") from None
     path = pointer.parent / name
-    if not name.startswith("step_") or not path.is_dir():
+    # A plain name only: a pointer must not lead out of the run (step_1/../../elsewhere).
+    if not _STEP_NAME.fullmatch(name) or not path.is_dir():
         raise CheckpointError(f"{pointer}: names {name!r}, which is not a checkpoint directory in {pointer.parent}")
     return path
 
@@ -144,9 +145,7 @@ def save_checkpoint(run_dir: Path, step: int, policy: DiffusionPolicy, ema: dict
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    pointer_tmp = root / f".{LATEST}.{secrets.token_hex(4)}.tmp"
-    _fsync_write(pointer_tmp, final.name)
-    os.replace(pointer_tmp, root / LATEST)
+    fileio.write_text_atomic(root / LATEST, final.name)
     for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
         shutil.rmtree(old)
     return final
@@ -163,6 +162,9 @@ def verify_checkpoint(ckpt: Path) -> dict[str, Any]:
     if not isinstance(meta.get("step"), int) or not isinstance(digests, dict) or "model.safetensors" not in digests:
         raise CheckpointError(f"{ckpt / 'meta.json'}: expected 'step' (int) and 'sha256' listing model.safetensors")
     for name, digest in digests.items():
+        if name not in CHECKPOINT_FILES:
+            raise CheckpointError(f"{ckpt / 'meta.json'}: lists {name!r}, not one of a checkpoint's files "
+                                  f"{sorted(CHECKPOINT_FILES)}")
         path = ckpt / name
         if not path.is_file():
             raise CheckpointError(f"{path}: missing from the checkpoint")

@@ -31,7 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from icadapt import __version__
-from icadapt.checkpoint import CONFIG_FILE, write_json_atomic
+from icadapt.checkpoint import CONFIG_FILE
+from icadapt.fileio import write_json_atomic
 from icadapt.data.collect import collect
 from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit

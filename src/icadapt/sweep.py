@@ -28,9 +28,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import re
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -42,7 +40,8 @@ import numpy as np
 from icadapt import __version__
 from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
 from icadapt.envs import Task, make_task
-from icadapt.errors import InputError, StateError
+from icadapt.errors import ExistsError, InputError, StateError
+from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_text_atomic
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
 from icadapt.metrics import REDResult, SuccessRate, relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
@@ -317,42 +316,23 @@ class RayExecutor:
 # --- files ---------------------------------------------------------------------------------
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o644)  # mkstemp makes files private; these are results to share
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    # Make the rename itself durable.
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
-def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
+def _check_sweep_file(out: Path, spec: SweepSpec) -> bool:
+    """Write ``sweep.json``, or check that the one there describes ``spec``; returns whether it was written."""
     path = out / SWEEP_FILE
     want = spec.describe()
     if not path.exists():
         if (out / CELLS_FILE).exists():
-            raise InputError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
-        _write_atomic(path, json.dumps({**want, **record(), "icadapt": __version__,
-                                        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
-        return
-    try:
-        have = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: not valid JSON ({err}); it should describe the sweep in {out}") from None
+            raise ExistsError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
+        write_text_atomic(path, json.dumps({**want, **record(), "icadapt": __version__,
+                                            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
+        return True
+    have = read_json(path, f"the description of the sweep in {out}")
     if isinstance(have.get("policy"), dict):
         # Written before PolicySpec grew a field: compare it with that field at its default.
-        have["policy"] = PolicySpec.from_dict(have["policy"]).to_dict()
+        try:
+            have["policy"] = PolicySpec.from_dict(have["policy"]).to_dict()
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{path}: 'policy' is not a policy description ({err})") from None
     differ = [key for key in want if have.get(key) != want[key]]
     if differ:
         details = "; ".join(f"{k}: {have.get(k)!r} there, {want[k]!r} now" for k in differ)
@@ -363,6 +343,7 @@ def _check_sweep_file(out: Path, spec: SweepSpec) -> None:
     if moved := kernel_differences(have.get("environment"), environment()):
         warnings.warn(f"{path}: its first cells ran elsewhere ({'; '.join(moved)}); the cells run now may differ "
                       "from what that machine would have given (icadapt.provenance)", stacklevel=3)
+    return False
 
 
 def load_cells(out_dir: str | Path, spec: SweepSpec) -> dict[str, CellResult]:
@@ -392,14 +373,14 @@ def load_cells(out_dir: str | Path, spec: SweepSpec) -> dict[str, CellResult]:
 
 def _write_cells(out: Path, spec: SweepSpec, done: dict[str, CellResult]) -> None:
     ordered = [done[c.label] for c in spec.cells if c.label in done]
-    _write_atomic(out / CELLS_FILE, "".join(json.dumps(r.to_dict()) + "\n" for r in ordered))
+    write_text_atomic(out / CELLS_FILE, "".join(json.dumps(r.to_dict()) + "\n" for r in ordered))
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow(_CSV_HEADER)
     for r in ordered:
         s = r.summary()
         writer.writerow(["" if s[k] is None else s[k] for k in _CSV_HEADER])
-    _write_atomic(out / CSV_FILE, buf.getvalue())
+    write_text_atomic(out / CSV_FILE, buf.getvalue())
 
 
 # --- tables --------------------------------------------------------------------------------
@@ -486,35 +467,11 @@ def _same_number(text: str, value: float) -> bool:
         return False
 
 
-def run_sweep(
-    spec: SweepSpec,
-    out_dir: str | Path,
-    *,
-    executor: Executor | None = None,
-    delta: float | None = None,
-    progress: bool = True,
-    print_results: bool = True,
-    on_cell: Callable[[CellResult], None] | None = None,
-    video_cells: Sequence[str] = (),
-    video_episodes: int = 2,
-) -> SweepResult:
-    """Run (or resume) ``spec`` into ``out_dir`` and return its cells, plot and RED.
-
-    ``delta`` is the policy's training range half-width for RED and the plot's
-    dashed out-of-distribution parts; when None it is read from the policy's run
-    config (see `training_delta`). ``on_cell`` is called after each finished cell
-    has been written. ``video_cells`` (specs or grid values) get
-    ``video_episodes`` mp4 rollouts each in ``out_dir/videos``.
-    """
+def _run_cells(spec: SweepSpec, out: Path, executor: Executor, progress: bool,
+               on_cell: Callable[[CellResult], None] | None) -> tuple[tuple[CellResult, ...], int]:
+    """Run the cells not yet in ``out/cells.jsonl``, writing each as it finishes; returns every cell in
+    spec order and how many were already done."""
     from tqdm import tqdm
-
-    start = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    _check_sweep_file(out, spec)
-    executor = executor if executor is not None else LocalExecutor()
-    delta = delta if delta is not None else training_delta(spec.policy)
-    videos = _select(spec.cells, video_cells)
 
     done = load_cells(out, spec)
     skipped = len(done)
@@ -550,33 +507,73 @@ def run_sweep(
     if missing:
         raise StateError(f"the executor finished without the cells {missing}")
 
-    cells = tuple(done[c.label] for c in spec.cells)
-    title = f"{spec.task.name}: {spec.policy.label}"
-    red = None
-    if spec.kind == "grid":
-        curve = Curve(
-            label=spec.policy.label,
-            eps=tuple(c.value for c in cells),
-            successes=tuple(c.success.successes for c in cells),
-            episodes=tuple(c.success.episodes for c in cells),
-            delta=delta,
-        )
-        plot = plot_success_curves([curve], out / CURVE_FILE, title=title)
-        if delta is not None:
-            red = _write_red(out, curve, delta)
-    else:
-        plot = plot_schedule_bars(
-            [c.cell for c in cells], {spec.policy.label: [(c.success.successes, c.success.episodes) for c in cells]},
-            out / BARS_FILE, title=title,
-        )
-    for cell in videos:
-        record_videos(spec.task, spec.policy, cell.dynamics, video_episodes, out / VIDEO_DIR, base_seed=spec.seed)
-    if print_results:
-        print_table(cells, title)
-        if red is not None:
-            print(f"RED (delta {delta:g}): {100 * red.mean:.1f}% (negative side {100 * red.negative.red:.1f}%, "
-                  f"positive side {100 * red.positive.red:.1f}%{', lower bound' if red.lower_bound else ''})")
-    return SweepResult(spec, out, cells, plot, red, time.perf_counter() - start, skipped)
+    return tuple(done[c.label] for c in spec.cells), skipped
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out_dir: str | Path,
+    *,
+    executor: Executor | None = None,
+    delta: float | None = None,
+    progress: bool = True,
+    print_results: bool = True,
+    on_cell: Callable[[CellResult], None] | None = None,
+    video_cells: Sequence[str] = (),
+    video_episodes: int = 2,
+) -> SweepResult:
+    """Run (or resume) ``spec`` into ``out_dir`` and return its cells, plot and RED.
+
+    ``delta`` is the policy's training range half-width for RED and the plot's
+    dashed out-of-distribution parts; when None it is read from the policy's run
+    config (see `training_delta`). ``on_cell`` is called after each finished cell
+    has been written. ``video_cells`` (specs or grid values) get
+    ``video_episodes`` mp4 rollouts each in ``out_dir/videos``.
+
+    The sweep holds ``out_dir``'s lock (`icadapt.fileio.DirectoryLock`) while it runs, so a second sweep
+    into the same directory is refused; one that fails before finishing a cell leaves no ``sweep.json``
+    behind to refuse the next, corrected command.
+    """
+    start = time.perf_counter()
+    out = Path(out_dir)
+    with DirectoryLock(out, "sweep"):
+        remove_temporaries(out)
+        created = _check_sweep_file(out, spec)
+        try:
+            executor = executor if executor is not None else LocalExecutor()
+            delta = delta if delta is not None else training_delta(spec.policy)
+            videos = _select(spec.cells, video_cells)
+            cells, skipped = _run_cells(spec, out, executor, progress, on_cell)
+        except BaseException:
+            if created and not (out / CELLS_FILE).exists():
+                (out / SWEEP_FILE).unlink(missing_ok=True)
+            raise
+        title = f"{spec.task.name}: {spec.policy.label}"
+        red = None
+        if spec.kind == "grid":
+            curve = Curve(
+                label=spec.policy.label,
+                eps=tuple(c.value for c in cells),
+                successes=tuple(c.success.successes for c in cells),
+                episodes=tuple(c.success.episodes for c in cells),
+                delta=delta,
+            )
+            plot = plot_success_curves([curve], out / CURVE_FILE, title=title)
+            if delta is not None:
+                red = _write_red(out, curve, delta)
+        else:
+            plot = plot_schedule_bars(
+                [c.cell for c in cells], {spec.policy.label: [(c.success.successes, c.success.episodes) for c in cells]},
+                out / BARS_FILE, title=title,
+            )
+        for cell in videos:
+            record_videos(spec.task, spec.policy, cell.dynamics, video_episodes, out / VIDEO_DIR, base_seed=spec.seed)
+        if print_results:
+            print_table(cells, title)
+            if red is not None:
+                print(f"RED (delta {delta:g}): {100 * red.mean:.1f}% (negative side {100 * red.negative.red:.1f}%, "
+                      f"positive side {100 * red.positive.red:.1f}%{', lower bound' if red.lower_bound else ''})")
+        return SweepResult(spec, out, cells, plot, red, time.perf_counter() - start, skipped)
 
 
 def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
@@ -584,9 +581,9 @@ def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
     try:
         red = relative_extrapolation_distance(curve.eps, rates, delta)
     except ValueError as err:
-        _write_atomic(out / RED_FILE, json.dumps({"delta": delta, "error": str(err)}, indent=2) + "\n")
+        write_text_atomic(out / RED_FILE, json.dumps({"delta": delta, "error": str(err)}, indent=2) + "\n")
         return None
-    _write_atomic(out / RED_FILE, json.dumps(red.to_dict(), indent=2) + "\n")
+    write_text_atomic(out / RED_FILE, json.dumps(red.to_dict(), indent=2) + "\n")
     return red
 
 

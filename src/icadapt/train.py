@@ -17,7 +17,6 @@ import contextlib
 import copy
 import dataclasses
 import json
-import os
 import shutil
 import time
 import warnings
@@ -34,6 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from icadapt.checkpoint import (
+    CHECKPOINTS,
     CONFIG_FILE,
     CheckpointError,
     latest_checkpoint,
@@ -41,7 +41,7 @@ from icadapt.checkpoint import (
     read_normalizer,
     read_run_config,
     save_checkpoint,
-    write_json_atomic,
+    verify_checkpoint,
     write_run_config,
 )
 from icadapt.data.episodes import read_episodes
@@ -49,6 +49,7 @@ from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.errors import ExistsError, InputError, MissingError
+from icadapt.fileio import DirectoryLock, remove_temporaries, write_json_atomic, write_text_atomic
 from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
@@ -321,13 +322,34 @@ def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) 
 
 
 def _trim_log(path: Path, step: int) -> None:
-    """Drop log lines past ``step``: a resumed run redoes those steps and logs them again."""
+    """Drop log lines past ``step``: a resumed run redoes those steps and logs them again. A torn last line
+    (the process was killed while writing it) is dropped with a warning; a torn line before it is an error."""
     if not path.exists():
         return
-    kept = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(line + "\n" for line in kept))
-    os.replace(tmp, path)
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    kept = []
+    for number, line in enumerate(lines, start=1):
+        try:
+            entry = json.loads(line)
+            entry_step = entry["step"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            if number < len(lines):
+                raise InputError(f"{path}, line {number}: not a training log line ({exc!r})") from None
+            warnings.warn(f"{path}, line {number}: dropped a torn last line (a run killed while logging)", stacklevel=3)
+            continue
+        if entry_step <= step:
+            kept.append(line)
+    write_text_atomic(path, "".join(line + "\n" for line in kept))
+
+
+def _start_over(run_dir: Path) -> None:
+    """Remove what a run killed before its first checkpoint left: nothing it trained survives anyway."""
+    warnings.warn(f"{run_dir}: holds a run that was stopped before its first checkpoint; starting it over",
+                  stacklevel=3)
+    for name in (CONFIG_FILE, LOG_FILE):
+        (run_dir / name).unlink(missing_ok=True)
+    for name in (CHECKPOINTS, "tensorboard"):
+        shutil.rmtree(run_dir / name, ignore_errors=True)
 
 
 def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
@@ -335,18 +357,49 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
 
     ``base_policy`` replaces the preset ``cfg.preset`` names (programmatic use, e.g. a tiny model in
     tests); ``cfg``'s history, ablation, action-scale and encoder fields apply to it all the same.
+    The main process holds the run directory's lock (`icadapt.fileio.DirectoryLock`) throughout, so a
+    second train into the same directory is refused instead of mixing with this one.
     """
     # Mixed precision stays out of the Accelerator: its state is one per process and would refuse
     # a second train() call in the same process with another setting; bf16 is an autocast below.
     accelerator = Accelerator(mixed_precision="no")
+    if not accelerator.is_main_process:
+        return _train(cfg, base_policy, accelerator)
+    with DirectoryLock(cfg.out, "training run"):
+        return _train(cfg, base_policy, accelerator)
+
+
+def _resume_point(run_dir: Path, cfg: TrainConfig) -> Path | None:
+    """The checkpoint ``cfg`` continues from (None: a fresh start), after refusing what cannot go on."""
+    if not (run_dir / CONFIG_FILE).exists():
+        if cfg.resume:
+            raise MissingError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); drop --resume to start a run")
+        return None
+    last = latest_checkpoint(run_dir)
+    if last is None:
+        _start_over(run_dir)
+        return None
+    step = verify_checkpoint(last)["step"]
+    if not cfg.resume:
+        raise ExistsError(f"{run_dir} already holds a run (trained to step {step}); pass --resume to continue it, "
+                          "or choose another --out")
+    if cfg.steps < step:
+        raise InputError(f"--steps {cfg.steps} is below the step of {last} ({step}); a run cannot be shortened, "
+                         f"pass --steps {step} or more")
+    return last
+
+
+def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Accelerator) -> Path:
     main = accelerator.is_main_process
     run_dir = Path(cfg.out)
-    resume_from = latest_checkpoint(run_dir) if (run_dir / CONFIG_FILE).exists() else None
-    if cfg.resume and resume_from is None:
-        raise MissingError(f"{run_dir}: nothing to resume (no {CONFIG_FILE} with a checkpoint)")
-    if not cfg.resume and (run_dir / CONFIG_FILE).exists():
-        raise ExistsError(f"{run_dir} already holds a run; pass resume=True to continue it or choose another out")
+    resume_from = None
+    if main:
+        remove_temporaries(run_dir)
+        remove_temporaries(run_dir / CHECKPOINTS)
+        resume_from = _resume_point(run_dir, cfg)
     accelerator.wait_for_everyone()  # every process has looked before the main one writes config.json
+    if not main:
+        resume_from = latest_checkpoint(run_dir) if (run_dir / CONFIG_FILE).exists() else None
     set_seed(cfg.seed)
 
     # Data: windows re-expressed under one theta each, drawn from the training dynamics.
@@ -467,8 +520,6 @@ def train_or_reuse(cfg: TrainConfig, policy_cfg: PolicyConfig, base_policy: Poli
         if last is not None and last.name == f"step_{cfg.steps:08d}":
             changed = _update_inference_settings(run, saved, cfg, policy_cfg)
             return f"reused, now with {changed}" if changed else "reused"
-        if last is None:  # killed before its first checkpoint: nothing to resume, so nothing to keep
-            shutil.rmtree(run)
     resume = (run / CONFIG_FILE).exists()
     train(dataclasses.replace(cfg, resume=resume), base_policy=base_policy)
     return "resumed" if resume else "trained"
