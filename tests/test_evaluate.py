@@ -148,6 +148,18 @@ def test_a_worker_process_that_dies_fails_its_episode_and_is_replaced():
     assert all(r.success and r.error is None for r in results[1:])
 
 
+@pytest.mark.slow
+def test_a_dying_worker_takes_only_its_faulty_episode_and_its_healthy_ones_rerun_the_same():
+    task = FaultyTask(PICK, fault="exit", fault_seed=0, fault_step=5)
+    dynamics = parse_dynamics("additive:x:U(-0.2,0.2)")
+    # One worker holds both slots, so episode 1 is running beside episode 0 when episode 0 kills it.
+    results = evaluate(task, PolicySpec(), dynamics, 4, workers=1, slots=2)
+    healthy = evaluate(make_task(PICK), PolicySpec(), dynamics, 4, workers=0, slots=1)
+    assert results[0].error == "worker process died (exit code 3)" and not results[0].success
+    assert [r.outcome() for r in results[1:]] == [r.outcome() for r in healthy[1:]]
+    assert all(r.error is None for r in results[1:])
+
+
 def test_faulty_episodes_do_not_stop_a_sweep(tmp_path):
     task = FaultyTask(PICK, fault="raise", fault_seed=1, fault_step=5)
     spec = SweepSpec(task=task, schedules=("none", "additive:x:=0.02"), episodes=3)

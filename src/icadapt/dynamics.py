@@ -749,8 +749,8 @@ def _build(family: str, dims: tuple[int, ...], params: str, fail: _Fail) -> Dyna
 def parse_dynamics(spec: str) -> Dynamics:
     """The family a spec names (module doc); ``ValueError`` naming the wrong part otherwise."""
 
-    def fail(problem: str) -> ValueError:
-        return ValueError(f"dynamics spec {spec!r}: {problem}")
+    def fail(problem: str) -> InputError:
+        return InputError(f"dynamics spec {spec!r}: {problem}")
 
     if not isinstance(spec, str):
         raise InputError(f"dynamics spec must be a str, got {type(spec).__name__}")
@@ -785,6 +785,11 @@ def _grid_values(low: float, high: float, n: int) -> list[float]:
     return values
 
 
+# More cells than any sweep runs (20 episodes of 1001 cells take days); a typo's 10^8 would take minutes
+# and gigabytes just to parse.
+MAX_GRID_POINTS = 1001
+
+
 def parse_sweep(spec: str) -> list[Dynamics]:
     """The families of a sweep: one number of a spec written as a grid ``lo..hi:n`` (lo < hi, n >= 2).
 
@@ -794,8 +799,8 @@ def parse_sweep(spec: str) -> list[Dynamics]:
     ``step:x:0,-0.5..0.5:5@50``, ``gaussian:x:0.1..0.3:3`` (families stay random where the spec says so).
     """
 
-    def fail(problem: str) -> ValueError:
-        return ValueError(f"sweep spec {spec!r}: {problem}")
+    def fail(problem: str) -> InputError:
+        return InputError(f"sweep spec {spec!r}: {problem}")
 
     text = spec.strip()
     count = text.count("..")
@@ -809,8 +814,8 @@ def parse_sweep(spec: str) -> list[Dynamics]:
     low, high, n = float(match["lo"]), float(match["hi"]), int(match["n"])
     if not (math.isfinite(low) and math.isfinite(high) and low < high):
         raise fail(f"grid {match[0]!r} needs finite lo < hi")
-    if n < 2:
-        raise fail(f"grid {match[0]!r} has n = {n} (expected n >= 2 points, both ends included)")
+    if not 2 <= n <= MAX_GRID_POINTS:
+        raise fail(f"grid {match[0]!r} has n = {n} (expected 2 <= n <= {MAX_GRID_POINTS} points, both ends included)")
     family, dims_text, params = (text.split(":", 2) + ["", ""])[:3]
     if family == "additive" and _GRID.fullmatch(params.removeprefix("=")):
         width = len(_parse_dims(dims_text, fail))

@@ -18,10 +18,14 @@ resumed. That is exact to the last bit with one slot; with several, which rows
 are sampled together varies, and a batched forward pass's arithmetic can depend
 on its batch's size.
 
-Faults: an exception from an env, a non-finite observation, a non-finite
-commanded action or a dead worker process fails that episode with a reason; the
-slot's env is rebuilt and the run goes on. An exception from the policy stops
-the run: it is a bug, not an outcome.
+Faults: an exception from an env, a non-finite observation or a non-finite
+commanded action fails that episode with a reason; the slot's env is rebuilt and
+the run goes on. A worker process that dies takes all its slots' episodes with it,
+and which one killed it cannot be told: each is rerun from its reset (same seed,
+same episode) alone on a fresh worker, after the other episodes, and only one that
+kills its worker again fails, with the reason. An exception from the policy stops
+the run: it is a bug, not an outcome. Workers exit with the process that started
+them, however it ends (Linux's parent-death signal).
 """
 
 from __future__ import annotations
@@ -293,6 +297,7 @@ class _Reply:
     commanded: np.ndarray | None = None
     executed: np.ndarray | None = None
     frame: np.ndarray | None = None
+    worker_died: bool = False
 
 
 def _non_finite_key(obs: dict[str, np.ndarray]) -> str | None:
@@ -389,7 +394,21 @@ class _Slots:
             self._discard(slot)
 
 
-def _worker_main(conn: Any, task: Task, render: bool) -> None:
+def _exit_with_parent(parent: int) -> None:
+    """Ask Linux to SIGTERM this process when its parent dies (a killed parent cannot stop its workers)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:  # the parent died before the request was made
+        os._exit(1)
+
+
+def _worker_main(conn: Any, task: Task, render: bool, parent: int) -> None:
+    _exit_with_parent(parent)
     # OMP_NUM_THREADS=1 is already in this process's environment (set before spawn, so it
     # held when numpy loaded); torch reads its own setting, if a policy module pulled it in.
     if "torch" in sys.modules:
@@ -427,7 +446,7 @@ class _Worker:
     def __init__(self, task: Task, render: bool) -> None:
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker_main, args=(child, task, render), daemon=True)
+        self.process = ctx.Process(target=_worker_main, args=(child, task, render, os.getpid()), daemon=True)
         with _worker_environ():
             self.process.start()
         child.close()
@@ -457,7 +476,8 @@ class _Worker:
 
 
 class _Pool:
-    """Slot s lives in worker ``s % workers``; a worker that dies fails its slots' episodes and is replaced."""
+    """Slot s lives in worker ``s % workers``; a worker that dies is replaced, and its slots reply
+    ``worker_died``."""
 
     def __init__(self, task: Task, slots: int, workers: int, render: bool) -> None:
         self.task = task
@@ -500,7 +520,7 @@ class _Pool:
         dead.close()
         self._procs[w] = _Worker(self.task, self.render)
         self._procs[w].wait_ready()
-        return {slot: _Reply(None, done=True, error=reason) for slot in group}
+        return {slot: _Reply(None, done=True, error=reason, worker_died=True) for slot in group}
 
     def close(self) -> None:
         if self._local is not None:
@@ -521,6 +541,7 @@ class _Running:
     commanded: list[np.ndarray] = field(default_factory=list)
     executed: list[np.ndarray] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
+    alone: bool = False  # a rerun of an episode whose worker died, with no other episode running
 
 
 def _stack(rows: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -557,6 +578,7 @@ def rollout(
         return []
     n = min(slots, len(jobs))
     pending = deque(enumerate(jobs))
+    suspects: deque[tuple[int, EpisodeJob]] = deque()  # episodes whose worker died, to rerun alone
     running: list[_Running | None] = [None] * n
     last_obs: list[dict[str, np.ndarray] | None] = [None] * n
     results: dict[int, EpisodeResult] = {}
@@ -589,9 +611,10 @@ def rollout(
 
     def start(slot: int, requests: dict[int, _Reset | _Step]) -> None:
         running[slot] = None
-        if pending:
-            i, job = pending.popleft()
-            running[slot] = _Running(order=i, job=job, start=time.perf_counter(), started=time.time())
+        alone = not pending and suspects and all(r is None for r in running)
+        if pending or alone:
+            i, job = (pending if pending else suspects).popleft()
+            running[slot] = _Running(order=i, job=job, start=time.perf_counter(), started=time.time(), alone=alone)
             requests[slot] = _Reset(job)
 
     pool = _Pool(task, n, workers, render)
@@ -620,6 +643,10 @@ def rollout(
                         run.t.append(reply.t)
                         run.commanded.append(reply.commanded)
                         run.executed.append(reply.executed)
+                if reply.worker_died and not run.alone:
+                    suspects.append((run.order, run.job))
+                    start(slot, requests)
+                    continue
                 if reply.done:
                     finish(run, reply.error, reply.success)
                     start(slot, requests)

@@ -41,6 +41,7 @@ from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_swee
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError
+from icadapt.sweep import MAX_EPISODES
 
 # The gap (teacher-forced R² minus closed-loop R², averaged over the first steps) above which a
 # policy is called self-deluded: it reads eps from demonstrations but not from its own history.
@@ -243,8 +244,9 @@ class ProbeConfig:
     seed: int = field(default=0, metadata={"help": "seed of windows, eps draws and episodes"})
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.windows < 2 or self.steps < 2:
-            raise InputError("--episodes must be >= 1, --windows >= 2 and --steps >= 2")
+        if not (1 <= self.episodes <= MAX_EPISODES and 2 <= self.windows <= 100_000 and 2 <= self.steps <= 10_000):
+            raise InputError(f"--episodes must be in 1..{MAX_EPISODES}, --windows in 2..100000 and --steps in 2..10000, "
+                             f"got {self.episodes}, {self.windows} and {self.steps}")
         _additive_dim(parse_sweep(self.grid)[0].spec)
 
 

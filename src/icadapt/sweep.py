@@ -54,6 +54,8 @@ CURVE_FILE = "success_curve.png"
 BARS_FILE = "schedules.png"
 RED_FILE = "red.json"
 VIDEO_DIR = "videos"
+# Episodes per cell: 10,000 give a Wilson interval of +-1 point; more is a typo that would run for weeks.
+MAX_EPISODES = 10_000
 _CSV_HEADER = (
     "cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "errors", "wall_time",
 )
@@ -124,8 +126,8 @@ class SweepSpec:
     def __post_init__(self) -> None:
         if (self.grid is None) == (not self.schedules):
             raise InputError("a sweep needs exactly one of grid (e.g. 'additive:x:-1.0..1.0:21') and schedules")
-        if self.episodes <= 0:
-            raise InputError(f"sweep episodes must be positive, got {self.episodes}")
+        if not 0 < self.episodes <= MAX_EPISODES:
+            raise InputError(f"sweep episodes must be in 1..{MAX_EPISODES} per cell, got {self.episodes}")
         object.__setattr__(self, "schedules", tuple(self.schedules))
         object.__setattr__(self, "cells", sweep_cells(self.grid, self.schedules))
 

@@ -47,7 +47,7 @@ from icadapt.checkpoint import (
 from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
-from icadapt.envs import make_task
+from icadapt.envs import Task, make_task, task_families
 from icadapt.errors import ExistsError, InputError, MissingError
 from icadapt.fileio import DirectoryLock, remove_temporaries, write_json_atomic, write_text_atomic
 from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
@@ -352,6 +352,21 @@ def _start_over(run_dir: Path) -> None:
         shutil.rmtree(run_dir / name, ignore_errors=True)
 
 
+def _data_task(data: str, name: str) -> Task | None:
+    """The task an episode file names; None, with a warning, for a name no simulator icadapt knows claims
+    (data made outside icadapt: it trains, but cannot be evaluated or probed by that name). A known simulator
+    with an unknown task is refused."""
+    simulator = name.partition("/")[0]
+    if simulator not in task_families():
+        warnings.warn(f"{data}: its task {name!r} is not one icadapt can build; evaluate the run with --task",
+                      stacklevel=3)
+        return None
+    try:
+        return make_task(name)
+    except InputError as err:
+        raise InputError(f"{data}: attribute 'task' names {name!r}, which icadapt cannot build ({err})") from None
+
+
 def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     """Train a policy as ``cfg`` says; returns the run directory (see ``icadapt.checkpoint``).
 
@@ -405,7 +420,11 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
     # Data: windows re-expressed under one theta each, drawn from the training dynamics.
     episodes = read_episodes(cfg.data)
     has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
-    proprio = make_task(episodes.task).proprio_dims if reads_transitions(cfg) and cfg.transition_state == "proprio" else ()
+    task = _data_task(cfg.data, episodes.task)
+    if task is None and reads_transitions(cfg) and cfg.transition_state == "proprio":
+        raise InputError(f"{cfg.data}: its task {episodes.task!r} is not one icadapt can build, so it has no "
+                         "proprioceptive state to read transitions from; pass --transition-state all")
+    proprio = task.proprio_dims if task is not None and reads_transitions(cfg) and cfg.transition_state == "proprio" else ()
     policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, proprio)
     provenance = _check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
     obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])

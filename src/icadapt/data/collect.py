@@ -26,6 +26,10 @@ from icadapt.errors import InputError, StateError
 from icadapt.provenance import record
 
 
+# A bound far above any demonstration set (the paper's LIBERO task has 50), so that a typo fails at once.
+MAX_EPISODES = 100_000
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3 or libero/libero_90/60"})
@@ -39,8 +43,8 @@ class CollectConfig:
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
     def __post_init__(self) -> None:
-        if self.episodes <= 0:
-            raise InputError(f"--episodes must be positive, got {self.episodes}")
+        if not 0 < self.episodes <= MAX_EPISODES:
+            raise InputError(f"--episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
         if self.noise < 0:
             raise InputError(f"--noise must be >= 0, got {self.noise}")
 
@@ -145,7 +149,8 @@ def collect(cfg: CollectConfig) -> CollectReport:
                 lengths.append(len(episode))
                 bar.set_postfix(kept=kept)
             if kept == 0:
-                raise StateError(f"the expert of {task.name} succeeded in none of {cfg.episodes} episodes")
+                raise StateError(f"the expert of {task.name} succeeded in none of {cfg.episodes} episodes"
+                                 + (f" with --noise {cfg.noise}; try less noise or more --episodes" if cfg.noise else ""))
     finally:
         env.close()
     return CollectReport(

@@ -30,6 +30,11 @@ def register_family(prefix: str, factory: Callable[..., Task]) -> None:
 register_family("libero", LiberoTask)
 
 
+def task_families() -> tuple[str, ...]:
+    """The simulator prefixes task names may start with (``metaworld``, ``libero``, and any registered)."""
+    return tuple(sorted(_FAMILIES))
+
+
 def make_task(name: str, **settings: Any) -> Task:
     """Build a task from its registry name and settings (as `Task.settings` returns them)."""
     prefix, sep, rest = name.partition("/")
@@ -46,4 +51,4 @@ def make_task(name: str, **settings: Any) -> Task:
     return factory(name=name, **settings)
 
 
-__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "register_family"]
+__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "register_family", "task_families"]

@@ -154,6 +154,11 @@ class MetaWorldTask(Task):
         super().__post_init__()
         if self.image_size < 8:
             raise InputError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # here, not at import: listing tasks stays cheap
+
+        if self.env_name not in ALL_V3_ENVIRONMENTS:
+            raise InputError(f"task {self.name!r}: Meta-World has no environment {self.env_name!r}; "
+                             f"known: {', '.join(sorted(ALL_V3_ENVIRONMENTS))}")
 
     @property
     def env_name(self) -> str:
