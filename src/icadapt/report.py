@@ -17,7 +17,6 @@ Nothing in either is typed by hand: rerun the command to refresh it.
 from __future__ import annotations
 
 import csv
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from typing import Any
 from icadapt.claims import INCONCLUSIVE, CellCounts, Evaluated, Results
 from icadapt.errors import InputError
 from icadapt.evaluate import PolicySpec
+from icadapt.fileio import read_json
 from icadapt.metrics import relative_extrapolation_distance
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
@@ -54,13 +54,38 @@ class _Sweep:
     delta: float | None
 
 
+# What the tables read of each cells.csv row: a file without them was not written by `icadapt eval`.
+_ROW_NUMBERS = ("successes", "episodes", "ci_low", "ci_high", "wall_time")
+
+
+def _bad_columns(row: dict[str, str]) -> list[str]:
+    bad = [key for key in ("cell", "value") if row.get(key) is None]
+    for key in _ROW_NUMBERS:
+        try:
+            (int if key in ("successes", "episodes") else float)(row.get(key))  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            bad.append(key)
+    return bad
+
+
 def _load(sub: Path) -> _Sweep:
-    description = json.loads((sub / "sweep.json").read_text())
+    description = read_json(sub / "sweep.json", "the description of a sweep (written by icadapt eval)")
+    for key, kind in (("policy", dict), ("cells", list), ("schedules", list)):
+        if not isinstance(description.get(key), kind):
+            raise InputError(f"{sub / 'sweep.json'}: key {key!r} must be a JSON {kind.__name__}, "
+                             f"got {description.get(key)!r}")
     with open(sub / "cells.csv", newline="") as f:
         rows = list(csv.DictReader(f))
+    for number, row in enumerate(rows, start=2):
+        if bad := _bad_columns(row):
+            raise InputError(f"{sub / 'cells.csv'}, line {number}: columns {bad} are missing or not numbers; a cell "
+                             f"written by icadapt eval has {['cell', 'value', *_ROW_NUMBERS]}")
     probe_file = sub / "probe" / "probe.json"
-    probe = json.loads(probe_file.read_text()) if probe_file.exists() else None
-    policy = PolicySpec.from_dict(description["policy"])
+    probe = read_json(probe_file, "a probe's read-out (written by icadapt probe)") if probe_file.exists() else None
+    try:
+        policy = PolicySpec.from_dict(description["policy"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(f"{sub / 'sweep.json'}: key 'policy' is not a policy description ({err!r})") from None
     delta = training_delta(policy) if not policy.is_expert and Path(policy.source).exists() else None
     return _Sweep(sub.name, description, rows, probe, delta)
 
@@ -224,7 +249,7 @@ def _evaluated(s: _Sweep) -> Evaluated:
 
 
 def _reproduction(root: Path, title: str) -> list[str]:
-    manifest = json.loads((root / MANIFEST_FILE).read_text())
+    manifest = read_json(root / MANIFEST_FILE, "a reproduction's manifest (written by icadapt reproduce)")
     recipe = Recipe.from_dict(manifest["recipe"]["contents"], name=manifest["recipe"]["name"],
                               source=f"{root / MANIFEST_FILE} (recipe)")
     profile, task = manifest["profile"], manifest["task"]

@@ -32,7 +32,7 @@ from typing import Any
 
 from icadapt import __version__
 from icadapt.checkpoint import CONFIG_FILE
-from icadapt.fileio import write_json_atomic
+from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
 from icadapt.data.collect import collect
 from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit
@@ -111,19 +111,25 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
     a sweep added), so such an edit resumes the run instead of refusing it.
     """
     path = out / MANIFEST_FILE
-    if not out.exists() or not any(out.iterdir()):
+    entries = [p for p in out.iterdir() if p.name != LOCK_FILE] if out.exists() else []
+    if not entries:
         return None
     if not path.exists():
         raise InputError(f"{out} is not empty and holds no {MANIFEST_FILE}, so it is not an icadapt reproduce "
                          "directory; choose another --out")
     if fresh:
-        shutil.rmtree(out)
+        for entry in entries:  # all but the lock this process holds
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
         return None
-    try:
-        have = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: not valid JSON ({err}); pass --fresh to start over") from None
-    recorded, want = have.get("recipe", {}), identity["recipe"]
+    have = read_json(path, "a reproduction's manifest (pass --fresh to start over)")
+    for key, kind in (("recipe", dict), ("stages", dict), ("invocations", list)):
+        if not isinstance(have.get(key), kind):
+            raise InputError(f"{path}: key {key!r} must be a JSON {kind.__name__}, got {have.get(key)!r}; "
+                             "pass --fresh to start over")
+    recorded, want = have["recipe"], identity["recipe"]
     differ = [f"{k} {have.get(k)!r} there, {identity[k]!r} now"
               for k in ("profile", "task") if have.get(k) != identity[k]]
     if recorded.get("name") != want["name"]:
@@ -171,7 +177,7 @@ def _relocate(out: Path, have: dict[str, Any]) -> int:
         return 0
     changed = 0
     for path in [*out.glob(f"{RUNS_DIR}/*/{CONFIG_FILE}"), *out.glob(f"{SWEEPS_DIR}/*/*/{SWEEP_FILE}")]:
-        data = json.loads(path.read_text())
+        data = read_json(path)
         moved = _moved(data, there, here)
         if moved != data:
             write_json_atomic(path, moved)
@@ -227,6 +233,11 @@ def run_reproduce(cfg: ReproduceConfig) -> Path:
     recipe = load_recipe(cfg.recipe)
     out = Path(cfg.out)
     plan = recipe.plan(cfg.task, cfg.profile, out)  # validates everything before anything runs
+    with DirectoryLock(out, "reproduction"):
+        return _run_stages(cfg, recipe, out, plan)
+
+
+def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan) -> Path:
     identity = _identity(recipe, cfg)
     have = _prepare(out, recipe, identity, cfg.fresh)
     if have is not None and (moved := _relocate(out, have)):

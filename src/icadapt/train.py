@@ -529,16 +529,16 @@ def train_or_reuse(cfg: TrainConfig, policy_cfg: PolicyConfig, base_policy: Poli
     another config, e.g. under older code defaults, is refused rather than reused.
     """
     run = Path(cfg.out)
-    if (run / CONFIG_FILE).exists():
+    # A run killed before its first checkpoint has nothing to keep: train starts it over.
+    last = latest_checkpoint(run) if (run / CONFIG_FILE).exists() else None
+    if last is not None:
         saved = read_run_config(run)
         diff = config_differences(saved, cfg, policy_cfg)
         if diff:
             raise InputError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
                              "start over in a fresh directory")
-        last = latest_checkpoint(run)
-        if last is not None and last.name == f"step_{cfg.steps:08d}":
+        if last.name == f"step_{cfg.steps:08d}":
             changed = _update_inference_settings(run, saved, cfg, policy_cfg)
             return f"reused, now with {changed}" if changed else "reused"
-    resume = (run / CONFIG_FILE).exists()
-    train(dataclasses.replace(cfg, resume=resume), base_policy=base_policy)
-    return "resumed" if resume else "trained"
+    train(dataclasses.replace(cfg, resume=last is not None), base_policy=base_policy)
+    return "trained" if last is None else "resumed"
