@@ -102,6 +102,9 @@ def read_run_config(run_dir: Path) -> dict[str, Any]:
     if wrong:
         raise CheckpointError(f"{path}: {wrong} must each be a JSON object, got "
                               f"{[type(data[k]).__name__ for k in wrong]}")
+    for key in ("train_dynamics", "data"):
+        if not isinstance(data["train"].get(key, ""), str):
+            raise CheckpointError(f"{path}: train.{key} must be a string, got {data['train'][key]!r}")
     return data
 
 
