@@ -8,8 +8,12 @@ times as long, and a time budget is not a test's to enforce.
 """
 
 import json
+import os
 import re
 import shutil
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -177,3 +181,29 @@ def test_a_difference_names_the_first_changed_or_missing_entry():
     assert _first_difference(there, there) is None
     assert _first_difference(there, {**there, "train": {"A": {"history": 2}}}) == "train.A.history: 1 there, 2 now"
     assert _first_difference(there, {**there, "sweeps": [{"policy": "B"}]}) == "sweeps[0]: {'policy': 'A'} there, not now"
+
+
+def test_a_reproduction_killed_while_training_reruns_to_the_same_sweeps(runs, tmp_path):
+    out = tmp_path / "fig6"
+    argv = [sys.executable, "-m", "icadapt.cli", "reproduce", "fig6", "--task", TASK, "--profile", "smoke",
+            "--workers", "0", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(argv, env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 600
+        while not list(out.glob("runs/*/checkpoints/latest")):  # a policy trained, the next not yet swept
+            assert proc.poll() is None and time.monotonic() < deadline, "it never reached its training stage"
+            time.sleep(0.01)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL and not (out / "report.md").exists()
+    run_reproduce(smoke("fig6", out))
+    reference = runs["fig6"][0]
+    for cells in reference.glob("sweeps/*/*/cells.jsonl"):
+        rerun = out / cells.relative_to(reference)
+        episodes = [[(r["seed"], r["success"], r["steps"]) for r in json.loads(line)["records"]]
+                    for path in (cells, rerun) for line in path.read_text().splitlines()]
+        half = len(episodes) // 2
+        assert episodes[:half] == episodes[half:], cells.relative_to(reference)

@@ -253,7 +253,7 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan) -> 
             _say(f"collect: {collect(replace(plan.collect, progress=cfg.progress))}")
     for job in plan.trains:
         with manifest.stage(f"train/{job.name}"):
-            _say(f"train {job.name}: {train_or_reuse(job.config, job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
+            _say(f"train {job.name}: {train_or_reuse(replace(job.config, progress=cfg.progress), job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
     executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots)
     for job in plan.evals:
         with manifest.stage(f"eval/{job.sweep}/{job.entry}"):
