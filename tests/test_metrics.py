@@ -1,4 +1,6 @@
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,7 +9,12 @@ from icadapt.metrics import (
     REDResult,
     SideRED,
     SuccessRate,
+    format_mean,
+    format_red,
+    format_side,
     in_distribution_mean,
+    red_bootstrap,
+    red_from_counts,
     relative_extrapolation_distance,
     wilson_interval,
 )
@@ -185,8 +192,11 @@ def test_red_asymmetric_curve_by_hand():
     rate = [0.1, 0.5, 0.6, 0.8, 0.7, 0.3, 0.0]
     res = relative_extrapolation_distance(eps, rate, 0.5)
     assert res.s_in == pytest.approx(0.7)
-    assert res.negative == SideRED(eps50=pytest.approx(0.84375), red=pytest.approx(0.6875), lower_bound=False)
-    assert res.positive == SideRED(eps50=pytest.approx(0.71875), red=pytest.approx(0.4375), lower_bound=False)
+    assert res.negative == SideRED(eps50=pytest.approx(0.84375), red=pytest.approx(0.6875), lower_bound=False,
+                                   bracket=(0.75, 1.0), red_bracket=(0.5, 1.0))
+    assert res.positive == SideRED(eps50=pytest.approx(0.71875), red=pytest.approx(0.4375), lower_bound=False,
+                                   bracket=(0.5, 0.75), red_bracket=(0.0, 0.5))
+    assert res.red_bracket == (0.25, 0.75)
     assert res.mean == pytest.approx((0.6875 + 0.4375) / 2)
 
 
@@ -203,14 +213,19 @@ def test_red_lower_bound_when_never_below_threshold():
     eps = [-1.0, -0.5, 0.0, 0.5, 0.75, 1.0]
     rate = [0.1, 0.4, 0.4, 0.4, 0.3, 0.25]
     res = relative_extrapolation_distance(eps, rate, 0.5)
-    assert res.positive == SideRED(eps50=1.0, red=1.0, lower_bound=True)
+    # Never below inside the grid: the crossing lies somewhere past the last cell.
+    assert res.positive == SideRED(eps50=1.0, red=1.0, lower_bound=True, bracket=(1.0, math.inf),
+                                   red_bracket=(1.0, math.inf))
     assert res.negative.lower_bound is False
     assert res.lower_bound is True
     d = res.to_dict()
-    assert d["positive"] == {"eps50": 1.0, "red": 1.0, "lower_bound": True}
+    # JSON has no infinity: an unbounded end is null.
+    assert d["positive"] == {"eps50": 1.0, "red": 1.0, "lower_bound": True, "bracket": [1.0, None],
+                             "red_bracket": [1.0, None]}
     assert d["lower_bound"] is True
     assert d["mean"] == pytest.approx(res.mean)
-    assert set(d) == {"s_in", "threshold", "delta", "negative", "positive", "mean", "lower_bound"}
+    assert set(d) == {"s_in", "threshold", "delta", "negative", "positive", "mean", "lower_bound", "red_bracket"}
+    assert REDResult.from_dict(json.loads(json.dumps(d))) == res
 
 
 def test_red_rate_equal_to_threshold_is_not_below():
@@ -228,7 +243,7 @@ def test_red_clamps_to_zero_when_failing_at_the_training_edge():
     rate = [0.0, 0.1, 0.9, 0.8, 0.0]
     res = relative_extrapolation_distance(eps, rate, 0.5)
     assert res.s_in == pytest.approx(0.6)
-    assert res.negative == SideRED(eps50=0.5, red=0.0, lower_bound=False)
+    assert res.negative == SideRED(eps50=0.5, red=0.0, lower_bound=False, bracket=(0.5, 0.5), red_bracket=(0.0, 0.0))
     # Positive: 0.5 (0.8) -> 1.0 (0.0), threshold 0.3 -> 0.5 + 0.5/0.8 * 0.5.
     assert res.positive.eps50 == pytest.approx(0.5 + 0.5 / 0.8 * 0.5)
 
@@ -254,7 +269,9 @@ def test_red_crossing_inside_training_range_is_clamped():
     rate = [0.9, 0.9, 0.5, 0.0]
     res = relative_extrapolation_distance(eps, rate, 0.5)
     assert res.threshold == pytest.approx(23 / 60)
-    assert res.positive == SideRED(eps50=0.5, red=0.0, lower_bound=False)
+    # Clamped to delta: it lies between delta and the cell past it.
+    assert res.positive == SideRED(eps50=0.5, red=0.0, lower_bound=False, bracket=(0.5, 0.8),
+                                   red_bracket=(0.0, pytest.approx(0.6)))
 
 
 def test_red_one_sided_grid_is_a_lower_bound_on_the_empty_side():
@@ -262,7 +279,8 @@ def test_red_one_sided_grid_is_a_lower_bound_on_the_empty_side():
     eps = [0.0, 0.5, 1.0]
     rate = [0.6, 0.6, 0.0]
     res = relative_extrapolation_distance(eps, rate, 0.5)
-    assert res.negative == SideRED(eps50=0.5, red=0.0, lower_bound=True)
+    assert res.negative == SideRED(eps50=0.5, red=0.0, lower_bound=True, bracket=(0.5, math.inf),
+                                   red_bracket=(0.0, math.inf))
     assert res.positive.eps50 == pytest.approx(0.5 + 0.3 / 0.6 * 0.5)
 
 
@@ -294,3 +312,137 @@ def test_red_result_is_frozen():
 def test_red_rejects_bad_input(eps, rate, delta, match):
     with pytest.raises(ValueError, match=match):
         relative_extrapolation_distance(eps, rate, delta)
+
+
+# ---------------------------------------------------------------- RED's uncertainty
+
+
+def _counts(rate, n):
+    return [round(r * n) for r in rate], [n] * len(rate)
+
+
+def test_red_from_counts_brackets_and_bootstraps_the_point_value():
+    eps, rate = _policy_a_curve()
+    k, n = _counts(rate, 100)
+    res = red_from_counts(eps, k, n, 0.5)
+    point = relative_extrapolation_distance(eps, rate, 0.5)
+    assert (res.negative, res.positive, res.mean) == (point.negative, point.positive, point.mean)
+    # 0.775 lies between the cells at 0.7 and 0.8: RED 40% and 60%.
+    assert res.negative.red_bracket == pytest.approx((0.4, 0.6))
+    boot = res.bootstrap
+    assert (boot.resamples, boot.seed, boot.level, boot.undefined) == (2000, 0, 0.95, 0)
+    for interval in (boot.negative, boot.positive, boot.mean):
+        assert interval.low <= 0.55 <= interval.high and not interval.open_high
+    # More episodes per cell: a narrower interval around the same value.
+    wide = red_from_counts(eps, *_counts(rate, 20), 0.5).bootstrap.mean
+    narrow = red_from_counts(eps, *_counts(rate, 2000), 0.5).bootstrap.mean
+    assert narrow.high - narrow.low < boot.mean.high - boot.mean.low < wide.high - wide.low
+    assert narrow.low <= 0.55 <= narrow.high and narrow.high - narrow.low < 0.05
+
+
+def test_red_bootstrap_is_seeded():
+    eps, rate = _policy_a_curve()
+    k, n = _counts(rate, 20)
+    assert red_bootstrap(eps, k, n, 0.5) == red_bootstrap(eps, k, n, 0.5)
+    assert red_bootstrap(eps, k, n, 0.5, seed=1) != red_bootstrap(eps, k, n, 0.5)
+    # The order of the cells does not matter either.
+    perm = np.random.default_rng(0).permutation(len(eps))
+    assert red_bootstrap(np.asarray(eps)[perm], np.asarray(k)[perm], np.asarray(n)[perm], 0.5) == \
+        red_bootstrap(eps, k, n, 0.5)
+
+
+def test_red_bootstrap_draws_what_resampling_the_episodes_would():
+    # Resampling a cell's episodes with replacement, literally, gives the same interval up to Monte Carlo error.
+    eps, rate = _policy_a_curve()
+    k, n = _counts(rate, 40)
+    rng = np.random.default_rng(123)
+    outcomes = [np.r_[np.ones(ki), np.zeros(ni - ki)] for ki, ni in zip(k, n)]
+    reds = []
+    for _ in range(2000):
+        r = [rng.choice(o, size=o.size, replace=True).mean() for o in outcomes]
+        try:
+            reds.append(relative_extrapolation_distance(eps, r, 0.5).mean)
+        except ValueError:
+            reds.append(0.0)
+    literal = np.quantile(reds, [0.025, 0.975])
+    ours = red_bootstrap(eps, k, n, 0.5).mean
+    assert (ours.low, ours.high) == pytest.approx(tuple(literal), abs=0.03)
+
+
+def test_red_bootstrap_collapses_where_no_cell_can_vary():
+    # Every cell at 0/n or n/n resamples to itself: the interval is the point.
+    res = red_from_counts([-1.0, -0.5, 0.0, 0.5, 1.0], [0, 20, 20, 20, 0], [20] * 5, 0.5)
+    assert (res.bootstrap.mean.low, res.bootstrap.mean.high) == (res.mean, res.mean)
+
+
+def test_red_bootstrap_marks_an_upper_end_the_grid_cannot_bound():
+    flat = red_from_counts([-1.0, -0.5, 0.0, 0.5, 1.0], [12] * 5, [20] * 5, 0.5)
+    assert flat.lower_bound and flat.bootstrap.mean.open_high
+    assert format_mean(flat) == "≥100% [100%, ≥100%], grid 100%–∞"
+
+
+def test_red_bootstrap_counts_resamples_without_in_distribution_success_as_zero():
+    # 1 success in 60 in-distribution episodes: about a third of the resamples have none.
+    res = red_from_counts([-1.0, -0.5, 0.0, 0.5, 1.0], [0, 0, 1, 0, 0], [20] * 5, 0.5)
+    assert 500 < res.bootstrap.undefined < 900
+    assert res.bootstrap.mean.low == 0.0
+
+
+def test_red_formats_value_interval_and_bracket():
+    eps, rate = _policy_a_curve()
+    res = red_from_counts(eps, *_counts(rate, 100), 0.5)
+    lo, hi = res.bootstrap.negative.low, res.bootstrap.negative.high
+    assert format_side(res.negative, res.bootstrap.negative) == f"55% [{100 * lo:.0f}%, {100 * hi:.0f}%], grid 40%–60%"
+    assert format_red(res).endswith("grid 40%–60% (− 55% / + 55%)")
+
+
+@pytest.mark.parametrize(("successes", "episodes", "match"), [
+    ([1, 2], [10, 10, 10], "same length"),
+    ([1, 0, 3], [10, 0, 10], "has no episodes"),
+    ([1, 12, 3], [10, 10, 10], "successes must satisfy"),
+])
+def test_red_from_counts_rejects_bad_counts(successes, episodes, match):
+    with pytest.raises(ValueError, match=match):
+        red_from_counts([-0.5, 0.0, 0.5], successes, episodes, 0.5)
+
+
+def test_red_json_round_trips_with_its_uncertainty():
+    eps, rate = _policy_a_curve()
+    res = red_from_counts(eps, *_counts(rate, 20), 0.5)
+    assert REDResult.from_dict(json.loads(json.dumps(res.to_dict()))) == res
+    with pytest.raises(ValueError, match="records no RED"):
+        REDResult.from_dict({"delta": 0.5, "error": "RED is undefined"})
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+
+
+@pytest.mark.parametrize("path", sorted(RESULTS.glob("**/red.json")), ids=lambda p: str(p.relative_to(RESULTS)))
+def test_published_red_json_loads_and_matches_its_cells(path):
+    # Files written before the brackets and the bootstrap existed still load, and agree with their own cells.
+    import csv
+
+    data = json.loads(path.read_text())
+    if "error" in data:
+        return
+    res = REDResult.from_dict(data)
+    with open(path.parent / "cells.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    again = relative_extrapolation_distance([float(r["value"]) for r in rows],
+                                            [int(r["successes"]) / int(r["episodes"]) for r in rows], res.delta)
+    assert res.mean == pytest.approx(again.mean, abs=1e-12)
+    assert (res.negative.red, res.positive.red) == pytest.approx((again.negative.red, again.positive.red), abs=1e-12)
+    assert res.lower_bound == again.lower_bound == data["lower_bound"]
+
+
+def test_a_sweeps_red_json_carries_the_brackets_and_the_bootstrap(tmp_path):
+    from icadapt.plots import Curve
+    from icadapt.sweep import RED_FILE, _write_red
+
+    eps, rate = _policy_a_curve()
+    k, n = _counts(rate, 20)
+    red = _write_red(tmp_path, Curve("a", tuple(eps), tuple(k), tuple(n), delta=0.5), 0.5)
+    data = json.loads((tmp_path / RED_FILE).read_text())
+    assert data["negative"]["red_bracket"] == pytest.approx([0.4, 0.6])
+    assert data["bootstrap"]["resamples"] == 2000 and set(data["bootstrap"]["mean"]) == {"low", "high", "open_high"}
+    assert REDResult.from_dict(data) == red == red_from_counts(eps, k, n, 0.5)

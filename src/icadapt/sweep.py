@@ -6,7 +6,8 @@ Output directory::
     cells.jsonl     one line per finished cell: counts, Wilson CI, timing, episode records
     cells.csv       the same without the episode records, for a spreadsheet
     success_curve.png/.csv  (grid sweeps)   or   schedules.png/.csv  (schedule sweeps)
-    red.json        relative extrapolation distance, when the training delta is known
+    red.json        relative extrapolation distance, when the training delta is known, with its
+                    grid brackets and bootstrap interval (`icadapt.metrics.red_from_counts`)
     videos/         mp4 rollouts of chosen cells
 
 ``cells.jsonl`` is rewritten whole after each cell, to a temporary file that is
@@ -43,7 +44,7 @@ from icadapt import __version__
 from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
 from icadapt.envs import Task, make_task
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
-from icadapt.metrics import REDResult, SuccessRate, relative_extrapolation_distance
+from icadapt.metrics import REDResult, SuccessRate, format_red, red_from_counts
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.provenance import environment, kernel_differences, record
 
@@ -573,15 +574,13 @@ def run_sweep(
     if print_results:
         print_table(cells, title)
         if red is not None:
-            print(f"RED (delta {delta:g}): {100 * red.mean:.1f}% (negative side {100 * red.negative.red:.1f}%, "
-                  f"positive side {100 * red.positive.red:.1f}%{', lower bound' if red.lower_bound else ''})")
+            print(f"RED (delta {delta:g}; mean [bootstrap 95% over episodes], grid bracket): {format_red(red)}")
     return SweepResult(spec, out, cells, plot, red, time.perf_counter() - start, skipped)
 
 
 def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
-    rates = [s / n for s, n in zip(curve.successes, curve.episodes)]
     try:
-        red = relative_extrapolation_distance(curve.eps, rates, delta)
+        red = red_from_counts(curve.eps, curve.successes, curve.episodes, delta)
     except ValueError as err:
         _write_atomic(out / RED_FILE, json.dumps({"delta": delta, "error": str(err)}, indent=2) + "\n")
         return None
