@@ -6,6 +6,8 @@ import pytest
 
 from icadapt.claims import (
     INCONCLUSIVE,
+    MET,
+    NOT_MET,
     NOT_REPRODUCED,
     REPRODUCED,
     CellCounts,
@@ -14,9 +16,10 @@ from icadapt.claims import (
     PaperNumber,
     beats,
     does_not_beat,
+    judge_target,
     red_range,
 )
-from icadapt.metrics import SuccessRate
+from icadapt.metrics import SuccessRate, red_from_counts
 
 GRID = [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]
 
@@ -101,9 +104,11 @@ def range_claim() -> ClaimBinding:
     return ClaimBinding.parse("wider-range-no-further", {"sweep": "additive", "narrow": "A", "wide": "B"}, "test")
 
 
-def test_red_range_brackets_the_point_estimate():
+def test_red_range_is_the_bootstrap_interval_around_the_point_estimate():
     point, low, high = red_range(curve(A_RATES, n=200))
     assert low <= point <= high
+    boot = red_from_counts(GRID, [round(r * 200) for r in A_RATES], [200] * len(GRID), 0.5).bootstrap
+    assert (low, high) == (boot.mean.low, boot.mean.high)  # one computation, in icadapt.metrics
     assert point == pytest.approx(0.75)  # crosses 20% halfway between 0.75 and 1.0 on both sides
     assert red_range(flat(0.0)) is None  # no in-distribution success: RED is undefined
     assert red_range(flat(0.5, delta=None)) is None
@@ -177,3 +182,13 @@ def test_claim_and_number_tables_are_checked_key_by_key():
         PaperNumber.parse({"what": "w", "sweep": "s", "policy": "p", "metric": "mean", "value": 0.4, "quote": "q"}, "p")
     with pytest.raises(ValueError, match="unknown keys \\['policyy'\\]"):
         PaperNumber.parse({"policyy": "p"}, "p")
+
+
+@pytest.mark.parametrize(("low", "high", "outcome"), [
+    (0.69, 1.13, MET),            # the interval's lower bound reaches the target
+    (0.40, 1.11, INCONCLUSIVE),   # the value does (0.80), its interval does not
+    (0.0, 0.11, NOT_MET),         # even the upper bound falls short
+    (0.55, 0.55, MET),            # at the target is meeting it
+])
+def test_a_target_is_judged_on_the_interval_not_the_value(low, high, outcome):
+    assert judge_target(low, high, 0.55) == outcome

@@ -20,8 +20,8 @@ def test_demo_smoke_writes_report_plot_and_table(tmp_path, capsys):
     assert text.startswith("# icadapt demo: metaworld/pick-place-v3")
     assert "Profile `smoke`: 4 noisy-execution demonstrations, 20 training steps" in text
     assert "- `in-context`: K=8, estimator + inverse" in text and "- `reactive`: K=0" in text
-    # The shared report's table: every cell with its Wilson interval, then RED and the in-distribution mean.
-    assert "RED (neg / pos; in-distribution mean) |" in text
+    # The shared report's table: every cell with its Wilson interval, then RED with its bootstrap interval.
+    assert "RED, mean of both sides [bootstrap 95%] |" in text
     for name in ("in-context", "reactive"):
         row = re.search(rf"^\| {name} \|(.*)\|$", text, flags=re.MULTILINE)
         assert row is not None, f"no table row for {name}"

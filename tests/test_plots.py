@@ -5,7 +5,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from icadapt.metrics import relative_extrapolation_distance, wilson_interval
+from icadapt.metrics import format_mean, red_from_counts, wilson_interval
 from icadapt.plots import Curve, _red_text, plot_schedule_bars, plot_success_curves, shared_delta
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -64,14 +64,18 @@ def test_success_curves_overlay_with_lower_bound_and_zero_success(tmp_path):
     assert len(_read_csv(tmp_path / "sub" / "fig4.csv")) == 3 * len(EPS)
 
 
-def test_red_text_marks_lower_bounds():
-    # Negative side halves at 0.5 + 0.2 / 0.4 * 0.5 = 0.75 (RED 50 %); positive never does.
-    lower = relative_extrapolation_distance([-1.0, -0.5, 0.0, 0.5, 1.0], [0.0, 0.4, 0.4, 0.4, 0.3], 0.5)
-    assert _red_text(lower) == "RED 50% / ≥100%"
+def test_red_text_gives_the_interval_and_bracket_and_marks_lower_bounds():
+    # Negative side halves at 0.5 + 0.2 / 0.4 * 0.5 = 0.75 (RED 50 %, between the cells at 0.5 and 1.0: 0-100 %);
+    # positive never does (≥100 %, past the grid's edge).
+    lower = red_from_counts([-1.0, -0.5, 0.0, 0.5, 1.0], [0, 8, 8, 8, 6], [20] * 5, 0.5)
+    mean = lower.bootstrap.mean
+    assert _red_text(lower) == (f"RED ≥75% [{100 * mean.low:.0f}%, ≥{100 * mean.high:.0f}%], grid 50%–∞"
+                                "\n− 50% / + ≥100%")
     a = _policy_a()
-    rate = np.array(a.successes) / np.array(a.episodes)
-    res = relative_extrapolation_distance(a.eps, rate, 0.5)
-    assert _red_text(res) == f"RED {100 * res.negative.red:.0f}% / {100 * res.positive.red:.0f}%"
+    res = red_from_counts(a.eps, a.successes, a.episodes, 0.5)
+    assert _red_text(res).splitlines()[1] == f"− {100 * res.negative.red:.0f}% / + {100 * res.positive.red:.0f}%"
+    # The plot's numbers are the ones the report and red.json give: the same function, the same seed.
+    assert f"RED {format_mean(res)}" == _red_text(res).splitlines()[0]
 
 
 def test_success_curves_replace_existing_atomically(tmp_path):

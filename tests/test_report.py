@@ -77,3 +77,47 @@ def test_partial_sweeps_with_different_cells_show_every_cell_run(tmp_path):
     assert [c == "—" for c in row["a"][:3]] == [False, False, True]
     assert [c == "—" for c in row["b"][:3]] == [False, True, False]
     assert row["a"][3] == row["b"][3] == "partial: 2 of 3 cells"
+
+
+def published_sweep(root, name, counts, delta=0.5, episodes=20):
+    """A grid sweep as a published directory holds it: its cells, and the red.json its sweep wrote, but not its run."""
+    import csv
+
+    from icadapt.metrics import red_from_counts, wilson_interval
+
+    grid = [-1.0, -0.5, 0.0, 0.5, 1.0]
+    out = root / name
+    out.mkdir(parents=True)
+    cells = [f"additive:x:={v:g}" for v in grid]
+    (out / "sweep.json").write_text(json.dumps({
+        "task": {"name": "metaworld/pick-place-v3"}, "policy": {"source": str(root / "gone" / name), "noise": 0.0, "seed": 0},
+        "grid": "additive:x:-1.0..1.0:5", "schedules": [], "cells": cells, "episodes": episodes, "seed": 0}))
+    with open(out / "cells.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps",
+                         "errors", "wall_time"])
+        for cell, v, k in zip(cells, grid, counts):
+            writer.writerow([cell, v, k, episodes, k / episodes, *wilson_interval(k, episodes), 10.0, 0, 1.0])
+    (out / "red.json").write_text(json.dumps({"delta": delta}))  # all the report reads of it
+    return red_from_counts(grid, counts, [episodes] * len(grid), delta) if any(counts[1:4]) else None
+
+
+def test_report_gives_red_with_its_bootstrap_interval_and_grid_bracket(tmp_path):
+    from icadapt.metrics import format_interval, format_mean, format_side
+
+    red = published_sweep(tmp_path, "adapts", [4, 16, 18, 17, 10])
+    published_sweep(tmp_path, "fails", [0, 0, 0, 0, 0])
+    text = write_report(ReportConfig(dir=tmp_path)).read_text()
+    # The training range comes from the sweep's red.json when its run is not on this machine.
+    row = next(line for line in text.splitlines() if line.startswith("| adapts | 4/20"))
+    assert row.endswith(f"| {format_interval(red.mean, red.lower_bound, red.bootstrap.mean)} |")
+    assert next(line for line in text.splitlines() if line.startswith("| fails | 0/20")).endswith("| n/a |")
+    detail = next(line for line in text.splitlines() if line.startswith("| adapts | 51/60"))
+    assert detail == (f"| adapts | 51/60 (85%) [74, 92] | {format_side(red.negative, red.bootstrap.negative)} | "
+                      f"{format_side(red.positive, red.bootstrap.positive)} | {format_mean(red)} |")
+    # Negative side: 16/20 at -0.5 to 4/20 at -1, threshold 8.5/20: the crossing lies between them, RED 0-100%.
+    assert "grid 0%–100%" in detail
+    assert "| fails | 0/60 (0%) [0, 6] | undefined | undefined | undefined |" in text
+    assert "resampled 2000 times, seed 0" in text
+    # Generated, not typed: a second run writes the same report.
+    assert write_report(ReportConfig(dir=tmp_path)).read_text() == text

@@ -16,9 +16,11 @@ Every judgement compares 95% Wilson intervals of success pooled over the cells a
 A claim that something does *not* help swaps the first two outcomes. A claim made of several
 comparisons is reproduced when all of them are, not reproduced when any of them is not.
 
-RED has no interval of its own; `red_range` bounds it by recomputing it on the cells' Wilson
-bounds (in-distribution cells at one end of their intervals, the others at the opposite end).
-Those are per-cell 95% bounds, not a joint interval, so the range is a conservative guide.
+RED's interval is the bootstrap interval over episodes that `icadapt.metrics.red_from_counts`
+computes (each cell's episodes resampled, seeded: the same interval on every run); `red_range`
+returns it. Two REDs are told apart when their intervals separate, as success rates are, and a
+target on RED (``RED >= 55%``) is met only when the interval's lower bound reaches it
+(`judge_target`), not when the interpolated value does.
 """
 
 from __future__ import annotations
@@ -31,12 +33,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from icadapt.dynamics import parse_dynamics
-from icadapt.metrics import SuccessRate, relative_extrapolation_distance, wilson_interval
+from icadapt.metrics import SuccessRate, red_from_counts
 
 MIN_EFFECT = 0.10
 """The smallest success-rate difference a claim counts as a difference (10 points)."""
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
+MET, NOT_MET = "met", "not met"
 _TOL = 1e-9  # grid values are built from float steps; |eps| = 0.5 must count as 0.5
 
 
@@ -114,37 +117,34 @@ def _in_distribution(value: float | None, delta: float) -> bool:
 
 
 def red_range(result: Evaluated) -> tuple[float, float, float] | None:
-    """RED (mean of both sides) and its range from the cells' Wilson bounds; None when RED is undefined.
+    """RED (mean of both sides) and its bootstrap 95% interval over episodes; None when RED is undefined.
 
-    The upper end is ``inf`` when even the optimistic curve stays above the threshold inside the
-    grid (RED is then only a lower bound).
+    The upper end is ``inf`` when the grid ends before the resampled curves fall to the threshold often
+    enough to bound it (`icadapt.metrics.Interval.open_high`): RED is then only known from below.
     """
     if result.delta is None:
         return None
     eps = [c.value for c in result.cells]
     if not eps or any(e is None for e in eps):
         return None
-    bounds = [wilson_interval(c.successes, c.episodes) for c in result.cells]
-    inside = [_in_distribution(c.value, result.delta) for c in result.cells]
-
-    def red(rates: list[float]) -> tuple[float, bool] | None:
-        try:
-            r = relative_extrapolation_distance(eps, rates, result.delta)
-        except ValueError:  # no in-distribution success
-            return None
-        return r.mean, r.lower_bound
-
-    point = red([c.successes / c.episodes for c in result.cells])
-    if point is None:
+    try:
+        r = red_from_counts(eps, [c.successes for c in result.cells], [c.episodes for c in result.cells],
+                            result.delta)
+    except ValueError:  # no in-distribution success (or no cell in the training range)
         return None
-    # A higher in-distribution mean raises the 50% threshold and lower rates beyond it cross it
-    # sooner, so (high inside, low outside) is the pessimistic curve and the reverse the optimistic.
-    low = red([hi if i else lo for (lo, hi), i in zip(bounds, inside)])
-    high = red([lo if i else hi for (lo, hi), i in zip(bounds, inside)])
-    ends = (0.0 if low is None else low[0], math.inf if high is None or high[1] else high[0])
-    # With almost no success inside the range the "optimistic" curve's threshold is near zero and its
-    # RED can come out below the pessimistic one's: the range is whatever the two ends and the point span.
-    return point[0], min(*ends, point[0]), max(*ends, point[0])
+    assert r.bootstrap is not None
+    mean = r.bootstrap.mean
+    return r.mean, mean.low, math.inf if mean.open_high else mean.high
+
+
+def judge_target(low: float, high: float, target: float) -> str:
+    """Whether an interval ``[low, high]`` meets the target ``>= target``: met when its lower bound
+    reaches it, not met when its upper bound falls short, inconclusive when it straddles it."""
+    if low >= target:
+        return MET
+    if high < target:
+        return NOT_MET
+    return INCONCLUSIVE
 
 
 def _percent(x: float) -> str:
@@ -285,7 +285,7 @@ def _judge_range(p: NarrowVsWide, results: Results) -> Verdict:
         outcome = INCONCLUSIVE
     evidence = "; ".join(
         f"RED {name} (delta {results[p.sweep][name].delta:g}) {_percent(pt)} [{_percent(lo)}, {_percent(hi)}]"
-        for name, (pt, lo, hi) in ranges.items())
+        for name, (pt, lo, hi) in ranges.items()) + " (bootstrap 95% intervals over episodes)"
     return Verdict(outcome, evidence)
 
 

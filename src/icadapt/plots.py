@@ -4,7 +4,9 @@
 paper's Fig. 3, and Fig. 4 when several curves overlay): 95 % Wilson bands, solid lines
 inside each curve's training range and bold dashed lines outside it, the training range
 shaded, and each curve's relative extrapolation distance (see ``icadapt.metrics``)
-written on the axes with its 50 %-of-in-distribution level dotted.
+written on the axes with its 50 %-of-in-distribution level dotted, each crossing's
+bootstrap 95 % interval drawn along that level, and the legend giving RED with its
+interval and grid bracket (`icadapt.metrics.red_from_counts`, the numbers the report has).
 ``plot_schedule_bars`` draws success under time-varying dynamics schedules as grouped
 bars with Wilson error bars.
 
@@ -33,7 +35,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from icadapt.metrics import REDResult, in_distribution_mean, relative_extrapolation_distance, wilson_interval
+from icadapt.metrics import REDResult, format_interval, format_mean, in_distribution_mean, red_from_counts, wilson_interval
 
 _DPI = 120
 # Same tolerance as metrics' in-distribution test, so the solid part of a curve is
@@ -140,15 +142,11 @@ def _publish(fig: Figure, png: Path, header: Sequence[str], rows: Sequence[Seque
     return png
 
 
-def _red_side_text(red: float, lower_bound: bool) -> str:
-    return f"{'≥' if lower_bound else ''}{100 * red:.0f}%"
-
-
 def _red_text(res: REDResult) -> str:
-    """``RED <negative side> / <positive side>``, with ``≥`` on a lower-bound side."""
-    neg = _red_side_text(res.negative.red, res.negative.lower_bound)
-    pos = _red_side_text(res.positive.red, res.positive.lower_bound)
-    return f"RED {neg} / {pos}"
+    """``RED 95% [69%, 113%], grid 75%–125%`` and, on a second line, ``− 80% / + 110%``; ``≥`` on a lower bound."""
+    neg = format_interval(res.negative.red, res.negative.lower_bound, None)
+    pos = format_interval(res.positive.red, res.positive.lower_bound, None)
+    return f"RED {format_mean(res)}\n− {neg} / + {pos}"
 
 
 def _draw_curve(ax: Axes, curve: Curve, e: np.ndarray, pct: np.ndarray, colour: Any, legend: str) -> None:
@@ -171,26 +169,35 @@ def _draw_curve(ax: Axes, curve: Curve, e: np.ndarray, pct: np.ndarray, colour: 
         ax.plot(e[last:], pct[last:], **dashed)
 
 
-def _annotate_red(ax: Axes, label: str, delta: float, e: np.ndarray, rate: np.ndarray, colour: Any) -> str:
-    """Draw the curve's 50 % level and crossings; return its RED text for the legend."""
+def _annotate_red(ax: Axes, curve: Curve, e: np.ndarray, rate: np.ndarray, colour: Any) -> str:
+    """Draw the curve's 50 % level, crossings and their intervals; return its RED text for the legend."""
+    assert curve.delta is not None
     try:
-        s_in = in_distribution_mean(e, rate, delta)
+        s_in = in_distribution_mean(e, rate, curve.delta)
     except ValueError as err:
-        raise ValueError(f"Curve {label!r}: {err}") from None
+        raise ValueError(f"Curve {curve.label!r}: {err}") from None
     if s_in == 0.0:
         # A policy that fails everywhere in distribution is a legitimate result to plot.
         return "RED n/a (0% in distribution)"
-    res = relative_extrapolation_distance(e, rate, delta)
-    ax.axhline(100 * res.threshold, color=colour, linestyle=":", linewidth=1.0)
-    for side, sign in ((res.negative, -1.0), (res.positive, 1.0)):
+    res = red_from_counts(curve.eps, curve.successes, curve.episodes, curve.delta)
+    assert res.bootstrap is not None
+    y = 100 * res.threshold
+    ax.axhline(y, color=colour, linestyle=":", linewidth=1.0)
+    for side, interval, sign in ((res.negative, res.bootstrap.negative, -1.0),
+                                 (res.positive, res.bootstrap.positive, 1.0)):
+        # The interval of the crossing, eps50 = delta (1 + RED), drawn along the threshold inside the grid.
+        ends = [sign * curve.delta * (1.0 + x) for x in (interval.low, interval.high)]
+        lo, hi = max(min(ends), e.min()), min(max(ends), e.max())
+        if lo < hi:
+            ax.plot([lo, hi], [y, y], color=colour, linewidth=4, alpha=0.35, solid_capstyle="butt")
         # A crossing beyond the grid (a range wider than the grid, 0% RED) has no point on the plot.
         if side.lower_bound or not e.min() <= sign * side.eps50 <= e.max():
             continue
         # The paper writes each side's RED beside the point where success halves; outward
         # and above the marker is where a falling curve leaves room.
-        ax.plot([sign * side.eps50], [100 * res.threshold], marker="x", color=colour, markersize=7, mew=2)
+        ax.plot([sign * side.eps50], [y], marker="x", color=colour, markersize=7, mew=2)
         ax.annotate(
-            _red_side_text(side.red, False), (sign * side.eps50, 100 * res.threshold),
+            format_interval(side.red, False, None), (sign * side.eps50, y),
             xytext=(5 * sign, 4), textcoords="offset points", ha="left" if sign > 0 else "right",
             color=colour, fontsize=8, fontweight="bold",
         )
@@ -254,7 +261,7 @@ def plot_success_curves(
         ax.fill_between(e, 100 * bounds[:, 0], 100 * bounds[:, 1], color=colour, alpha=0.2, linewidth=0)
         legend = curve.label
         if curve.delta is not None:
-            legend += "\n" + _annotate_red(ax, curve.label, curve.delta, e, rate, colour)
+            legend += "\n" + _annotate_red(ax, curve, e, rate, colour)
         _draw_curve(ax, curve, e, 100 * rate, colour, legend)
 
     curve_handles, _ = ax.get_legend_handles_labels()
@@ -264,6 +271,7 @@ def plot_success_curves(
             Line2D([], [], color="0.35", linestyle="-", linewidth=1.5, label="in distribution"),
             Line2D([], [], color="0.35", linestyle="--", linewidth=2.6, label="out of distribution"),
             Line2D([], [], color="0.35", linestyle=":", linewidth=1.0, label="50% of in-dist. success"),
+            Line2D([], [], color="0.35", linewidth=4, alpha=0.35, label="where it is crossed:\nbootstrap 95%"),
         ]
     ax.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.set_ylim(-3, 103)

@@ -3,9 +3,15 @@
 Every subdirectory holding a ``sweep.json`` (written by ``icadapt eval``) is one
 policy; a ``probe/probe.json`` inside it (written by ``icadapt probe``) adds its
 self-delusion read-out. The report has the overlaid success curves, one table
-with every cell's success, episode count and Wilson 95% interval, RED (with the
-in-distribution mean it is relative to) where a training range is known, the
-probe's R² values, and each sweep's commit.
+with every cell's success, episode count and Wilson 95% interval, RED where a
+training range is known (a table per grid: each side's interpolated value, its
+bootstrap 95% interval over episodes and the grid bracket it lies in, and the
+in-distribution success it is relative to; `icadapt.metrics.red_from_counts`),
+the probe's R² values, and each sweep's commit.
+
+A sweep's training range is read from its run; where the run is not on this machine
+(a published directory keeps no checkpoints), from the ``red.json`` the sweep wrote
+with it.
 
 A reproduction directory (``icadapt reproduce``: DIR holds a ``reproduce.json``)
 gets the recipe's report instead: its description, command and wall time, one
@@ -26,12 +32,21 @@ from typing import Any
 
 from icadapt.claims import INCONCLUSIVE, CellCounts, Evaluated, Results
 from icadapt.evaluate import PolicySpec
-from icadapt.metrics import relative_extrapolation_distance
+from icadapt.metrics import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    REDResult,
+    format_interval,
+    format_mean,
+    format_side,
+    red_from_counts,
+    wilson_interval,
+)
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
 from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
-from icadapt.sweep import sweep_cells, training_delta
+from icadapt.sweep import RED_FILE, sweep_cells, training_delta
 
 
 @dataclass(frozen=True)
@@ -60,7 +75,12 @@ def _load(sub: Path) -> _Sweep:
     probe_file = sub / "probe" / "probe.json"
     probe = json.loads(probe_file.read_text()) if probe_file.exists() else None
     policy = PolicySpec.from_dict(description["policy"])
-    delta = training_delta(policy) if not policy.is_expert and Path(policy.source).exists() else None
+    delta = None
+    if not policy.is_expert:
+        if Path(policy.source).exists():
+            delta = training_delta(policy)
+        elif (sub / RED_FILE).exists():  # the run is elsewhere: the range the sweep measured RED against
+            delta = json.loads((sub / RED_FILE).read_text()).get("delta")
     return _Sweep(sub.name, description, rows, probe, delta)
 
 
@@ -90,6 +110,48 @@ def _curve_plot(sweeps: Sequence[_Sweep], png: Path, title: str, root: Path,
     return [f"![success curves]({plot.relative_to(root).as_posix()})", ""]
 
 
+def _red(s: _Sweep) -> REDResult | None:
+    """RED of a grid sweep with its uncertainty; None when undefined (no in-distribution success)."""
+    try:
+        return red_from_counts([float(x["value"]) for x in s.rows], [int(x["successes"]) for x in s.rows],
+                               [int(x["episodes"]) for x in s.rows], s.delta)
+    except ValueError:
+        return None
+
+
+def _in_distribution(s: _Sweep) -> str:
+    """Success pooled over the cells RED's in-distribution mean averages (equal episodes per cell: the same)."""
+    inside = [x for x in s.rows if abs(float(x["value"])) <= s.delta + 1e-9]
+    k, n = sum(int(x["successes"]) for x in inside), sum(int(x["episodes"]) for x in inside)
+    if n == 0:
+        return "no cell"
+    lo, hi = wilson_interval(k, n)
+    return f"{k}/{n} ({100 * k / n:.0f}%) [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _red_table(reds: dict[str, REDResult | None], sweeps: Sequence[_Sweep], level: str) -> list[str]:
+    if not reds:
+        return []
+    how = (f"Each side's RED is the interpolated value [bootstrap 95% interval over episodes: each cell's episodes "
+           f"resampled {BOOTSTRAP_RESAMPLES} times, seed {BOOTSTRAP_SEED}], then its grid bracket: the RED at the "
+           "two grid cells the crossing lies between. ≥ marks a lower bound: the curve stays above half its "
+           "in-distribution success to the grid's edge. A target on RED is met when the interval's lower "
+           "bound reaches it (`icadapt.metrics`).")
+    lines = [f"{level}# RED (relative extrapolation distance)", "", how, "",
+             "| policy | in distribution | negative side | positive side | mean of both sides |",
+             "| --- | --- | --- | --- | --- |"]
+    for s in sweeps:
+        if s.name not in reds:
+            continue
+        r = reds[s.name]
+        if r is None or r.bootstrap is None:
+            lines.append(f"| {s.name} | {_in_distribution(s)} | undefined | undefined | undefined |")
+            continue
+        lines.append(f"| {s.name} | {_in_distribution(s)} | {format_side(r.negative, r.bootstrap.negative)} | "
+                     f"{format_side(r.positive, r.bootstrap.positive)} | {format_mean(r)} |")
+    return lines + [""]
+
+
 def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
     lines: list[str] = []
     for kind in ("grid", "schedules"):
@@ -100,26 +162,24 @@ def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
         values = {r["cell"]: r["value"] for s in group for r in s.rows}
         cells = [c for c in dict.fromkeys(c for s in group for c in s.description["cells"]) if c in values]
         header = "eps = " + ", ".join(f"{float(values[c]):+g}" for c in cells) if kind == "grid" else ""
+        # RED over the cells of a sweep still running would mislead: its first cells may miss the training range.
+        reds = {s.name: _red(s) for s in group if kind == "grid" and _complete(s) and s.delta is not None}
+        red_column = "RED, mean of both sides [bootstrap 95%]" if kind == "grid" else "RED (neg / pos; in-distribution mean)"
         lines += [f"{level} {'Fixed dynamics' if kind == 'grid' else 'Schedules'}" + (f" ({header})" if header else ""), "",
-                  "| policy | " + " | ".join(cells) + " | RED (neg / pos; in-distribution mean) |",
+                  "| policy | " + " | ".join(cells) + f" | {red_column} |",
                   "| --- |" + " --- |" * (len(cells) + 1)]
         for s in group:
             by_cell = {r["cell"]: r for r in s.rows}
             red = ""
-            if not _complete(s):  # RED over the cells run so far would mislead
+            if not _complete(s):
                 red = f"partial: {len(s.rows)} of {len(s.description['cells'])} cells"
-            elif kind == "grid" and s.delta is not None:
-                try:
-                    r = relative_extrapolation_distance([float(x["value"]) for x in s.rows],
-                                                        [int(x["successes"]) / int(x["episodes"]) for x in s.rows],
-                                                        s.delta)
-                    red = " / ".join(f"{'≥' if side.lower_bound else ''}{100 * side.red:.0f}%"
-                                     for side in (r.negative, r.positive)) + f" ({100 * r.s_in:.0f}%)"
-                except ValueError:  # no in-distribution success: RED is undefined
-                    red = "n/a"
+            elif s.name in reds:
+                r = reds[s.name]
+                red = "n/a" if r is None else format_interval(r.mean, r.lower_bound, r.bootstrap and r.bootstrap.mean)
             lines.append(f"| {s.name} | " + " | ".join(_cell(by_cell[c]) if c in by_cell else "—" for c in cells)
                          + f" | {red} |")
         lines.append("")
+        lines += _red_table(reds, group, level)
     return lines
 
 
