@@ -23,3 +23,23 @@ def test_an_unknown_flag_exits_2_naming_it(capsys):
     with pytest.raises(SystemExit) as done:
         main(["report", "results", "--no-such-flag"])
     assert done.value.code == 2 and "--no-such-flag" in capsys.readouterr().err
+
+
+def test_an_error_icadapt_raises_on_purpose_is_one_line_and_a_bug_is_a_traceback(monkeypatch, capsys):
+    import icadapt.report
+    from icadapt.errors import InputError
+
+    def refuse(cfg):
+        raise InputError("results/sweep.json: key 'policy' must be a JSON dict")
+
+    monkeypatch.setattr(icadapt.report, "write_report", refuse)
+    assert main(["report", "results"]) == 2
+    assert capsys.readouterr().err == "icadapt report: error: results/sweep.json: key 'policy' must be a JSON dict\n"
+
+    def bug(cfg):
+        return {}["missing"]
+
+    monkeypatch.setattr(icadapt.report, "write_report", bug)
+    assert main(["report", "results"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "KeyError: 'missing'" in err and "this is a bug in icadapt" in err

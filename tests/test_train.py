@@ -26,6 +26,7 @@ from icadapt.checkpoint import (
 from icadapt.data.episodes import Episode, EpisodeWriter
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
+from icadapt.errors import InputError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.provenance import environment, git_commit
@@ -160,6 +161,30 @@ def test_refuses_runs_it_cannot_continue(data, tmp_path):
         train(config(data, run, steps=20, lr=1e-2, resume=True))
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         train(config(data, tmp_path / "empty", resume=True))
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_over_and_a_torn_log_line_is_dropped(data, tmp_path):
+    reference = train(config(data, tmp_path / "reference", steps=20))
+    run = train(config(data, tmp_path / "run", steps=10))
+    with open(run / "log.jsonl", "a") as f:
+        f.write('{"step": 12, "lo')  # killed while logging step 12
+    with pytest.warns(UserWarning, match=r"log.jsonl, line 3: dropped a torn last line"):
+        train(config(data, run, steps=20, resume=True))
+    assert [r["step"] for r in log(run)] == [r["step"] for r in log(reference)]
+    with pytest.raises(InputError, match=r"--steps 5 is below the step of .*step_00000020 \(20\)"):
+        train(config(data, run, steps=5, resume=True))
+
+    fresh = tmp_path / "killed"
+    fresh.mkdir()
+    (fresh / "config.json").write_text((reference / "config.json").read_text())  # as written before step 1
+    (fresh / "checkpoints").mkdir()
+    (fresh / "checkpoints" / ".tmp_step_00000010_dead").mkdir()  # a checkpoint the kill interrupted
+    with pytest.warns(UserWarning, match="stopped before its first checkpoint; starting it over"):
+        train(config(data, fresh, steps=20))
+    assert sorted(p.name for p in (fresh / "checkpoints").iterdir()) == ["latest", "step_00000010", "step_00000020"]
+    for (name, x), (_, y) in zip(load_policy(fresh).state_dict().items(), load_policy(reference).state_dict().items(),
+                                 strict=True):
+        assert torch.equal(x, y), name
 
 
 @pytest.fixture()
