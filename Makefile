@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.icadapt-installed
-EXTRAS ?= test,ray,libero
+EXTRAS ?= test,ray,libero,lerobot
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 

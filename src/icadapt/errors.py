@@ -39,3 +39,7 @@ class MissingKeyError(IcadaptError, KeyError):
 
 class StateError(IcadaptError, RuntimeError):
     """A run or file in a state the command cannot go on from (e.g. an expert that never succeeds)."""
+
+
+class MissingPackageError(IcadaptError, ImportError):
+    """An optional package a command needs is not installed; the message names the extra that provides it."""

@@ -20,7 +20,8 @@ The writer builds the file under a temporary name beside the target and
 renames it only once it is complete, so a collection that dies part-way never
 leaves a file under the final name. The reader validates everything it returns
 and reports each problem as an ``EpisodeFileError`` naming file, demo and key.
-Files written by LIBERO's own scripts (no ``format_version``) read too.
+Files written by LIBERO's own scripts (no ``format_version``) read too, and so
+does a LeRobotDataset v3.0 directory (`icadapt.data.lerobot`).
 """
 
 from __future__ import annotations
@@ -621,11 +622,19 @@ def read_episodes(path: str | Path, obs_keys: Sequence[str] | None = None) -> Ep
 
     ``obs_keys`` restricts which observation keys are loaded (all when None);
     a requested key missing from a demo is an error. Demos come back in
-    numeric order (demo_10 after demo_9).
+    numeric order (demo_10 after demo_9). A directory with a ``meta/info.json``
+    is read as a LeRobotDataset v3.0 (`icadapt.data.lerobot.read_lerobot`).
     """
     path = Path(path)
     if isinstance(obs_keys, str):
         raise TypeError(f"obs_keys must be a sequence of keys, not the string {obs_keys!r}")
+    if path.is_dir():
+        from icadapt.data.lerobot import is_lerobot_dataset, read_lerobot
+
+        if is_lerobot_dataset(path):
+            return read_lerobot(path, obs_keys)
+        raise EpisodeFileError(f"{path}: is a directory without meta/info.json, neither an HDF5 episode file nor "
+                               "a LeRobot dataset")
     if not path.is_file():
         raise MissingError(f"episode file {path} does not exist")
     try:
