@@ -102,6 +102,12 @@ def _import_libero(cfg: Any) -> None:
     print(run_import(cfg))
 
 
+def _export_lerobot(cfg: Any) -> None:
+    from icadapt.data.lerobot import run_export
+
+    print(run_export(cfg))
+
+
 def _reproduce(cfg: Any) -> None:
     from icadapt.reproduce import run_reproduce
 
@@ -117,6 +123,7 @@ def _report(cfg: Any) -> None:
 def _commands() -> dict[str, Command]:
     from icadapt.data.collect import CollectConfig
     from icadapt.data.libero_import import ImportConfig
+    from icadapt.data.lerobot import ExportConfig
     from icadapt.demo import DemoConfig
     from icadapt.probe import ProbeConfig
     from icadapt.report import ReportConfig
@@ -130,6 +137,8 @@ def _commands() -> dict[str, Command]:
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
         "demo": (DemoConfig, _demo, "collect, train an in-context and a reactive policy, sweep both, write a report"),
         "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
+        "export-lerobot": (ExportConfig, _export_lerobot, "write an episode file as a LeRobotDataset v3.0 directory "
+                           "(parquet frames, PNG images), which train --data also reads"),
         "reproduce": (ReproduceConfig, _reproduce, "run one of the paper's studies (a recipe in configs/) end to end: "
                       "collect, train, sweep, report; reruns resume"),
         "report": (ReportConfig, _report, "one markdown report (plot, tables with CIs, RED, probes) over a directory of sweeps"),

@@ -79,7 +79,8 @@ class TrainConfig:
     (K = 0, or past actions or observations dropped) the history is encoded as the paper does.
     """
 
-    data: str = _help("", "episode file (HDF5) with the demonstrations")
+    data: str = _help("", "the demonstrations: an episode file (HDF5), or a LeRobotDataset v3.0 directory "
+                      "(icadapt export-lerobot)")
     out: str = _help("runs/policy", "run directory: config.json, log.jsonl, checkpoints/")
     preset: str = _help("cpu", f"policy shape preset, one of {sorted(PRESETS)}")
     history: int = _help(8, "K: the context holds K+1 observations and K commanded actions (0 = reactive)")
@@ -130,7 +131,7 @@ class TrainConfig:
             if not ok:
                 raise InputError(f"TrainConfig.{name} must be {expected}, got {getattr(self, name)!r}")
 
-        need(bool(self.data), "data", "the path of an episode file")
+        need(bool(self.data), "data", "the path of an episode file or LeRobot dataset")
         need(bool(self.out), "out", "a directory path")
         need(self.preset in PRESETS, "preset", f"one of {sorted(PRESETS)}")
         need(self.history >= 0, "history", ">= 0")
