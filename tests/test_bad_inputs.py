@@ -100,6 +100,13 @@ def set_attr(rel: str, key: str, value: object) -> Callable[[Path], None]:
     return damage
 
 
+def exported(rel: str) -> Callable[[Path], None]:
+    """The demonstrations exported as a LeRobot dataset at ``rel``."""
+    def damage(ws: Path) -> None:
+        assert main(["export-lerobot", str(ws / "demos.hdf5"), "--out", str(ws / rel)]) == 0
+    return damage
+
+
 def both(*damages: Callable[[Path], None]) -> Callable[[Path], None]:
     def damage(ws: Path) -> None:
         for d in damages:
@@ -171,6 +178,14 @@ CASES = [
     Case("train-data-no-episodes", train(data=f"{W}/empty.hdf5"), "empty.hdf5",
          lambda ws: h5py.File(ws / "empty.hdf5", "w").close()),
     Case("train-data-wrong-key", train(data=DEMOS), "demos.hdf5", lambda ws: _rename_actions(ws / "demos.hdf5")),
+    Case("train-data-lerobot-old", train(data=f"{W}/lr"), "codebase_version", both(
+        exported("lr"), edit_json("lr/meta/info.json", lambda i: {**i, "codebase_version": "v2.1"}))),
+    Case("train-data-lerobot-truncated", train(data=f"{W}/lr"), "file-000.parquet",
+         both(exported("lr"), truncate("lr/data/chunk-000/file-000.parquet"))),
+    Case("train-data-lerobot-no-frames", train(data=f"{W}/lr"), "file-000.parquet",
+         both(exported("lr"), remove("lr/data/chunk-000/file-000.parquet"))),
+    Case("train-data-lerobot-info-list", train(data=f"{W}/lr"), "info.json",
+         both(exported("lr"), write("lr/meta/info.json", "[]"))),
     # train: the run directory
     Case("train-out-holds-a-run", train(out=RUN), "--resume"),
     Case("train-resume-nothing", train("--resume", out=f"{W}/empty"), "nothing to resume"),
@@ -272,6 +287,15 @@ CASES = [
          write("sweeps/reproduce.json", "{")),
     Case("reproduce-manifest-recipe-list", reproduce(out=f"{W}/sweeps"), "recipe",
          write("sweeps/reproduce.json", json.dumps({"recipe": [], "stages": {}, "invocations": []}))),
+    # export-lerobot
+    Case("export-missing", ("export-lerobot", f"{W}/absent.hdf5", "--out", f"{W}/lr"), "absent.hdf5"),
+    Case("export-not-hdf5", ("export-lerobot", f"{W}/junk.hdf5", "--out", f"{W}/lr"), "junk.hdf5",
+         write("junk.hdf5", "junk")),
+    Case("export-fps", ("export-lerobot", DEMOS, "--out", f"{W}/lr", "--fps", "-5"), "--fps"),
+    Case("export-out-exists", ("export-lerobot", DEMOS, "--out", f"{W}/lr"), "--overwrite", exported("lr")),
+    Case("export-out-not-a-dataset", ("export-lerobot", DEMOS, "--out", RUN, "--overwrite"), "not a LeRobot dataset"),
+    Case("export-out-a-file", ("export-lerobot", DEMOS, "--out", DEMOS), "demos.hdf5"),
+    Case("export-out-unwritable", ("export-lerobot", DEMOS, "--out", "/proc/icadapt-lerobot"), "/proc"),
     # demo and import-libero
     Case("demo-profile", ("demo", "--profile", "huge", "--out", f"{W}/demo"), "--profile"),
     Case("import-missing", ("import-libero", f"{W}/absent.hdf5", "--out", f"{W}/x.hdf5"), "absent.hdf5"),
