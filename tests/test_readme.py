@@ -49,6 +49,7 @@ TINY: dict[str, dict[str, str | Callable[[str], str]]] = {
     "eval": {"--episodes": "2", "--workers": "0", "--sweep": three_cells},
     "probe": {"--episodes": "1", "--grid": "additive:x:-0.5..0.5:2", "--windows": "4", "--steps": "3"},
     "import-libero": {"--image-size": "32"},  # still re-rendered, with both cameras, at a quarter of the width
+    "export-lerobot": {},  # as fast as the tiny collection it exports
     "reproduce": {"--profile": "smoke", "--workers": "0"},  # the recipe's own budget of seconds
     "report": {},
 }
@@ -118,6 +119,8 @@ def test_readme_example_runs(argv: list[str], workdir: Path, monkeypatch: pytest
     if task.startswith("libero/"):
         configure_libero()  # before libero.libero is imported: the original package would prompt for paths
         pytest.importorskip("libero.libero", reason="LIBERO is not installed (the `libero` extra provides it)")
+    if command == "export-lerobot" or not (flag_value(argv, "--data") or ".hdf5").endswith(".hdf5"):
+        pytest.importorskip("pyarrow", reason="LeRobot datasets need the `lerobot` extra (pyarrow)")
     monkeypatch.chdir(workdir)
     if command == "import-libero":
         # The official file is not on this machine: a stand-in goes where the README names it (the positional).
