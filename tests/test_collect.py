@@ -58,7 +58,7 @@ def test_cli_collect_and_its_errors(tmp_path, capsys):
     assert main(["collect", "--task", "metaworld/nope-v3", "--episodes", "2", "--out", str(tmp_path / "x.hdf5")]) == 2
     assert "unknown Meta-World task 'nope-v3'" in capsys.readouterr().err
     assert main(["collect", "--task", "metaworld/reach-v3", "--episodes", "0", "--out", str(tmp_path / "y.hdf5")]) == 2
-    assert "--episodes must be positive" in capsys.readouterr().err
+    assert "--episodes must be in 1..100000" in capsys.readouterr().err
     assert main(["collect", "--task", "metaworld/reach-v3", "--out", "/proc/nope/z.hdf5"]) == 2
     assert "/proc/nope" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:

@@ -154,11 +154,9 @@ class MetaWorldTask(Task):
         super().__post_init__()
         if self.image_size < 8:
             raise InputError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
-        from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # here, not at import: listing tasks stays cheap
-
-        if self.env_name not in ALL_V3_ENVIRONMENTS:
-            raise InputError(f"task {self.name!r}: Meta-World has no environment {self.env_name!r}; "
-                             f"known: {', '.join(sorted(ALL_V3_ENVIRONMENTS))}")
+        classes = _env_classes()  # imports Meta-World here, not at import: listing tasks stays cheap
+        if self.env_name not in classes:
+            raise InputError(f"unknown Meta-World task {self.env_name!r}; known: {', '.join(sorted(classes))}")
 
     @property
     def env_name(self) -> str:
