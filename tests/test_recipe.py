@@ -1,13 +1,14 @@
-"""Recipes: every file in configs/ resolves for both simulators at every profile; bad ones are named."""
+"""Recipes: every shipped recipe (icadapt/recipes/) resolves for both simulators at every profile; bad ones are named."""
 
 import re
 from pathlib import Path
 
 import pytest
 
+import icadapt
 from icadapt.cli import main
 from icadapt.policy.config import PolicyConfig
-from icadapt.recipe import RecipeError, available_recipes, load_recipe
+from icadapt.recipe import RecipeError, available_recipes, find_recipe, load_recipe
 from icadapt.train import TrainConfig
 
 TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")
@@ -16,6 +17,12 @@ RECIPES = ("fig3", "fig4", "fig5", "fig6", "timevarying")
 
 def test_the_five_recipes_are_shipped():
     assert set(available_recipes()) == set(RECIPES)
+
+
+def test_a_recipe_name_is_read_from_the_package_wherever_the_command_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert Path(str(find_recipe("fig3"))) == Path(icadapt.__file__).parent / "recipes" / "fig3.toml"
+    assert load_recipe("fig3").name == "fig3"
 
 
 @pytest.mark.parametrize("name", RECIPES)

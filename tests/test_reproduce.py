@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from icadapt.recipe import available_recipes
+from icadapt.recipe import available_recipes, find_recipe
 from icadapt.report import ReportConfig, write_report
 from icadapt.reproduce import ReproduceConfig, _first_difference, run_reproduce
 
@@ -132,7 +132,7 @@ def test_an_interrupted_run_redoes_only_what_is_missing(runs, capsys):
 def test_a_recipe_edit_that_changes_no_config_or_adds_a_policy_resumes_a_copied_directory(runs, tmp_path, capsys):
     out = tmp_path / "copy"
     shutil.copytree(runs["fig3"][0], out)
-    text = Path("configs/fig3.toml").read_text()
+    text = find_recipe("fig3").read_text()
     recipe = tmp_path / "fig3.toml"
     # The reactive policy spelled as a variant of A, and a new description: the same configs run.
     reactive = 'name = "reactive"  # history 0 under the same randomization: what adaptation has to beat\nhistory = 0\n'

@@ -1,4 +1,5 @@
-"""Experiment recipes: the paper's studies as TOML files in ``configs/`` (see docs/reproduce.md).
+"""Experiment recipes: the paper's studies as TOML files shipped in the package, ``icadapt/recipes/``
+(see docs/reproduce.md).
 
 A recipe says what to collect (``[collect]``, CollectConfig fields), which policies to train
 (``[[policies]]``: a name, TrainConfig fields over the shared ``[train]`` table, and PolicyConfig
@@ -27,6 +28,8 @@ import types
 import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from importlib.resources import files
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +42,8 @@ from icadapt.policy.config import PRESETS, PolicyConfig
 from icadapt.sweep import SweepSpec
 from icadapt.train import TrainConfig, resolve_policy_config
 
-RECIPE_DIR = Path(__file__).resolve().parents[2] / "configs"
+# Package data, read through importlib.resources: an installed icadapt finds them wherever it is installed.
+RECIPE_DIR: Traversable = files("icadapt") / "recipes"
 MANIFEST_FILE = "reproduce.json"
 DEMOS_FILE = "demos.hdf5"
 RUNS_DIR = "runs"
@@ -231,11 +235,12 @@ def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any
 
 
 def available_recipes() -> list[str]:
-    return sorted(p.stem for p in RECIPE_DIR.glob("*.toml"))
+    """The names of the recipes icadapt ships (``fig3``, ...)."""
+    return sorted(Path(p.name).stem for p in RECIPE_DIR.iterdir() if p.name.endswith(".toml"))
 
 
-def find_recipe(recipe: str | Path) -> Path:
-    """A recipe file: ``recipe`` itself when it is a file, else ``configs/<recipe>.toml``."""
+def find_recipe(recipe: str | Path) -> Path | Traversable:
+    """A recipe file: ``recipe`` itself when it is a file, else the shipped ``icadapt/recipes/<recipe>.toml``."""
     path = Path(recipe)
     if path.is_file():
         return path
@@ -253,7 +258,7 @@ def load_recipe(recipe: str | Path) -> Recipe:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise RecipeError(f"{path}: not valid TOML ({err})") from None
-    return Recipe.from_dict(data, name=path.stem, source=str(path))
+    return Recipe.from_dict(data, name=Path(path.name).stem, source=str(path))
 
 
 # --- parsing ---------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """``icadapt reproduce RECIPE --task TASK --profile PROFILE --out DIR``: one of the paper's studies, end to end.
 
-A recipe (``configs/<name>.toml``, `icadapt.recipe`) resolved for the task and profile runs in stages,
+A recipe (``icadapt/recipes/<name>.toml``, `icadapt.recipe`) resolved for the task and profile runs in stages,
 each cached in DIR so that a rerun, or a run after an interruption, picks up where it stopped:
 
 1. collect   ``DIR/demos.hdf5``           skipped when present: the episode writer renames a complete
@@ -44,9 +44,9 @@ from icadapt.train import train_or_reuse
 
 @dataclass(frozen=True)
 class ReproduceConfig:
-    """``icadapt reproduce``: a recipe of configs/ (or a TOML file) for one task at one profile."""
+    """``icadapt reproduce``: a shipped recipe (or a TOML file) for one task at one profile."""
 
-    recipe: str = field(metadata={"help": "recipe name in configs/ (fig3, fig4, fig5, fig6, timevarying) "
+    recipe: str = field(metadata={"help": "shipped recipe name (fig3, fig4, fig5, fig6, timevarying) "
                                           "or a TOML file", "positional": True})
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3 or libero/libero_90/60"})
     out: Path = field(metadata={"help": "output directory; rerunning into it resumes where it stopped"})
