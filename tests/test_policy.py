@@ -22,7 +22,7 @@ def reach_episodes(n: int, seed: int, T: int = 20, sigma: float = 0.1) -> list[E
 
     Executed with injected noise (sigma) and labelled with the clean expert action, so that a
     window's theta shows only in (commanded action, observed displacement), not in
-    (commanded action, expert action of the previous observation) (DESIGN.md, self-delusion).
+    (commanded action, expert action of the previous observation) (docs/self-delusion.md).
     """
     rng = np.random.default_rng(seed)
     out = []

@@ -1,6 +1,6 @@
 """LIBERO tasks (``libero/<suite>/<index>``) with dict observations and a scripted expert.
 
-Facts this module rests on (measured, see DESIGN.md): OSC_POSE control at
+Facts this module rests on (measured): OSC_POSE control at
 20 Hz, 7-d actions in [-1, 1] (dims 0..2 move the hand 5 cm per unit, 3..5
 turn it 0.5 rad per unit, dim 6 is the gripper, -1 open / +1 closed); each
 task ships 50 fixed initial states; objects need about 10 no-op steps to

@@ -1,6 +1,6 @@
 """Meta-World MT1 tasks (``metaworld/<env-name>``) with dict observations and scripted experts.
 
-Facts this module rests on (measured, see DESIGN.md): actions are 4-d in
+Facts this module rests on (measured): actions are 4-d in
 [-1, 1] (xyz at 1 cm per unit, then the gripper); the raw observation is 39-d:
 [0:18] the current frame, [18:36] the previous frame, [36:39] the goal. The
 previous frame is dropped from ``state``: it would leak history into a policy

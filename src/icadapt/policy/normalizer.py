@@ -3,8 +3,9 @@
 The map sends the fitted range [min, max] of each dimension to [-1, 1] and is
 affine everywhere else: a value outside the fitted range maps outside [-1, 1]
 and comes back exactly. Nothing here clamps, because clamping would cap the
-commands the policy can give under dynamics it has not seen (DESIGN.md,
-"Clipping"). Fit it on the commanded actions under the *training* dynamics,
+commands the policy can give under dynamics it has not seen
+(docs/architecture.md, "Where icadapt departs from Diffusion Policy's
+transformer"). Fit it on the commanded actions under the *training* dynamics,
 not on the demonstration's own actions. (The samplers bound their intermediate
 estimates at five half-ranges from the centre, ``policy.X0_CLIP``, far beyond
 any command the dynamics could need.)
