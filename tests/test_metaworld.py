@@ -1,5 +1,7 @@
 """Meta-World tasks, the dynamics wrapper and the scripted expert, on the real simulator."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -115,3 +117,23 @@ def test_expert_solves_pick_place_and_collapses_under_a_bias():
     assert sum(nominal) >= 19, f"expert solved only {sum(nominal)}/20 nominal episodes"
     biased = run_expert(task, "additive:x:=0.3", range(10))
     assert sum(biased) <= 1, f"a reactive expert should fail under x bias 0.3, solved {sum(biased)}/10"
+
+
+def test_the_expert_silences_meta_worlds_gain_warning_and_only_that():
+    task = make_task("metaworld/pick-place-v3")
+    env, expert = task.make_env(), task.make_expert()
+    obs, _ = env.reset(seed=0)
+    own = []  # what Meta-World's own policy warns on the same observations (from step 31 on for this seed)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(40):
+            expert._policy.get_action(obs["privileged"])
+            own += [str(w.message) for w in caught]
+            caught.clear()
+            action = expert.select_action({k: v[None] for k, v in obs.items()})[0]
+            assert caught == []
+            obs, *_ = env.step(action)
+        assert own and set(own) == {"Constant(s) may be too high. Environments clip response to [-1, 1]"}
+        warnings.warn("another warning", UserWarning)  # the filters in force before are back
+        assert [str(w.message) for w in caught] == ["another warning"]
+    env.close()

@@ -9,6 +9,7 @@ that is meant to be reactive.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -134,7 +135,11 @@ class MetaWorldExpert(ScriptedExpert):
 
     def clean_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         raw = np.asarray(obs["privileged"])
-        return np.stack([np.clip(self._policy.get_action(r), -1.0, 1.0) for r in raw])
+        with warnings.catch_warnings():
+            # Its proportional gains exceed the action box far from a target, and it warns so on every call;
+            # the action is clipped to [-1, 1] here, as the environment would, so there is nothing to act on.
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+            return np.stack([np.clip(self._policy.get_action(r), -1.0, 1.0) for r in raw])
 
 
 @dataclass(frozen=True)
