@@ -21,13 +21,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.errors import InputError
 from icadapt.evaluate import PolicySpec, record_videos
+from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
 from icadapt.policy import PolicyConfig
@@ -116,7 +116,7 @@ def _train_side_by_side(runs: dict[str, tuple[TrainConfig, PolicyConfig]], progr
     # A Pool, not a ProcessPoolExecutor: leaving its block terminates the workers still training.
     with multiprocessing.get_context("spawn").Pool(len(runs)) as pool:
         pending = {name: pool.apply_async(_train_one, (c, p, threads)) for name, (c, p) in runs.items()}
-        with tqdm(total=sum(c.steps for c, _ in runs.values()), desc=f"train {' + '.join(runs)}",
+        with progress_bar(total=sum(c.steps for c, _ in runs.values()), desc=f"train {' + '.join(runs)}",
                   disable=not progress) as bar:
             while not all(r.ready() for r in pending.values()):
                 for name, r in pending.items():

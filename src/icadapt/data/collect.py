@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError, StateError
+from icadapt.progress import progress_bar
 from icadapt.provenance import record
 
 
@@ -135,7 +135,7 @@ def collect(cfg: CollectConfig) -> CollectReport:
         provenance = record()  # noisy rollouts are machine-bound
         with EpisodeWriter(cfg.out, task=task.name, settings=settings, attrs=provenance,
                            overwrite=cfg.overwrite) as writer:
-            bar = tqdm(range(cfg.episodes), desc=f"collect {task.name}", unit="ep", disable=not cfg.progress)
+            bar = progress_bar(range(cfg.episodes), desc=f"collect {task.name}", unit="ep", disable=not cfg.progress)
             for k in bar:
                 episode, success = rollout_expert(task, env, expert, cfg.seed + k)
                 if not success:

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from icadapt.data.episodes import Episode, EpisodeFile, EpisodeWriter, episode_from_steps, read_episodes
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import make_task
 from icadapt.envs.libero import LiberoEnv, LiberoFiles, LiberoTask, task_files
 from icadapt.errors import ExistsError, InputError, StateError
+from icadapt.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,7 @@ def import_libero(
         settings = replay_task.settings()
         with EpisodeWriter(out, task=replay_task.name, settings=settings, attrs=attrs, overwrite=overwrite) as writer:
             demos = zip(names, source.episodes)
-            bar = tqdm(demos, total=len(names), desc=f"import {src.name}", unit="demo", disable=not progress)
+            bar = progress_bar(demos, total=len(names), desc=f"import {src.name}", unit="demo", disable=not progress)
             for name, demo in bar:
                 episode = _replay(env, replay_task, demo, name)
                 if episode is None:
