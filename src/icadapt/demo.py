@@ -113,7 +113,7 @@ def _train_side_by_side(runs: dict[str, tuple[TrainConfig, PolicyConfig]], progr
     the last checkpoint each wrote; a rerun resumes from it) and raises its error.
     """
     threads = max(1, len(os.sched_getaffinity(0)) // len(runs))
-    # A Pool, not a ProcessPoolExecutor: leaving its block terminates the workers still training.
+    # A Pool, not a ProcessPoolExecutor: leaving its block on an error terminates the workers still training.
     with multiprocessing.get_context("spawn").Pool(len(runs)) as pool:
         pending = {name: pool.apply_async(_train_one, (c, p, threads)) for name, (c, p) in runs.items()}
         with progress_bar(total=sum(c.steps for c, _ in runs.values()), desc=f"train {' + '.join(runs)}",
@@ -128,6 +128,10 @@ def _train_side_by_side(runs: dict[str, tuple[TrainConfig, PolicyConfig]], progr
             bar.update(bar.total - bar.n)
         for name, r in pending.items():
             print(f"train {name}: {r.get()} -> {runs[name][0].out}")
+        # Let the workers exit by themselves: terminated (as leaving the block does), one still shutting down
+        # skips its exit handlers, and the semaphore tqdm made in it leaks (resource_tracker warns at exit).
+        pool.close()
+        pool.join()
 
 
 def run_demo(cfg: DemoConfig) -> Path:
