@@ -9,7 +9,7 @@ export OMP_NUM_THREADS ?= 2
 
 DEMO_PROFILE ?= default
 
-.PHONY: install test bench demo clean
+.PHONY: install test wheel-check bench demo clean
 
 install: $(STAMP)
 
@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The wheel, installed into a new virtual environment outside the checkout, runs fig3 and the demo (smoke).
+wheel-check:
+	bash .ci/wheel-check
 
 demo: $(STAMP)
 	$(VENV)/bin/icadapt demo --profile $(DEMO_PROFILE) $(if $(FRESH),--fresh,)
