@@ -12,6 +12,7 @@ Runs on CUDA when available, else on the CPU with torch's thread count (set OMP_
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -26,12 +27,14 @@ from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import PRESETS, DiffusionPolicy
-from icadapt.train import EMA, fit_normalizer, param_groups
+from icadapt.train import EMA, TrainConfig, fit_normalizer, param_groups
 
 STATE_DIM, ACTION_DIM, BATCH = 21, 4, 64
 TRAIN_STEPS = {"paper": 10, "cpu": 30}
 WARMUP_STEPS = 3
 CHUNK_REPEATS = {"ddpm": 2, "ddim": 10}
+# The optimizer and EMA settings a training run gets by default.
+TRAIN = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
 
 def synthetic_dataset(history: int, horizon: int) -> WindowDataset:
@@ -53,15 +56,16 @@ def build(preset: str, device: torch.device) -> tuple[DiffusionPolicy, WindowDat
 def train_rate(preset: str, bf16: bool, device: torch.device) -> float:
     policy, ds = build(preset, device)
     policy.train()
-    opt = torch.optim.AdamW(param_groups(policy, 1e-3), lr=1e-4, betas=(0.9, 0.95), foreach=True)
-    ema = EMA(policy, 0.75, 0.9999)
+    opt = torch.optim.AdamW(param_groups(policy, TRAIN["weight_decay"], TRAIN["lr"]), lr=TRAIN["lr"],
+                            betas=(0.9, 0.95), foreach=True)
+    ema = EMA(policy, TRAIN["ema_power"], TRAIN["ema_max"])
     rng = np.random.default_rng(0)
 
     def step() -> None:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             loss, _ = policy(ds.sample_batch(rng, BATCH))
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), TRAIN["grad_clip"])
         opt.step()
         opt.zero_grad(set_to_none=True)
         ema.update(policy)
