@@ -1,13 +1,15 @@
 """Evaluation throughput: episodes per minute of a sweep with the rollout engine.
 
     python benchmarks/bench_eval.py [--run RUN_DIR] [--workers 2] [--slots 4] [--out benchmarks/results/eval.json]
+                                    [--smoke]
 
 Measures the scripted expert on Meta-World pick-place (and a trained policy when
 ``--run`` names its run directory) over the cells of a small additive grid, so
 that both successful (short) and failing (full-length) episodes count, once
 in-process with one slot, then with the worker configuration asked for and with
 twice its slots. Times include starting the workers, as a sweep's do.
-Prints a table and writes the numbers as JSON.
+Prints a table and writes the numbers as JSON. ``--smoke`` shrinks the budget to a few episodes
+on one worker, for tests: its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import json
 import os
 import platform
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -24,6 +27,25 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
 from icadapt.evaluate import PolicySpec, episode_jobs, rollout  # noqa: E402
 from icadapt.sweep import grid_cells  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The defaults of the flags that set how much is run."""
+
+    grid: str
+    episodes: int
+    run_episodes: int
+    workers: int
+    slots: int
+
+
+BUDGETS = {
+    "full": Budget(grid="additive:x:-0.2..0.2:5", episodes=20, run_episodes=2, workers=2, slots=4),
+    "smoke": Budget(grid="additive:x:-0.2..0.2:2", episodes=1, run_episodes=1, workers=1, slots=1),
+}
 
 
 def measure(task_name: str, policy: PolicySpec, grid: str, episodes: int, workers: int, slots: int) -> dict:
@@ -52,15 +74,22 @@ def measure(task_name: str, policy: PolicySpec, grid: str, episodes: int, worker
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    full = BUDGETS["full"]
     parser.add_argument("--task", default="metaworld/pick-place-v3")
-    parser.add_argument("--grid", default="additive:x:-0.2..0.2:5", help="cells the episodes are spread over")
-    parser.add_argument("--episodes", type=int, default=20, help="episodes per cell for the expert")
+    parser.add_argument("--grid", help=f"cells the episodes are spread over (default {full.grid})")
+    parser.add_argument("--episodes", type=int, help=f"episodes per cell for the expert (default {full.episodes})")
     parser.add_argument("--run", type=Path, default=None, help="a training run directory to measure as well")
-    parser.add_argument("--run-episodes", type=int, default=2, help="episodes per cell for --run")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--slots", type=int, default=4)
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/eval.json"))
+    parser.add_argument("--run-episodes", type=int, help=f"episodes per cell for --run (default {full.run_episodes})")
+    parser.add_argument("--workers", type=int, help=f"default {full.workers}")
+    parser.add_argument("--slots", type=int, help=f"default {full.slots}")
+    parser.add_argument("--out", type=Path, default=RESULTS / "eval.json")
+    parser.add_argument("--smoke", action="store_true",
+                        help=f"a test that it runs: the defaults become {asdict(BUDGETS['smoke'])}")
     args = parser.parse_args()
+    # A flag given wins over the budget's default.
+    for name, value in asdict(BUDGETS["smoke" if args.smoke else "full"]).items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
 
     cases = [(PolicySpec(), args.episodes)]
     if args.run is not None:
