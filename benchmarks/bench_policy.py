@@ -1,40 +1,92 @@
-"""Policy speed: training samples/s and ms per sampled chunk, for both presets.
+"""Policy speed: training samples/s and ms per sampled chunk, for both presets and against the field's reference.
 
-    python benchmarks/bench_policy.py [out.json]      (default benchmarks/results/policy.json)
+    python benchmarks/bench_policy.py [--out benchmarks/results/policy.json] [--smoke]
 
 Training: state observations (Meta-World-like: 21-d state, 4-d actions, additive x dynamics),
 batch 64, the step train.py takes (window sampling, forward, backward, clipping, AdamW, EMA),
 in fp32 and with bf16 autocast. Sampling: ms per ``predict_chunk`` at batch 1 and 16 with full
-DDPM (100 steps) and the few-step DDIM (10 steps). Each number is the median over a few dozen
-steps (a few chunks) after warm-up, since the machine's cores may be shared.
-Runs on CUDA when available, else on the CPU with torch's thread count (set OMP_NUM_THREADS).
+DDPM (100 steps) and the few-step DDIM (10 steps).
+
+Against the field's reference (``reference_dpt.py``, a denoiser in the shape of Diffusion
+Policy's transformer, which the ``paper`` preset shares): fp32 training samples/s at batch 64
+and chunk latency at batch 1 (the reference's DDPM-100; icadapt's default DDIM-10 and its
+DDPM-100) of the ``paper`` preset with the paper's history (K = 1, one action token) and with
+the history ``icadapt train`` gives by default (an estimator over K = 8 transitions), as ratios
+to the reference, and the cost of one denoising step (a chunk's time over its steps). The
+targets icadapt aims at (training >= 1x, a DDPM step <= 1x, the default chunk <= 1/20 of the
+reference's DDPM-100 chunk) are reported, not asserted: the numbers depend on the machine.
+
+Each number is the median over a few dozen steps (a few chunks) after warm-up, since the
+machine's cores may be shared; the models compared with each other take turns, so that a
+burst of load slows them alike. ``--smoke`` runs everything once at tiny batches, for tests:
+its numbers mean nothing. Runs on CUDA when available, else on the CPU with torch's thread
+count (set OMP_NUM_THREADS).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
-import platform
-import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
-from icadapt.policy import PRESETS, DiffusionPolicy
-from icadapt.train import EMA, TrainConfig, fit_normalizer, param_groups
+from icadapt.envs import make_task
+from icadapt.policy import PRESETS, DiffusionPolicy, PolicyConfig
+from icadapt.provenance import record
+from icadapt.train import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config
 
-STATE_DIM, ACTION_DIM, BATCH = 21, 4, 64
-TRAIN_STEPS = {"paper": 10, "cpu": 30}
-WARMUP_STEPS = 3
-CHUNK_REPEATS = {"ddpm": 2, "ddim": 10}
+from reference_dpt import ReferenceDenoiser, ReferencePolicy
+
+STATE_DIM, ACTION_DIM = 21, 4
 # The optimizer and EMA settings a training run gets by default.
-TRAIN = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+TRAIN = TrainConfig(data="(synthetic windows)")
+DDPM_STEPS = PRESETS["paper"].num_train_timesteps
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The batch sizes, and how often each measurement repeats: ``warmup`` times untimed, then up to
+    ``train_steps``, ``ddim_chunks`` or ``ddpm_chunks`` timed rounds, stopping after ``seconds`` once
+    ``min_rounds`` are done (a bf16 training step on a CPU without bf16 instructions takes many seconds)."""
+
+    train_batch: int
+    chunk_batches: tuple[int, ...]
+    warmup: int
+    train_steps: int
+    ddim_chunks: int
+    ddpm_chunks: int
+    min_rounds: int
+    seconds: float
+
+
+BUDGETS = {
+    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=4,
+                   min_rounds=3, seconds=30.0),
+    "smoke": Budget(train_batch=4, chunk_batches=(1, 2), warmup=0, train_steps=1, ddim_chunks=1, ddpm_chunks=1,
+                    min_rounds=1, seconds=0.0),
+}
+
+# Against the reference: the paper preset with the paper's history, and with icadapt train's default one.
+ICADAPT_MODELS = {
+    "paper": PRESETS["paper"].replace(obs_encoder="state"),
+    "paper-estimator": resolve_policy_config(
+        dataclasses.replace(TRAIN, preset="paper", obs_encoder="state"), has_pixels=False,
+        proprio_dims=make_task("metaworld/pick-place-v3").proprio_dims),
+}
+# What icadapt's paper preset aims at, relative to the reference: (ratio, comparison, bound).
+TARGETS = (("train_throughput", ">=", 1.0), ("step_cost_ddpm", "<=", 1.0), ("chunk_default_b1", "<=", 1 / 20))
 
 
 def synthetic_dataset(history: int, horizon: int) -> WindowDataset:
@@ -42,59 +94,97 @@ def synthetic_dataset(history: int, horizon: int) -> WindowDataset:
     eps = [Episode(actions=rng.uniform(-1, 1, (60, ACTION_DIM)).astype(np.float32),
                    obs={"state": rng.normal(size=(60, STATE_DIM)).astype(np.float32)},
                    rewards=np.zeros(60, np.float32), dones=np.zeros(60, np.uint8)) for _ in range(20)]
-    return WindowDataset(eps, parse_dynamics("additive:x:U(-0.5,0.5)"), history, horizon)
+    return WindowDataset(eps, parse_dynamics(TRAIN.train_dynamics), history, horizon)
 
 
-def build(preset: str, device: torch.device) -> tuple[DiffusionPolicy, WindowDataset]:
-    config = PRESETS[preset].replace(obs_encoder="state")
+def build(config: PolicyConfig, device: torch.device) -> tuple[DiffusionPolicy, WindowDataset]:
     ds = synthetic_dataset(config.history, config.horizon)
     torch.manual_seed(0)
     policy = DiffusionPolicy(config, fit_normalizer(ds, np.random.default_rng(0), 2000), ACTION_DIM, STATE_DIM)
     return policy.to(device), ds
 
 
-def train_rate(preset: str, bf16: bool, device: torch.device) -> float:
-    policy, ds = build(preset, device)
-    policy.train()
-    opt = torch.optim.AdamW(param_groups(policy, TRAIN["weight_decay"], TRAIN["lr"]), lr=TRAIN["lr"],
-                            betas=(0.9, 0.95), foreach=True)
-    ema = EMA(policy, TRAIN["ema_power"], TRAIN["ema_max"])
+def build_reference(device: torch.device) -> tuple[ReferencePolicy, WindowDataset]:
+    """The reference, normalized by the ranges icadapt's paper preset is fitted to."""
+    paper, ds = build(ICADAPT_MODELS["paper"], torch.device("cpu"))
+    norm = paper.normalizer
+    torch.manual_seed(0)
+    reference = ReferencePolicy(ReferenceDenoiser(STATE_DIM, ACTION_DIM), (norm.state_min, norm.state_max),
+                                (norm.action_min, norm.action_max))
+    return reference.to(device), ds
+
+
+def train_step(model: nn.Module, loss: Callable[[dict[str, torch.Tensor]], torch.Tensor], ds: WindowDataset,
+               optimizer: torch.optim.Optimizer, batch: int, bf16: bool, device: torch.device) -> Callable[[], None]:
+    """One training step as train.py takes it, on a fresh batch of ``batch`` windows each call."""
+    model.train()
+    ema = EMA(model, TRAIN.ema_power, TRAIN.ema_max)
     rng = np.random.default_rng(0)
 
     def step() -> None:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            loss, _ = policy(ds.sample_batch(rng, BATCH))
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), TRAIN["grad_clip"])
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        ema.update(policy)
+            value = loss(ds.sample_batch(rng, batch))
+        value.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), TRAIN.grad_clip)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        ema.update(model)
 
-    for _ in range(WARMUP_STEPS):
-        step()
-    return BATCH / median_seconds(step, TRAIN_STEPS[preset], device)
+    return step
 
 
-def chunk_ms(preset: str, sampler: str, batch: int, device: torch.device) -> float:
-    policy, ds = build(preset, device)
+def icadapt_train_step(policy: DiffusionPolicy, ds: WindowDataset, batch: int, bf16: bool,
+                       device: torch.device) -> Callable[[], None]:
+    opt = torch.optim.AdamW(param_groups(policy, TRAIN.weight_decay, TRAIN.lr, TRAIN.estimator_lr_scale),
+                            lr=TRAIN.lr, betas=(0.9, 0.95), foreach=True)
+    return train_step(policy, lambda windows: policy(windows)[0], ds, opt, batch, bf16, device)
+
+
+def reference_train_step(reference: ReferencePolicy, ds: WindowDataset, batch: int,
+                         device: torch.device) -> Callable[[], None]:
+    # One weight-decay group: how the parameters are grouped does not change a step's cost.
+    opt = torch.optim.AdamW(reference.parameters(), lr=TRAIN.lr, betas=(0.9, 0.95),
+                            weight_decay=TRAIN.weight_decay, foreach=True)
+    return train_step(reference, reference, ds, opt, batch, False, device)
+
+
+def icadapt_chunk(policy: DiffusionPolicy, ds: WindowDataset, sampler: str, batch: int,
+                  device: torch.device) -> Callable[[], object]:
+    """One ``predict_chunk`` with ``sampler`` (its preset's steps for DDIM, all of them for DDPM)."""
     policy.set_inference(sampler=sampler)
     policy.eval()
     context = ds.sample_batch(np.random.default_rng(1), batch)
     gen = torch.Generator(device).manual_seed(0)
-    policy.predict_chunk(context, gen)
-    return 1000 * median_seconds(lambda: policy.predict_chunk(context, gen), CHUNK_REPEATS[sampler], device)
+    return lambda: policy.predict_chunk(context, gen)
 
 
-def median_seconds(fn, repeats: int, device: torch.device) -> float:
-    """Median wall time of ``fn``: robust to other jobs briefly taking the shared cores."""
-    times = []
-    for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+def reference_chunk(reference: ReferencePolicy, ds: WindowDataset, batch: int,
+                    device: torch.device) -> Callable[[], object]:
+    reference.eval()
+    context = ds.sample_batch(np.random.default_rng(1), batch)
+    gen = torch.Generator(device).manual_seed(0)
+    return lambda: reference.predict_chunk(context, gen)
+
+
+def median_seconds(fns: dict[str, Callable[[], object]], rounds: int, budget: Budget,
+                   device: torch.device) -> dict[str, float]:
+    """Median wall time of each of ``fns`` over up to ``rounds`` rounds (see `Budget`), in which they take
+    turns: robust to other jobs briefly taking the shared cores, and a burst of load falls on all alike."""
+    for fn in fns.values():
+        for _ in range(budget.warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    started = time.perf_counter()
+    for done in range(rounds):
+        if done >= budget.min_rounds and time.perf_counter() - started > budget.seconds:
+            break
+        for name, fn in fns.items():
+            sync(device)
+            t0 = time.perf_counter()
+            fn()
+            sync(device)
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 def sync(device: torch.device) -> None:
@@ -102,33 +192,125 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def main() -> None:
-    out = Path(sys.argv[1] if len(sys.argv) > 1 else "benchmarks/results/policy.json")
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    started, load_before = time.perf_counter(), os.getloadavg()[0]
-    rows = []
-    for preset in ("cpu", "paper"):
-        row = {"preset": preset}
-        for bf16 in (False, True):
-            row["train_samples_per_s_" + ("bf16" if bf16 else "fp32")] = train_rate(preset, bf16, device)
-        for sampler, steps in (("ddim", PRESETS[preset].num_inference_steps), ("ddpm", 100)):
-            for batch in (1, 16):
-                row[f"chunk_ms_{sampler}{steps}_b{batch}"] = chunk_ms(preset, sampler, batch, device)
-        rows.append(row)
+def preset_row(preset: str, budget: Budget, device: torch.device) -> dict[str, object]:
+    config = PRESETS[preset].replace(obs_encoder="state")
+    row: dict[str, object] = {"preset": preset}
+    for bf16 in (False, True):
+        step = icadapt_train_step(*build(config, device), budget.train_batch, bf16, device)
+        seconds = median_seconds({"train": step}, budget.train_steps, budget, device)["train"]
+        row["train_samples_per_s_" + ("bf16" if bf16 else "fp32")] = budget.train_batch / seconds
+    for sampler, steps, repeats in (("ddim", config.num_inference_steps, budget.ddim_chunks),
+                                    ("ddpm", config.num_train_timesteps, budget.ddpm_chunks)):
+        for batch in budget.chunk_batches:
+            chunk = icadapt_chunk(*build(config, device), sampler, batch, device)
+            seconds = median_seconds({"chunk": chunk}, repeats, budget, device)["chunk"]
+            row[f"chunk_ms_{sampler}{steps}_b{batch}"] = 1000 * seconds
+    return row
+
+
+def against_reference(budget: Budget, device: torch.device) -> dict[str, object]:
+    """Training throughput and batch-1 chunk latency of ``ICADAPT_MODELS`` beside the reference's, with ratios."""
+    # Fresh models for each measurement (the same weights: `build` seeds them), so that none is left in
+    # another's sampler or training mode.
+    train = median_seconds(
+        {"reference": reference_train_step(*build_reference(device), budget.train_batch, device)}
+        | {name: icadapt_train_step(*build(config, device), budget.train_batch, False, device)
+           for name, config in ICADAPT_MODELS.items()},
+        budget.train_steps, budget, device)
+    ddpm = median_seconds(
+        {"reference": reference_chunk(*build_reference(device), 1, device)}
+        | {name: icadapt_chunk(*build(config, device), "ddpm", 1, device)
+           for name, config in ICADAPT_MODELS.items()},
+        budget.ddpm_chunks, budget, device)
+    default = median_seconds(
+        {name: icadapt_chunk(*build(config, device), config.sampler, 1, device)
+         for name, config in ICADAPT_MODELS.items()},
+        budget.ddim_chunks, budget, device)
+    models: dict[str, dict[str, float]] = {
+        "reference": {"train_samples_per_s": budget.train_batch / train["reference"],
+                      "chunk_ms_ddpm100_b1": 1000 * ddpm["reference"],
+                      "step_ms_ddpm_b1": 1000 * ddpm["reference"] / DDPM_STEPS},
+    }
+    ratios: dict[str, dict[str, float]] = {}
+    for name, config in ICADAPT_MODELS.items():
+        steps = config.num_inference_steps if config.sampler == "ddim" else config.num_train_timesteps
+        models[name] = {"train_samples_per_s": budget.train_batch / train[name],
+                        "chunk_ms_ddpm100_b1": 1000 * ddpm[name],
+                        "step_ms_ddpm_b1": 1000 * ddpm[name] / DDPM_STEPS,
+                        "chunk_ms_default_b1": 1000 * default[name],
+                        "step_ms_default_b1": 1000 * default[name] / steps}
+        ratios[name] = {"train_throughput": train["reference"] / train[name],
+                        "step_cost_ddpm": ddpm[name] / ddpm["reference"],
+                        "step_cost_default": default[name] / steps / (ddpm["reference"] / DDPM_STEPS),
+                        "chunk_ddpm100_b1": ddpm[name] / ddpm["reference"],
+                        "chunk_default_b1": default[name] / ddpm["reference"]}
+    paper = ratios["paper"]
+    targets = [{"ratio": key, "target": f"{op} {bound:.3g}",
+                "measured": paper[key], "met": paper[key] >= bound if op == ">=" else paper[key] <= bound}
+               for key, op, bound in TARGETS]
+    default_sampler = f"{ICADAPT_MODELS['paper'].sampler}{ICADAPT_MODELS['paper'].num_inference_steps}"
+    return {"reference": "reference_dpt.py: DP-T shape, 8 layers, width 256, 4 heads, To 2, H 16, DDPM-100",
+            "train_batch": budget.train_batch,
+            "icadapt_models": {name: config.to_dict() for name, config in ICADAPT_MODELS.items()},
+            "default_sampler": default_sampler, "models": models, "ratios": ratios, "targets": targets}
+
+
+def print_presets(rows: list[dict[str, object]]) -> None:
     keys = list(rows[0])[1:]
     print(f"{'preset':<8}" + "".join(f"{k:>26}" for k in keys))
     for row in rows:
         print(f"{row['preset']:<8}" + "".join(f"{row[k]:>26.1f}" for k in keys))
+
+
+def print_comparison(result: dict[str, object]) -> None:
+    models, ratios, default = result["models"], result["ratios"], result["default_sampler"].upper()
+    batch = result["train_batch"]
+    # (label, icadapt's metric, the reference's, ratio, format): chunks and steps are set against DDPM-100's.
+    lines = [(f"training samples/s, batch {batch}, fp32", "train_samples_per_s", "train_samples_per_s",
+              "train_throughput", "{:.1f}"),
+             ("chunk ms, batch 1, DDPM-100", "chunk_ms_ddpm100_b1", "chunk_ms_ddpm100_b1", "chunk_ddpm100_b1",
+              "{:.0f}"),
+             (f"chunk ms, batch 1, {default} (default)", "chunk_ms_default_b1", "chunk_ms_ddpm100_b1",
+              "chunk_default_b1", "{:.0f}"),
+             ("ms per denoising step, DDPM", "step_ms_ddpm_b1", "step_ms_ddpm_b1", "step_cost_ddpm", "{:.2f}"),
+             (f"ms per denoising step, {default}", "step_ms_default_b1", "step_ms_ddpm_b1", "step_cost_default",
+              "{:.2f}")]
+    names = list(ratios)
+    print("\nagainst the reference (ratio: icadapt / reference; chunks and steps against its DDPM-100)")
+    print(f"{'':<40}{'reference':>10}" + "".join(f"{n:>17}{'ratio':>8}" for n in names))
+    for label, metric, ref_metric, ratio, fmt in lines:
+        print(f"{label:<40}{fmt.format(models['reference'][ref_metric]):>10}"
+              + "".join(f"{fmt.format(models[n][metric]):>17}{ratios[n][ratio]:>7.3f}x" for n in names))
+    for t in result["targets"]:
+        verdict = "met" if t["met"] else "not met"
+        print(f"target, paper preset: {t['ratio']} {t['target']}: {t['measured']:.3f}, {verdict}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=RESULTS / "policy.json")
+    parser.add_argument("--smoke", action="store_true", help="run every measurement once (a test that it runs)")
+    args = parser.parse_args()
+    budget = BUDGETS["smoke" if args.smoke else "full"]
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    started, load_before = time.perf_counter(), os.getloadavg()[0]
+    rows = [preset_row(preset, budget, device) for preset in ("cpu", "paper")]
+    print_presets(rows)
+    comparison = against_reference(budget, device)
+    print_comparison(comparison)
+    provenance = record()
     result = {
-        "device": torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or "cpu",
-        "torch": torch.__version__, "threads": torch.get_num_threads(), "batch": BATCH,
-        "state_dim": STATE_DIM, "action_dim": ACTION_DIM, "seconds": time.perf_counter() - started,
+        "device": torch.cuda.get_device_name() if device.type == "cuda" else provenance["environment"]["cpu"],
+        "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "state_dim": STATE_DIM, "action_dim": ACTION_DIM, "budget": dataclasses.asdict(budget),
+        "seconds": time.perf_counter() - started,
         # Other jobs on the same cores slow two-thread runs many-fold; a load above ~2 taints the numbers.
         "load_average_before_after": [load_before, os.getloadavg()[0]], "rows": rows,
+        "against_reference": comparison, **provenance,
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {out} ({result['seconds']:.0f} s, {result['threads']} threads, {result['device']})")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out} ({result['seconds']:.0f} s, {result['threads']} threads, {result['device']})")
 
 
 if __name__ == "__main__":
