@@ -1,0 +1,58 @@
+"""Every benchmark runs end to end, as `make bench` runs it, at its ``--smoke`` budget, and writes its JSON.
+
+Only that they complete and what they write is checked, never a speed: the numbers of a smoke
+run mean nothing. Each runs in a fresh interpreter, as `make bench` starts it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def run_benchmark(script: str, out: Path) -> dict:
+    # One thread, as the suite runs (conftest.py); the benchmark itself reads OMP_NUM_THREADS.
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, str(BENCHMARKS / script), "--smoke", "--out", str(out)], check=True, env=env,
+                   timeout=300)
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_policy_benchmark_runs_and_sets_icadapt_against_the_reference(tmp_path):
+    result = run_benchmark("bench_policy.py", tmp_path / "policy.json")
+    assert {"device", "torch", "threads", "budget", "rows", "against_reference", "git_commit",
+            "environment"} <= set(result)
+    assert [row["preset"] for row in result["rows"]] == ["cpu", "paper"]
+    batches = result["budget"]["chunk_batches"]
+    chunks = {f"chunk_ms_{sampler}_b{b}" for sampler in ("ddim10", "ddpm100") for b in batches}
+    for row in result["rows"]:
+        assert set(row) - {"preset"} == {"train_samples_per_s_fp32", "train_samples_per_s_bf16"} | chunks
+        assert all(value > 0 for key, value in row.items() if key != "preset")
+    comparison = result["against_reference"]
+    models, ratios = comparison["models"], comparison["ratios"]
+    assert set(models) == {"reference", "paper", "paper-estimator"}
+    assert set(ratios) == {"paper", "paper-estimator"}
+    for name, ratio in ratios.items():
+        assert set(ratio) == {"train_throughput", "step_cost_ddpm", "step_cost_default", "chunk_ddpm100_b1",
+                              "chunk_default_b1"}
+        assert all(value > 0 for value in [*ratio.values(), *models[name].values()])
+    assert [t["ratio"] for t in comparison["targets"]] == ["train_throughput", "step_cost_ddpm", "chunk_default_b1"]
+    assert all(isinstance(t["met"], bool) for t in comparison["targets"])
+
+
+@pytest.mark.slow
+def test_eval_benchmark_runs_the_expert_in_process_and_on_workers(tmp_path):
+    result = run_benchmark("bench_eval.py", tmp_path / "eval.json")
+    assert set(result) == {"machine", "results"}
+    assert [(r["workers"], r["slots"]) for r in result["results"]] == [(0, 1), (1, 1), (1, 2)]
+    for r in result["results"]:
+        assert r["policy"] == "expert" and r["episodes"] == 2 and r["errors"] == 0
+        assert r["episodes_per_minute"] > 0
