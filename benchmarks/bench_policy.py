@@ -72,7 +72,7 @@ class Budget:
 
 
 BUDGETS = {
-    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=4,
+    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=5,
                    min_rounds=3, seconds=30.0),
     "smoke": Budget(train_batch=4, chunk_batches=(1, 2), warmup=0, train_steps=1, ddim_chunks=1, ddpm_chunks=1,
                     min_rounds=1, seconds=0.0),
@@ -217,15 +217,14 @@ def against_reference(budget: Budget, device: torch.device) -> dict[str, object]
         | {name: icadapt_train_step(*build(config, device), budget.train_batch, False, device)
            for name, config in ICADAPT_MODELS.items()},
         budget.train_steps, budget, device)
-    ddpm = median_seconds(
+    # All batch-1 chunks in one group, so that each ratio compares chunks timed side by side.
+    chunks = median_seconds(
         {"reference": reference_chunk(*build_reference(device), 1, device)}
-        | {name: icadapt_chunk(*build(config, device), "ddpm", 1, device)
-           for name, config in ICADAPT_MODELS.items()},
+        | {f"{name} {sampler}": icadapt_chunk(*build(config, device), sampler, 1, device)
+           for name, config in ICADAPT_MODELS.items() for sampler in ("ddpm", config.sampler)},
         budget.ddpm_chunks, budget, device)
-    default = median_seconds(
-        {name: icadapt_chunk(*build(config, device), config.sampler, 1, device)
-         for name, config in ICADAPT_MODELS.items()},
-        budget.ddim_chunks, budget, device)
+    ddpm = {"reference": chunks["reference"]} | {name: chunks[f"{name} ddpm"] for name in ICADAPT_MODELS}
+    default = {name: chunks[f"{name} {config.sampler}"] for name, config in ICADAPT_MODELS.items()}
     models: dict[str, dict[str, float]] = {
         "reference": {"train_samples_per_s": budget.train_batch / train["reference"],
                       "chunk_ms_ddpm100_b1": 1000 * ddpm["reference"],
