@@ -12,7 +12,7 @@ Policy's transformer, which the ``paper`` preset shares): fp32 training samples/
 and chunk latency at batch 1 (the reference's DDPM-100; icadapt's default DDIM-10 and its
 DDPM-100) of the ``paper`` preset with the paper's history (K = 1, one action token) and with
 the history ``icadapt train`` gives by default (an estimator over K = 8 transitions), as ratios
-to the reference, and the cost of one denoising step (a chunk's time over its steps). The
+to the reference, and the cost of one denoising step (the denoiser's evaluation at batch 1). The
 targets icadapt aims at (training >= 1x, a DDPM step <= 1x, the default chunk <= 1/20 of the
 reference's DDPM-100 chunk) are reported, not asserted: the numbers depend on the machine.
 
@@ -58,8 +58,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 @dataclass(frozen=True)
 class Budget:
     """The batch sizes, and how often each measurement repeats: ``warmup`` times untimed, then up to
-    ``train_steps``, ``ddim_chunks`` or ``ddpm_chunks`` timed rounds, stopping after ``seconds`` once
-    ``min_rounds`` are done (a bf16 training step on a CPU without bf16 instructions takes many seconds)."""
+    ``train_steps``, ``ddim_chunks``, ``ddpm_chunks`` or ``denoiser_calls`` timed rounds, stopping after
+    ``seconds`` once ``min_rounds`` are done (a bf16 training step on a CPU without bf16 instructions
+    takes many seconds)."""
 
     train_batch: int
     chunk_batches: tuple[int, ...]
@@ -67,15 +68,16 @@ class Budget:
     train_steps: int
     ddim_chunks: int
     ddpm_chunks: int
+    denoiser_calls: int
     min_rounds: int
     seconds: float
 
 
 BUDGETS = {
-    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=5,
-                   min_rounds=3, seconds=30.0),
+    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=8,
+                   denoiser_calls=300, min_rounds=3, seconds=60.0),
     "smoke": Budget(train_batch=4, chunk_batches=(1, 2), warmup=0, train_steps=1, ddim_chunks=1, ddpm_chunks=1,
-                    min_rounds=1, seconds=0.0),
+                    denoiser_calls=1, min_rounds=1, seconds=0.0),
 }
 
 # Against the reference: the paper preset with the paper's history, and with icadapt train's default one.
@@ -86,7 +88,7 @@ ICADAPT_MODELS = {
         proprio_dims=make_task("metaworld/pick-place-v3").proprio_dims),
 }
 # What icadapt's paper preset aims at, relative to the reference: (ratio, comparison, bound).
-TARGETS = (("train_throughput", ">=", 1.0), ("step_cost_ddpm", "<=", 1.0), ("chunk_default_b1", "<=", 1 / 20))
+TARGETS = (("train_throughput", ">=", 1.0), ("step_cost", "<=", 1.0), ("chunk_default_b1", "<=", 1 / 20))
 
 
 def synthetic_dataset(history: int, horizon: int) -> WindowDataset:
@@ -166,6 +168,25 @@ def reference_chunk(reference: ReferencePolicy, ds: WindowDataset, batch: int,
     return lambda: reference.predict_chunk(context, gen)
 
 
+def icadapt_denoiser_call(policy: DiffusionPolicy, ds: WindowDataset, device: torch.device) -> Callable[[], object]:
+    """One denoising step's network evaluation at batch 1, on a context encoded once, as ``predict_chunk`` does."""
+    policy.eval()
+    with torch.no_grad():
+        context = policy.denoiser.encode(policy.prepare_context(ds.sample_batch(np.random.default_rng(1), 1)))
+    noisy = torch.randn(1, policy.config.horizon, ACTION_DIM, device=device)
+    step = torch.tensor(DDPM_STEPS // 2, device=device)
+    return torch.no_grad()(lambda: policy.denoiser(noisy, step, context))
+
+
+def reference_denoiser_call(reference: ReferencePolicy, ds: WindowDataset,
+                            device: torch.device) -> Callable[[], object]:
+    reference.eval()
+    obs = reference.normalize_obs(ds.sample_batch(np.random.default_rng(1), 1))
+    noisy = torch.randn(1, reference.denoiser.horizon, ACTION_DIM, device=device)
+    step = torch.full((1,), DDPM_STEPS // 2, device=device)
+    return torch.no_grad()(lambda: reference.denoiser(noisy, step, obs))
+
+
 def median_seconds(fns: dict[str, Callable[[], object]], rounds: int, budget: Budget,
                    device: torch.device) -> dict[str, float]:
     """Median wall time of each of ``fns`` over up to ``rounds`` rounds (see `Budget`), in which they take
@@ -223,24 +244,27 @@ def against_reference(budget: Budget, device: torch.device) -> dict[str, object]
         | {f"{name} {sampler}": icadapt_chunk(*build(config, device), sampler, 1, device)
            for name, config in ICADAPT_MODELS.items() for sampler in ("ddpm", config.sampler)},
         budget.ddpm_chunks, budget, device)
+    # The cost of one denoising step: the network evaluation, many short calls taking turns (the
+    # schedulers' own step is the same diffusers code for both).
+    calls = median_seconds(
+        {"reference": reference_denoiser_call(*build_reference(device), device)}
+        | {name: icadapt_denoiser_call(*build(config, device), device) for name, config in ICADAPT_MODELS.items()},
+        budget.denoiser_calls, budget, device)
     ddpm = {"reference": chunks["reference"]} | {name: chunks[f"{name} ddpm"] for name in ICADAPT_MODELS}
     default = {name: chunks[f"{name} {config.sampler}"] for name, config in ICADAPT_MODELS.items()}
     models: dict[str, dict[str, float]] = {
         "reference": {"train_samples_per_s": budget.train_batch / train["reference"],
                       "chunk_ms_ddpm100_b1": 1000 * ddpm["reference"],
-                      "step_ms_ddpm_b1": 1000 * ddpm["reference"] / DDPM_STEPS},
+                      "step_ms_b1": 1000 * calls["reference"]},
     }
     ratios: dict[str, dict[str, float]] = {}
-    for name, config in ICADAPT_MODELS.items():
-        steps = config.num_inference_steps if config.sampler == "ddim" else config.num_train_timesteps
+    for name in ICADAPT_MODELS:
         models[name] = {"train_samples_per_s": budget.train_batch / train[name],
                         "chunk_ms_ddpm100_b1": 1000 * ddpm[name],
-                        "step_ms_ddpm_b1": 1000 * ddpm[name] / DDPM_STEPS,
                         "chunk_ms_default_b1": 1000 * default[name],
-                        "step_ms_default_b1": 1000 * default[name] / steps}
+                        "step_ms_b1": 1000 * calls[name]}
         ratios[name] = {"train_throughput": train["reference"] / train[name],
-                        "step_cost_ddpm": ddpm[name] / ddpm["reference"],
-                        "step_cost_default": default[name] / steps / (ddpm["reference"] / DDPM_STEPS),
+                        "step_cost": calls[name] / calls["reference"],
                         "chunk_ddpm100_b1": ddpm[name] / ddpm["reference"],
                         "chunk_default_b1": default[name] / ddpm["reference"]}
     paper = ratios["paper"]
@@ -264,18 +288,16 @@ def print_presets(rows: list[dict[str, object]]) -> None:
 def print_comparison(result: dict[str, object]) -> None:
     models, ratios, default = result["models"], result["ratios"], result["default_sampler"].upper()
     batch = result["train_batch"]
-    # (label, icadapt's metric, the reference's, ratio, format): chunks and steps are set against DDPM-100's.
+    # (label, icadapt's metric, the reference's, ratio, format): chunks are set against DDPM-100's.
     lines = [(f"training samples/s, batch {batch}, fp32", "train_samples_per_s", "train_samples_per_s",
               "train_throughput", "{:.1f}"),
              ("chunk ms, batch 1, DDPM-100", "chunk_ms_ddpm100_b1", "chunk_ms_ddpm100_b1", "chunk_ddpm100_b1",
               "{:.0f}"),
              (f"chunk ms, batch 1, {default} (default)", "chunk_ms_default_b1", "chunk_ms_ddpm100_b1",
               "chunk_default_b1", "{:.0f}"),
-             ("ms per denoising step, DDPM", "step_ms_ddpm_b1", "step_ms_ddpm_b1", "step_cost_ddpm", "{:.2f}"),
-             (f"ms per denoising step, {default}", "step_ms_default_b1", "step_ms_ddpm_b1", "step_cost_default",
-              "{:.2f}")]
+             ("ms per denoising step, batch 1", "step_ms_b1", "step_ms_b1", "step_cost", "{:.2f}")]
     names = list(ratios)
-    print("\nagainst the reference (ratio: icadapt / reference; chunks and steps against its DDPM-100)")
+    print("\nagainst the reference (ratio: icadapt / reference; chunks against its DDPM-100 chunk)")
     print(f"{'':<40}{'reference':>10}" + "".join(f"{n:>17}{'ratio':>8}" for n in names))
     for label, metric, ref_metric, ratio, fmt in lines:
         print(f"{label:<40}{fmt.format(models['reference'][ref_metric]):>10}"

@@ -78,7 +78,8 @@ class ReferencePolicy(nn.Module):
         self.scheduler = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                                        prediction_type="epsilon", variance_type="fixed_small")
 
-    def _obs(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def normalize_obs(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The batch's ``state`` in [-1, 1] units, on the policy's device."""
         return (batch["state"].to(self.state_centre.device) - self.state_centre) / self.state_half
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -87,12 +88,12 @@ class ReferencePolicy(nn.Module):
         noise = torch.randn_like(target)
         steps = torch.randint(0, self.scheduler.config.num_train_timesteps, (target.shape[0],), device=target.device)
         noisy = self.scheduler.add_noise(target, noise, steps)
-        return nn.functional.mse_loss(self.denoiser(noisy, steps, self._obs(batch)), noise)
+        return nn.functional.mse_loss(self.denoiser(noisy, steps, self.normalize_obs(batch)), noise)
 
     @torch.no_grad()
     def predict_chunk(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> torch.Tensor:
         """A chunk ``(B, H, A)`` sampled with all 100 DDPM steps."""
-        obs = self._obs(batch)
+        obs = self.normalize_obs(batch)
         b = obs.shape[0]
         x = torch.randn((b, self.denoiser.horizon, self.denoiser.action_dim), generator=generator, device=obs.device)
         self.scheduler.set_timesteps(self.scheduler.config.num_train_timesteps, device=obs.device)

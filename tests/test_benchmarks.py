@@ -41,10 +41,9 @@ def test_policy_benchmark_runs_and_sets_icadapt_against_the_reference(tmp_path):
     assert set(models) == {"reference", "paper", "paper-estimator"}
     assert set(ratios) == {"paper", "paper-estimator"}
     for name, ratio in ratios.items():
-        assert set(ratio) == {"train_throughput", "step_cost_ddpm", "step_cost_default", "chunk_ddpm100_b1",
-                              "chunk_default_b1"}
+        assert set(ratio) == {"train_throughput", "step_cost", "chunk_ddpm100_b1", "chunk_default_b1"}
         assert all(value > 0 for value in [*ratio.values(), *models[name].values()])
-    assert [t["ratio"] for t in comparison["targets"]] == ["train_throughput", "step_cost_ddpm", "chunk_default_b1"]
+    assert [t["ratio"] for t in comparison["targets"]] == ["train_throughput", "step_cost", "chunk_default_b1"]
     assert all(isinstance(t["met"], bool) for t in comparison["targets"])
 
 
