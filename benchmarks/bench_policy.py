@@ -17,8 +17,9 @@ targets icadapt aims at (training >= 1x, a DDPM step <= 1x, the default chunk <=
 reference's DDPM-100 chunk) are reported, not asserted: the numbers depend on the machine.
 
 Each number is the median over a few dozen steps (a few chunks) after warm-up, since the
-machine's cores may be shared; the models compared with each other take turns, so that a
-burst of load slows them alike. ``--smoke`` runs everything once at tiny batches, for tests:
+machine's cores may be shared; the models compared with each other take turns, and a ratio is
+the median over rounds of the ratio within one, so that load that comes and goes over seconds
+cancels. ``--smoke`` runs everything once at tiny batches, for tests:
 its numbers mean nothing. Runs on CUDA when available, else on the CPU with torch's thread
 count (set OMP_NUM_THREADS).
 """
@@ -74,7 +75,7 @@ class Budget:
 
 
 BUDGETS = {
-    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=8,
+    "full": Budget(train_batch=64, chunk_batches=(1, 16), warmup=1, train_steps=20, ddim_chunks=20, ddpm_chunks=6,
                    denoiser_calls=300, min_rounds=3, seconds=60.0),
     "smoke": Budget(train_batch=4, chunk_batches=(1, 2), warmup=0, train_steps=1, ddim_chunks=1, ddpm_chunks=1,
                     denoiser_calls=1, min_rounds=1, seconds=0.0),
@@ -187,17 +188,18 @@ def reference_denoiser_call(reference: ReferencePolicy, ds: WindowDataset,
     return torch.no_grad()(lambda: reference.denoiser(noisy, step, obs))
 
 
-def median_seconds(fns: dict[str, Callable[[], object]], rounds: int, budget: Budget,
-                   device: torch.device) -> dict[str, float]:
-    """Median wall time of each of ``fns`` over up to ``rounds`` rounds (see `Budget`), in which they take
-    turns: robust to other jobs briefly taking the shared cores, and a burst of load falls on all alike."""
+def timed_rounds(fns: dict[str, Callable[[], object]], rounds: int, budget: Budget, device: torch.device,
+                 capped: bool = True) -> dict[str, np.ndarray]:
+    """Wall seconds of each of ``fns`` in each of up to ``rounds`` rounds, in which they take turns (so that
+    a burst of load on the shared cores falls on all alike); ``capped``: stopping after ``budget.seconds``
+    once ``budget.min_rounds`` are done."""
     for fn in fns.values():
         for _ in range(budget.warmup):
             fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
     started = time.perf_counter()
     for done in range(rounds):
-        if done >= budget.min_rounds and time.perf_counter() - started > budget.seconds:
+        if capped and done >= budget.min_rounds and time.perf_counter() - started > budget.seconds:
             break
         for name, fn in fns.items():
             sync(device)
@@ -205,7 +207,24 @@ def median_seconds(fns: dict[str, Callable[[], object]], rounds: int, budget: Bu
             fn()
             sync(device)
             times[name].append(time.perf_counter() - t0)
-    return {name: float(np.median(t)) for name, t in times.items()}
+    return {name: np.array(t) for name, t in times.items()}
+
+
+def median(times: np.ndarray) -> float:
+    """Robust to other jobs briefly taking the shared cores."""
+    return float(np.median(times))
+
+
+def median_seconds(fns: dict[str, Callable[[], object]], rounds: int, budget: Budget,
+                   device: torch.device) -> dict[str, float]:
+    """Median wall time of each of ``fns`` (`timed_rounds`)."""
+    return {name: median(t) for name, t in timed_rounds(fns, rounds, budget, device).items()}
+
+
+def paired_ratio(numerator: np.ndarray, denominator: np.ndarray) -> float:
+    """Median over rounds of the ratio of two calls timed side by side: the load on the shared cores, which
+    changes over seconds, cancels in each round's ratio, where a ratio of medians keeps it."""
+    return float(np.median(numerator / denominator))
 
 
 def sync(device: torch.device) -> None:
@@ -233,40 +252,41 @@ def against_reference(budget: Budget, device: torch.device) -> dict[str, object]
     """Training throughput and batch-1 chunk latency of ``ICADAPT_MODELS`` beside the reference's, with ratios."""
     # Fresh models for each measurement (the same weights: `build` seeds them), so that none is left in
     # another's sampler or training mode.
-    train = median_seconds(
+    train = timed_rounds(
         {"reference": reference_train_step(*build_reference(device), budget.train_batch, device)}
         | {name: icadapt_train_step(*build(config, device), budget.train_batch, False, device)
            for name, config in ICADAPT_MODELS.items()},
         budget.train_steps, budget, device)
-    # All batch-1 chunks in one group, so that each ratio compares chunks timed side by side.
-    chunks = median_seconds(
+    # All batch-1 chunks in one group, so that each ratio compares chunks timed side by side, and all its
+    # rounds: with fewer chunk-long samples, the load would decide the ratios.
+    chunks = timed_rounds(
         {"reference": reference_chunk(*build_reference(device), 1, device)}
         | {f"{name} {sampler}": icadapt_chunk(*build(config, device), sampler, 1, device)
            for name, config in ICADAPT_MODELS.items() for sampler in ("ddpm", config.sampler)},
-        budget.ddpm_chunks, budget, device)
+        budget.ddpm_chunks, budget, device, capped=False)
     # The cost of one denoising step: the network evaluation, many short calls taking turns (the
     # schedulers' own step is the same diffusers code for both).
-    calls = median_seconds(
+    calls = timed_rounds(
         {"reference": reference_denoiser_call(*build_reference(device), device)}
         | {name: icadapt_denoiser_call(*build(config, device), device) for name, config in ICADAPT_MODELS.items()},
-        budget.denoiser_calls, budget, device)
-    ddpm = {"reference": chunks["reference"]} | {name: chunks[f"{name} ddpm"] for name in ICADAPT_MODELS}
-    default = {name: chunks[f"{name} {config.sampler}"] for name, config in ICADAPT_MODELS.items()}
+        budget.denoiser_calls, budget, device, capped=False)
+    ref_chunk = chunks["reference"]
     models: dict[str, dict[str, float]] = {
-        "reference": {"train_samples_per_s": budget.train_batch / train["reference"],
-                      "chunk_ms_ddpm100_b1": 1000 * ddpm["reference"],
-                      "step_ms_b1": 1000 * calls["reference"]},
+        "reference": {"train_samples_per_s": budget.train_batch / median(train["reference"]),
+                      "chunk_ms_ddpm100_b1": 1000 * median(ref_chunk),
+                      "step_ms_b1": 1000 * median(calls["reference"])},
     }
     ratios: dict[str, dict[str, float]] = {}
-    for name in ICADAPT_MODELS:
-        models[name] = {"train_samples_per_s": budget.train_batch / train[name],
-                        "chunk_ms_ddpm100_b1": 1000 * ddpm[name],
-                        "chunk_ms_default_b1": 1000 * default[name],
-                        "step_ms_b1": 1000 * calls[name]}
-        ratios[name] = {"train_throughput": train["reference"] / train[name],
-                        "step_cost": calls[name] / calls["reference"],
-                        "chunk_ddpm100_b1": ddpm[name] / ddpm["reference"],
-                        "chunk_default_b1": default[name] / ddpm["reference"]}
+    for name, config in ICADAPT_MODELS.items():
+        ddpm, default = chunks[f"{name} ddpm"], chunks[f"{name} {config.sampler}"]
+        models[name] = {"train_samples_per_s": budget.train_batch / median(train[name]),
+                        "chunk_ms_ddpm100_b1": 1000 * median(ddpm),
+                        "chunk_ms_default_b1": 1000 * median(default),
+                        "step_ms_b1": 1000 * median(calls[name])}
+        ratios[name] = {"train_throughput": paired_ratio(train["reference"], train[name]),
+                        "step_cost": paired_ratio(calls[name], calls["reference"]),
+                        "chunk_ddpm100_b1": paired_ratio(ddpm, ref_chunk),
+                        "chunk_default_b1": paired_ratio(default, ref_chunk)}
     paper = ratios["paper"]
     targets = [{"ratio": key, "target": f"{op} {bound:.3g}",
                 "measured": paper[key], "met": paper[key] >= bound if op == ">=" else paper[key] <= bound}
@@ -297,7 +317,8 @@ def print_comparison(result: dict[str, object]) -> None:
               "chunk_default_b1", "{:.0f}"),
              ("ms per denoising step, batch 1", "step_ms_b1", "step_ms_b1", "step_cost", "{:.2f}")]
     names = list(ratios)
-    print("\nagainst the reference (ratio: icadapt / reference; chunks against its DDPM-100 chunk)")
+    print("\nagainst the reference (median; ratio: icadapt / reference, median over rounds timed side by side; "
+          "chunks against its DDPM-100 chunk)")
     print(f"{'':<40}{'reference':>10}" + "".join(f"{n:>17}{'ratio':>8}" for n in names))
     for label, metric, ref_metric, ratio, fmt in lines:
         print(f"{label:<40}{fmt.format(models['reference'][ref_metric]):>10}"
