@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from accelerate import Accelerator
 from diffusers import DDPMScheduler
+from torch import nn
 
 import icadapt.train
 from icadapt.checkpoint import (
@@ -30,7 +32,7 @@ from icadapt.errors import InputError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.provenance import environment, git_commit
-from icadapt.train import TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
+from icadapt.train import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
 
@@ -337,3 +339,47 @@ def test_a_copied_run_resumes_where_it_now_lies(data, tmp_path):
     assert latest_checkpoint(first).name == "step_00000010"  # the original is untouched
     with pytest.raises(CheckpointError, match="different config"):
         train(config(data, tmp_path / "b", steps=30, resume=True, lr=5e-4))
+
+
+def test_the_ema_lives_on_its_models_device_a_restored_state_included():
+    # The meta device stands for a GPU: a checkpoint's EMA tensors are read on the CPU, and must not stay there.
+    with torch.device("meta"):
+        model = nn.Sequential(nn.Linear(3, 4), nn.BatchNorm1d(4))
+    from_checkpoint = {k: torch.zeros(v.shape, dtype=v.dtype) for k, v in model.state_dict().items()}
+    for ema in (EMA(model, 0.75, 0.999), EMA(model, 0.75, 0.999, state=from_checkpoint, updates=3)):
+        assert {v.device.type for v in ema.state.values()} == {"meta"}
+        ema.update(model)
+        assert {v.device.type for v in ema.state.values()} == {"meta"}
+        assert ema.state["0.weight"].dtype == torch.float32 and ema.state["1.num_batches_tracked"].dtype == torch.long
+
+
+class Built(Exception):
+    """Stops a training once its EMA is built."""
+
+
+def test_train_builds_the_ema_where_prepare_put_the_model(data, tmp_path, monkeypatch):
+    # On a GPU accelerator.prepare moves the model off the CPU; an EMA built before it would copy every weight
+    # back to the CPU at every step. Here prepare moves the model to the meta device, standing for CUDA.
+    run = train(config(data, tmp_path / "run", steps=10))
+    real_prepare = Accelerator.prepare
+
+    def prepare_elsewhere(self, *args, **kwargs):
+        prepared = real_prepare(self, *args, **kwargs)
+        prepared[0].to("meta")
+        return prepared
+
+    seen = []
+
+    class Spy(EMA):
+        def __init__(self, model, *args, **kwargs):
+            super().__init__(model, *args, **kwargs)
+            seen.append(({p.device.type for p in model.parameters()}, {v.device.type for v in self.state.values()}))
+            raise Built
+
+    monkeypatch.setattr(Accelerator, "prepare", prepare_elsewhere)
+    monkeypatch.setattr(icadapt.train, "EMA", Spy)
+    for cfg in (config(data, tmp_path / "fresh"), config(data, run, resume=True)):  # resumed: a checkpoint's EMA
+        with pytest.raises(Built):
+            train(cfg)
+    assert seen == [({"meta"}, {"meta"})] * 2
+

@@ -229,15 +229,21 @@ class EMA:
     """Exponential moving average of a model's state; decay ``min(max, 1 - n^-power)`` at update n.
 
     The warm-up (``n^-power``, Diffusion Policy's power 0.75) lets early updates move the average
-    fast; buffers are copied, not averaged.
+    fast; buffers are copied, not averaged. Each shadow tensor lives on the device of the model's
+    tensor it averages, ``state`` (a checkpoint's, read on the CPU) included, so an update never copies
+    weights between devices: build it from the model where it trains (after ``accelerator.prepare``).
     """
 
     def __init__(self, model: nn.Module, power: float, max_decay: float,
                  state: dict[str, torch.Tensor] | None = None, updates: int = 0) -> None:
         self.power, self.max_decay, self.updates = power, max_decay, updates
-        source = state if state is not None else model.state_dict()
-        self.state = {k: v.detach().clone().float() if v.is_floating_point() else v.detach().clone()
-                      for k, v in source.items()}
+        own = model.state_dict()
+        source = state if state is not None else own
+        self.state = {k: self._shadow(v.detach().to(own[k].device)) for k, v in source.items()}
+
+    @staticmethod
+    def _shadow(value: torch.Tensor) -> torch.Tensor:
+        return value.clone().float() if value.is_floating_point() else value.clone()
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
@@ -447,9 +453,10 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
     start, ema_state = 0, None
     if resume_from is not None:
         start, ema_state = load_training_state(resume_from, policy, optimizer, schedule)
-    ema = EMA(policy, cfg.ema_power, cfg.ema_max, ema_state, updates=start) if cfg.ema else None
     model, optimizer = accelerator.prepare(policy, optimizer)
     unwrapped: DiffusionPolicy = accelerator.unwrap_model(model)
+    # After prepare: its shadow weights live where the model now does (accelerator.device), not on the CPU.
+    ema = EMA(unwrapped, cfg.ema_power, cfg.ema_max, ema_state, updates=start) if cfg.ema else None
 
     # Logging, on the main process only; a resumed run forgets what it logged after its checkpoint.
     stack = contextlib.ExitStack()
