@@ -32,7 +32,16 @@ from icadapt.errors import InputError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.provenance import environment, git_commit
-from icadapt.train import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
+from icadapt.train import (
+    EMA,
+    StepBatches,
+    TrainConfig,
+    fit_normalizer,
+    param_groups,
+    resolve_policy_config,
+    step_batches,
+    train,
+)
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
 
@@ -383,3 +392,65 @@ def test_train_builds_the_ema_where_prepare_put_the_model(data, tmp_path, monkey
             train(cfg)
     assert seen == [({"meta"}, {"meta"})] * 2
 
+
+def pixel_data(path: Path, n: int = 2, T: int = 8, size: int = 24) -> Path:
+    rng = np.random.default_rng(0)
+    with EpisodeWriter(path, task="toy", settings={}) as writer:
+        for _ in range(n):
+            writer.add(Episode(actions=rng.uniform(-1, 1, (T, 2)).astype(np.float32),
+                               obs={"pixels": rng.integers(0, 256, (T, size, size, 3), dtype=np.uint8),
+                                    "state": rng.normal(size=(T, 3)).astype(np.float32)},
+                               rewards=np.zeros(T, np.float32), dones=np.zeros(T, np.uint8)))
+    return path
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_loader_workers_draw_the_batches_the_training_loop_draws(tmp_path, workers):
+    from icadapt.data.episodes import read_episodes
+
+    ds = WindowDataset(read_episodes(pixel_data(tmp_path / "p.hdf5")), parse_dynamics("additive:x:U(-0.5,0.5)"), 2, 4,
+                       obs_keys=("state", "pixels"))
+    source = StepBatches(ds, seed=3, process=1, batch_size=8)
+    steps = range(5, 12)
+    in_loop = list(step_batches(source, steps))
+    ahead = list(step_batches(source, steps, num_workers=workers))
+    for step, (seed_a, a), (seed_b, b) in zip(steps, in_loop, ahead, strict=True):
+        rng = np.random.default_rng([3, 1, step])  # what train() has always drawn at this step: noise seed first
+        assert seed_a == seed_b == int(rng.integers(2**62))
+        reference = ds.sample_batch(rng, 8)
+        assert sorted(a) == sorted(b) == sorted(reference)
+        for key in reference:
+            assert torch.equal(a[key], reference[key]) and torch.equal(b[key], reference[key]), (step, key)
+    assert not torch.equal(in_loop[0][1]["pixels"], in_loop[1][1]["pixels"])  # each step its own windows
+
+
+def checkpoint_digests(run: Path) -> dict[str, str]:
+    ckpt = latest_checkpoint(run)
+    return {name: hashlib.sha256((ckpt / name).read_bytes()).hexdigest()
+            for name in ("model.safetensors", "ema.safetensors")}
+
+
+def test_a_run_with_loader_workers_trains_the_same_weights_and_resumes_to_them(tmp_path, monkeypatch):
+    data = pixel_data(tmp_path / "pixels.hdf5")
+    small = dict(steps=6, batch_size=4, checkpoint_every=3, log_every=3)
+    straight = train(config(data, tmp_path / "a", **small))
+    ahead = train(config(data, tmp_path / "b", num_workers=2, **small))
+    assert checkpoint_digests(ahead) == checkpoint_digests(straight)  # bit for bit, dropout included
+    assert [r["loss"] for r in log(ahead)] == [r["loss"] for r in log(straight)]
+
+    real_save = icadapt.train.save_checkpoint
+
+    def die_at_the_second_checkpoint(*args, **kwargs):
+        if args[1] == 6:
+            raise Crash
+        real_save(*args, **kwargs)
+
+    monkeypatch.setattr(icadapt.train, "save_checkpoint", die_at_the_second_checkpoint)
+    with pytest.raises(Crash):
+        train(config(data, tmp_path / "c", num_workers=2, **small))
+    monkeypatch.setattr(icadapt.train, "save_checkpoint", real_save)
+    assert latest_checkpoint(tmp_path / "c").name == "step_00000003"
+    resumed = train(config(data, tmp_path / "c", num_workers=1, resume=True, **small))  # workers may change
+    assert checkpoint_digests(resumed) == checkpoint_digests(straight)
+    with pytest.raises(ValueError, match="TrainConfig.num_workers must be >= 0"):
+        config(data, tmp_path / "d", num_workers=-1)

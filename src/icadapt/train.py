@@ -22,7 +22,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -55,9 +55,11 @@ from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 from icadapt.provenance import environment, kernel_differences
 
-# Fields that may differ when a run is resumed: how long and how verbosely it goes on, and where its
-# directory now lies (a run copied or moved elsewhere resumes there).
-RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "progress", "out")
+# Fields that may differ when a run is resumed: how long and how verbosely it goes on, where its
+# directory now lies (a run copied or moved elsewhere resumes there), and how its batches are read
+# (the batches are the same whoever draws them).
+RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "progress", "out",
+                     "num_workers")
 # TrainConfig fields that only set how the trained policy acts (they resolve to PolicyConfig's INFERENCE_FIELDS):
 # a run is reused, or resumed, under new values, and a reused run's config.json is updated to them.
 INFERENCE_TRAIN_FIELDS = ("n_act", "n_act_warmup")
@@ -119,6 +121,9 @@ class TrainConfig:
     bf16: bool = _help(False, "bfloat16 autocast for the forward pass")
     seed: int = _help(0, "seed of every random draw of the run")
     normalizer_windows: int = _help(20000, "windows sampled to fit the normalizer")
+    num_workers: int = _help(0, "processes that draw the training batches ahead of the loop (a torch DataLoader, "
+                             "pinned memory on CUDA; 0 = in the loop): the same batches either way; "
+                             "worth it for pixels on a GPU")
     checkpoint_every: int = _help(1000, "save a checkpoint every this many steps (and at the end)")
     log_every: int = _help(50, "write a log.jsonl line every this many steps")
     resume: bool = _help(False, "continue the run in out from its last checkpoint")
@@ -145,6 +150,7 @@ class TrainConfig:
         need(0 < self.ema_power, "ema_power", "> 0")
         need(0 < self.ema_max < 1, "ema_max", "in (0, 1)")
         need(self.normalizer_windows >= 1, "normalizer_windows", ">= 1")
+        need(self.num_workers >= 0, "num_workers", ">= 0 (0 draws the batches in the training loop)")
         need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
@@ -256,6 +262,43 @@ class EMA:
                 shadow.lerp_(value.detach().to(shadow.device, shadow.dtype), 1.0 - decay)
             else:
                 shadow.copy_(value)
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Item ``step``: the noise seed and the batch of that optimizer step, drawn as the training loop draws
+    them, from one generator seeded by ``(seed, process, step)``; whoever draws it, in whatever order,
+    gets the same. A map-style dataset, so that a `torch.utils.data.DataLoader` over the steps to go
+    returns them in order whatever its number of workers."""
+
+    def __init__(self, dataset: WindowDataset, seed: int, process: int, batch_size: int) -> None:
+        self.dataset, self.seed, self.process, self.batch_size = dataset, seed, process, batch_size
+
+    def __getitem__(self, step: int) -> tuple[int, dict[str, torch.Tensor]]:
+        rng = np.random.default_rng([self.seed, self.process, int(step)])
+        noise_seed = int(rng.integers(2**62))  # first, then the windows: the order the loop always drew them in
+        return noise_seed, self.dataset.sample_batch(rng, self.batch_size)
+
+
+def step_batches(source: StepBatches, steps: range, num_workers: int = 0,
+                 pin_memory: bool = False) -> Iterator[tuple[int, dict[str, torch.Tensor]]]:
+    """``source``'s items for ``steps``, in order: drawn here, one per step, with ``num_workers=0``; else by
+    a DataLoader whose workers draw ahead (two batches each) into ``pin_memory`` pages. The workers stop
+    when the iteration ends or the generator is closed."""
+    if num_workers == 0:
+        for step in steps:
+            yield source[step]
+        return
+    # Its own generator: a DataLoader seeds its workers from torch's global one otherwise, whose draws (dropout)
+    # would then differ from an in-loop run's. The workers draw nothing from theirs.
+    loader = torch.utils.data.DataLoader(source, batch_size=None, sampler=steps, num_workers=num_workers,
+                                         pin_memory=pin_memory, prefetch_factor=2,
+                                         generator=torch.Generator().manual_seed(source.seed))
+    iterator = iter(loader)
+    try:
+        for noise_seed, batch in iterator:
+            yield int(noise_seed), batch
+    finally:
+        del iterator  # shuts the workers down now, not whenever the garbage collector gets to it
 
 
 def calibration_windows(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> dict[str, torch.Tensor]:
@@ -489,12 +532,18 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
                 calibrate(unwrapped, ema, windows)
             save_checkpoint(run_dir, step, unwrapped, ema.state if ema else None, optimizer, schedule)
 
+    # Step i's batch and noise from a generator seeded by (seed, process, i), drawn here or by loader workers.
+    device = accelerator.device
+    pinned = cfg.num_workers > 0 and device.type == "cuda"
+    batches = stack.enter_context(contextlib.closing(step_batches(
+        StepBatches(dataset, cfg.seed, accelerator.process_index, cfg.batch_size), range(start, cfg.steps),
+        cfg.num_workers, pin_memory=pinned)))
+
     model.train()
     with stack:
-        for step in range(start, cfg.steps):
-            rng = np.random.default_rng([cfg.seed, accelerator.process_index, step])
-            noise_gen = torch.Generator(accelerator.device).manual_seed(int(rng.integers(2**62)))
-            batch = dataset.sample_batch(rng, cfg.batch_size)
+        for step, (noise_seed, batch) in zip(range(start, cfg.steps), batches):
+            noise_gen = torch.Generator(device).manual_seed(noise_seed)
+            batch = {k: v.to(device, non_blocking=pinned) for k, v in batch.items()}  # on the CPU: the same tensors
             with torch.autocast(accelerator.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, parts = model(batch, generator=noise_gen)
             accelerator.backward(loss)
