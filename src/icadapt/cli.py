@@ -139,7 +139,7 @@ def _commands() -> dict[str, Command]:
         "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
         "export-lerobot": (ExportConfig, _export_lerobot, "write an episode file as a LeRobotDataset v3.0 directory "
                            "(parquet frames, PNG images), which train --data also reads"),
-        "reproduce": (ReproduceConfig, _reproduce, "run one of the paper's studies (a recipe in configs/) end to end: "
+        "reproduce": (ReproduceConfig, _reproduce, "run one of the paper's studies (a shipped recipe, or a TOML file) end to end: "
                       "collect, train, sweep, report; reruns resume"),
         "report": (ReportConfig, _report, "one markdown report (plot, tables with CIs, RED, probes) over a directory of sweeps"),
         "probe": (ProbeConfig, _probe, "self-delusion diagnostic: eps read-out teacher-forced vs closed loop"),

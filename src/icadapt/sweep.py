@@ -46,6 +46,7 @@ from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_t
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
 from icadapt.metrics import REDResult, SuccessRate, format_red, red_from_counts
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
+from icadapt.progress import progress_bar
 from icadapt.provenance import environment, kernel_differences, record
 
 SWEEP_FILE = "sweep.json"
@@ -474,13 +475,11 @@ def _run_cells(spec: SweepSpec, out: Path, executor: Executor, progress: bool,
                on_cell: Callable[[CellResult], None] | None) -> tuple[tuple[CellResult, ...], int]:
     """Run the cells not yet in ``out/cells.jsonl``, writing each as it finishes; returns every cell in
     spec order and how many were already done."""
-    from tqdm import tqdm
-
     done = load_cells(out, spec)
     skipped = len(done)
     todo = [(i, c) for i, c in enumerate(spec.cells) if c.label not in done]
     partial: dict[int, list[EpisodeResult]] = {i: [] for i, _ in todo}
-    bar = tqdm(
+    bar = progress_bar(
         total=len(spec.cells) * spec.episodes, initial=skipped * spec.episodes, unit="ep",
         disable=not progress, desc=spec.policy.label, dynamic_ncols=True,
     )

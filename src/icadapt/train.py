@@ -30,7 +30,6 @@ from accelerate import Accelerator
 from accelerate.utils import set_seed
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from torch import nn
-from tqdm.auto import tqdm
 
 from icadapt.checkpoint import (
     CHECKPOINTS,
@@ -53,6 +52,7 @@ from icadapt.fileio import DirectoryLock, remove_temporaries, write_json_atomic,
 from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
+from icadapt.progress import progress_bar
 from icadapt.provenance import environment, kernel_differences
 
 # Fields that may differ when a run is resumed: how long and how verbosely it goes on, where its
@@ -518,7 +518,7 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
                     "tensorboard=True needs the tensorboard package (pip install icadapt[tensorboard])"
                 ) from None
             writer = stack.enter_context(SummaryWriter(str(run_dir / "tensorboard")))
-    bar = stack.enter_context(tqdm(total=cfg.steps, initial=start, disable=not (main and cfg.progress), desc="train"))
+    bar = stack.enter_context(progress_bar(total=cfg.steps, initial=start, disable=not (main and cfg.progress), desc="train"))
     samples_per_step = cfg.batch_size * accelerator.num_processes
     tick, tick_step, losses = time.perf_counter(), start, {}
 
