@@ -25,7 +25,8 @@ from icadapt.errors import BusyError, InputError, MissingError
 LOCK_FILE = ".icadapt.lock"
 
 
-def fsync_directory(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """fsync a file or a directory by its path (a directory's fsync makes a rename in it durable)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -52,7 +53,7 @@ def write_text_atomic(path: str | Path, text: str, *, durable: bool = True) -> N
         tmp.unlink(missing_ok=True)
         raise
     if durable:
-        fsync_directory(path.parent)
+        fsync_path(path.parent)
 
 
 def write_json_atomic(path: str | Path, data: Any, *, durable: bool = True) -> None:

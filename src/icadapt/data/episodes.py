@@ -40,6 +40,7 @@ import h5py
 import numpy as np
 
 from icadapt.errors import ExistsError, InputError, MissingError, StateError
+from icadapt.fileio import fsync_path
 
 __all__ = [
     "FORMAT_VERSION",
@@ -242,14 +243,6 @@ def _decode_attrs(attrs: h5py.AttributeManager, skip: frozenset[str]) -> dict[st
 # writing
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class EpisodeWriter:
     """Writes episodes to ``path`` atomically; use as a context manager.
 
@@ -445,7 +438,7 @@ class EpisodeWriter:
             self._data.attrs["num_demos"] = self._num_demos
             self._data.attrs["total"] = self._total
             self._file.close()
-            _fsync(self._tmp)
+            fsync_path(self._tmp)
             # Re-checked because the file may have appeared while episodes were collected.
             if not self._overwrite and self.path.exists():
                 raise ExistsError(
@@ -457,7 +450,7 @@ class EpisodeWriter:
             self._discard()
             raise
         # Persist the rename itself, not only the file's bytes.
-        _fsync(self.path.parent)
+        fsync_path(self.path.parent)
         self._state = "closed"
         return self.path
 
