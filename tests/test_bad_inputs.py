@@ -168,6 +168,7 @@ CASES = [
     Case("train-dynamics-axis", train("--train-dynamics", "additive:q:U(-0.5,0.5)"), "additive:q"),
     Case("train-dynamics-range", train("--train-dynamics", "additive:x:U(0.5,-0.5)"), "U(0.5,-0.5)"),
     Case("train-ema-max", train("--ema-max", "1.5"), "--ema-max"),
+    Case("train-num-workers-negative", train("--num-workers", "-1"), "--num-workers"),
     # train: the episode file
     Case("train-data-missing", train(data=f"{W}/absent.hdf5"), "absent.hdf5"),
     Case("train-data-not-hdf5", train(data=f"{W}/junk.hdf5"), "junk.hdf5", write("junk.hdf5", "not an hdf5 file")),
@@ -230,6 +231,9 @@ CASES = [
     Case("eval-adapter", evaluate("--adapter", "kalman"), "kalman"),
     Case("eval-forgetting", evaluate("--adapter", "explicit", "--forgetting", "0"), "forgetting"),
     Case("eval-executor", evaluate("--executor", "slurm"), "--executor"),
+    Case("eval-device-unknown", evaluate("--device", "gpu"), "--device"),
+    # No machine has a 100th CUDA device, and one without CUDA has none: refused either way, naming the flag.
+    Case("eval-device-absent", evaluate("--device", "cuda:99"), "--device cuda:99"),
     Case("eval-task", ("eval", "--policy", RUN, "--task", "metaworld/fly-v3", "--sweep", GRID, "--out", f"{W}/s"),
          "fly-v3"),
     Case("eval-video-cell", evaluate("--videos", "0.7"), "0.7"),
@@ -260,6 +264,7 @@ CASES = [
     Case("eval-out-a-file", evaluate(out=DEMOS), "demos.hdf5"),
     # probe
     Case("probe-run-missing", ("probe", f"{W}/absent", "--task", TASK), "absent"),
+    Case("probe-device", probe("--device", "tpu"), "--device"),
     Case("probe-grid", probe("--grid", "additive:x:0.5"), "additive:x:0.5"),
     Case("probe-episodes", probe("--episodes", "0"), "--episodes"),
     Case("probe-dynamics-number", probe(), "train_dynamics",
@@ -281,6 +286,7 @@ CASES = [
     Case("reproduce-task", ("reproduce", "fig3", "--task", "metaworld/fly-v3", "--profile", "smoke", "--out",
                             f"{W}/r"), "fly-v3"),
     Case("reproduce-workers", reproduce("--workers", "-1"), "--workers"),
+    Case("reproduce-device", reproduce("--device", "cuda:99"), "--device cuda:99"),
     Case("reproduce-out-foreign", reproduce(out=f"{W}/sweeps"), "reproduce.json"),
     Case("reproduce-manifest-list", reproduce(out=f"{W}/sweeps"), "reproduce.json", write("sweeps/reproduce.json", "[]")),
     Case("reproduce-manifest-not-json", reproduce(out=f"{W}/sweeps"), "reproduce.json",

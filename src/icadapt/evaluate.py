@@ -71,6 +71,8 @@ class PolicySpec:
     on ``data`` (by default the run's training demonstrations) and weighs a step
     ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act`` and
     ``n_act_warmup`` override the run's (`PolicyConfig`); None keeps what it was trained with.
+    Where the policy runs is not part of the spec (the executor says, `build`'s ``device``): a
+    sweep's description holds the spec, and a sweep resumed on another device resumes.
     """
 
     source: str = EXPERT
@@ -133,7 +135,9 @@ class PolicySpec:
             return base
         return f"{base} + {self.adapter}" + (f" (forgetting {self.forgetting:g})" if self.forgetting != 1.0 else "")
 
-    def build(self, task: Task) -> Policy:
+    def build(self, task: Task, device: str | torch.device = "cpu") -> Policy:
+        """The policy, a run's on ``device`` (its observations come as numpy arrays from envs on the CPU,
+        and the policy moves them; the expert and the adapters' own arithmetic stay on the CPU)."""
         if self.is_expert:
             nominal: Policy = task.make_expert(noise=self.noise, seed=self.seed)
         else:
@@ -142,7 +146,7 @@ class PolicySpec:
             run = Path(self.source)
             if not run.is_dir():
                 raise MissingError(f"policy run directory {str(run)!r} does not exist")
-            nominal = load_policy(run, **self.inference)
+            nominal = load_policy(run, device=device, **self.inference)
         if self.adapter == "none":
             return nominal
         from icadapt.adapters import ExplicitEstimator, InverseDynamics, OracleAdapter
@@ -683,10 +687,12 @@ def evaluate(
     workers: int = 2,
     traces: bool = False,
     on_result: Callable[[EpisodeResult], None] | None = None,
+    device: str | torch.device = "cpu",
 ) -> list[EpisodeResult]:
-    """Episodes ``0..episodes-1`` of one cell (env seed ``base_seed + k``) under ``dynamics``."""
+    """Episodes ``0..episodes-1`` of one cell (env seed ``base_seed + k``) under ``dynamics``; a `PolicySpec`
+    is built with its policy on ``device``."""
     if isinstance(policy, PolicySpec):
-        policy = policy.build(task)
+        policy = policy.build(task, device)
     return rollout(
         task,
         policy,
@@ -708,18 +714,19 @@ def record_videos(
     base_seed: int = 0,
     fps: int = 20,
     workers: int = 1,
+    device: str | torch.device = "cpu",
 ) -> list[Path]:
     """Write one mp4 per episode (``<dynamics>_ep<k>.mp4``) of the cell's first ``episodes`` episodes.
 
     Frames are the task's ``pixels`` observations in pixels mode, else
     ``env.render()``. With ``workers >= 1`` rendering happens in a spawned
-    process, which picks its GL backend from ``MUJOCO_GL`` at start.
+    process, which picks its GL backend from ``MUJOCO_GL`` at start. A run's policy runs on ``device``.
     """
     import imageio.v2 as imageio
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    policy = policy_spec.build(task)
+    policy = policy_spec.build(task, device)
     results = rollout(
         task, policy, episode_jobs(dynamics, episodes, base_seed), slots=1, workers=workers, render=True
     )

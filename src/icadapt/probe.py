@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from icadapt.data.windows import WindowDataset
+from icadapt.device import AUTO, DEVICE_HELP, resolve_device
 from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_sweep
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.wrappers import DynamicsWrapper
@@ -242,8 +243,10 @@ class ProbeConfig:
     windows: int = field(default=64, metadata={"help": "teacher-forced windows per step"})
     steps: int = field(default=30, metadata={"help": "steps since episode start to report"})
     seed: int = field(default=0, metadata={"help": "seed of windows, eps draws and episodes"})
+    device: str = field(default=AUTO, metadata={"help": DEVICE_HELP})
 
     def __post_init__(self) -> None:
+        resolve_device(self.device)
         if not (1 <= self.episodes <= MAX_EPISODES and 2 <= self.windows <= 100_000 and 2 <= self.steps <= 10_000):
             raise InputError(f"--episodes must be in 1..{MAX_EPISODES}, --windows in 2..100000 and --steps in 2..10000, "
                              f"got {self.episodes}, {self.windows} and {self.steps}")
@@ -345,7 +348,7 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
 
     run_cfg = read_run_config(cfg.run)
     train_cfg = run_cfg["train"]
-    policy = load_policy(cfg.run)
+    policy = load_policy(cfg.run, device=resolve_device(cfg.device))
     data = cfg.data or Path(train_cfg["data"])
     dynamics = parse_dynamics(train_cfg["train_dynamics"])
     _additive_dim(dynamics.spec)

@@ -34,6 +34,7 @@ from icadapt import __version__
 from icadapt.checkpoint import CONFIG_FILE
 from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
 from icadapt.data.collect import collect
+from icadapt.device import AUTO, DEVICE_HELP, resolve_device
 from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
@@ -55,10 +56,14 @@ class ReproduceConfig:
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
     fresh: bool = field(default=False, metadata={"help": "delete the output directory (only ever a reproduce "
                                                  "directory) and start over"})
+    device: str = field(default=AUTO, metadata={"help": "where the sweeps' policies run: " + DEVICE_HELP.partition(": ")[2]
+                                                        + " (not part of the reproduction: it resumes on another "
+                                                        "device; training runs where accelerate puts it)"})
 
     def __post_init__(self) -> None:
         if self.workers < 0:
             raise InputError(f"--workers must be >= 0, got {self.workers}")
+        resolve_device(self.device)
 
     @property
     def command(self) -> str:
@@ -254,7 +259,7 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan) -> 
     for job in plan.trains:
         with manifest.stage(f"train/{job.name}"):
             _say(f"train {job.name}: {train_or_reuse(replace(job.config, progress=cfg.progress), job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
-    executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots)
+    executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots, device=str(resolve_device(cfg.device)))
     for job in plan.evals:
         with manifest.stage(f"eval/{job.sweep}/{job.entry}"):
             result = run_sweep(job.spec, job.out, executor=executor, progress=cfg.progress, print_results=False)

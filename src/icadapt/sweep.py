@@ -40,6 +40,7 @@ import numpy as np
 
 from icadapt import __version__
 from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
+from icadapt.device import AUTO, DEVICE_HELP, resolve_device
 from icadapt.envs import Task, make_task
 from icadapt.errors import ExistsError, InputError, StateError
 from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_text_atomic
@@ -245,20 +246,24 @@ def _jobs(spec: SweepSpec, cells: Sequence[tuple[int, Cell]]) -> list[EpisodeJob
 class LocalExecutor:
     """The process-based engine: ``slots`` envs over ``workers`` spawned processes, one policy here.
 
-    All pending cells' episodes form one queue, so slots do not idle at cell boundaries.
+    All pending cells' episodes form one queue, so slots do not idle at cell boundaries. The policy
+    runs on ``device`` (a torch device or its name, `icadapt.device.resolve_device`), the envs on the
+    CPU; the device is not part of the sweep's description, so a sweep resumes on another one.
     """
 
     workers: int = 2
     slots: int = 4
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.workers < 0 or self.slots <= 0:
             raise InputError(f"local executor needs workers >= 0 and slots > 0, got {self.workers}, {self.slots}")
+        resolve_device(str(self.device), "the local executor's device")
 
     def run(
         self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
     ) -> None:
-        policy = spec.policy.build(spec.task)
+        policy = spec.policy.build(spec.task, resolve_device(str(self.device), "the local executor's device"))
         rollout(
             spec.task, policy, _jobs(spec, cells), slots=self.slots, workers=self.workers,
             traces=spec.traces, on_result=on_result,
@@ -523,6 +528,7 @@ def run_sweep(
     on_cell: Callable[[CellResult], None] | None = None,
     video_cells: Sequence[str] = (),
     video_episodes: int = 2,
+    device: str = "cpu",
 ) -> SweepResult:
     """Run (or resume) ``spec`` into ``out_dir`` and return its cells, plot and RED.
 
@@ -530,7 +536,8 @@ def run_sweep(
     dashed out-of-distribution parts; when None it is read from the policy's run
     config (see `training_delta`). ``on_cell`` is called after each finished cell
     has been written. ``video_cells`` (specs or grid values) get
-    ``video_episodes`` mp4 rollouts each in ``out_dir/videos``.
+    ``video_episodes`` mp4 rollouts each in ``out_dir/videos``, with the policy on ``device`` (the
+    executor places the sweep's own).
 
     The sweep holds ``out_dir``'s lock (`icadapt.fileio.DirectoryLock`) while it runs, so a second sweep
     into the same directory is refused; one that fails before finishing a cell leaves no ``sweep.json``
@@ -569,7 +576,8 @@ def run_sweep(
                 out / BARS_FILE, title=title,
             )
         for cell in videos:
-            record_videos(spec.task, spec.policy, cell.dynamics, video_episodes, out / VIDEO_DIR, base_seed=spec.seed)
+            record_videos(spec.task, spec.policy, cell.dynamics, video_episodes, out / VIDEO_DIR, base_seed=spec.seed,
+                          device=device)
         if print_results:
             print_table(cells, title)
             if red is not None:
@@ -617,10 +625,16 @@ class EvalConfig:
     traces: bool = field(default=False, metadata={"help": "record per-step commanded and executed actions"})
     videos: tuple[str, ...] = field(default=(), metadata={"help": "cells (specs or grid values) to record mp4 videos of"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    device: str = field(default=AUTO, metadata={"help": DEVICE_HELP + " (not part of the sweep: it resumes on "
+                                                        "another device); Ray tasks load it on their CPU"})
 
     def __post_init__(self) -> None:
         if self.executor not in ("local", "ray"):
             raise InputError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
+        device = resolve_device(self.device)
+        if self.executor == "ray" and device.type != "cpu" and self.device != AUTO:
+            raise InputError(f"--device {self.device} applies to the local executor; Ray tasks load the policy on "
+                             "their CPU (pass --device cpu or auto with --executor ray)")
         if (self.sweep is None) == (not self.schedules):
             raise InputError("give exactly one of --sweep (a grid) and --schedules")
 
@@ -631,7 +645,10 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
                         n_act_warmup=cfg.n_act_warmup, forgetting=cfg.forgetting)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
+    device = str(resolve_device(cfg.device))
     executor: Executor = (
-        RayExecutor(address=cfg.address) if cfg.executor == "ray" else LocalExecutor(workers=cfg.workers, slots=cfg.slots)
+        RayExecutor(address=cfg.address) if cfg.executor == "ray"
+        else LocalExecutor(workers=cfg.workers, slots=cfg.slots, device=device)
     )
-    return run_sweep(spec, cfg.out, executor=executor, delta=cfg.delta, progress=cfg.progress, video_cells=cfg.videos)
+    return run_sweep(spec, cfg.out, executor=executor, delta=cfg.delta, progress=cfg.progress, video_cells=cfg.videos,
+                     device=device)
