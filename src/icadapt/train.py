@@ -22,12 +22,12 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
 from accelerate import Accelerator
-from accelerate.utils import set_seed
+from accelerate.utils import broadcast_object_list, get_int_from_env, set_seed
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from torch import nn
 
@@ -47,7 +47,7 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import Task, make_task, task_families
-from icadapt.errors import ExistsError, InputError, MissingError
+from icadapt.errors import ExistsError, IcadaptError, InputError, MissingError, StateError
 from icadapt.fileio import DirectoryLock, remove_temporaries, write_json_atomic, write_text_atomic
 from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
@@ -423,15 +423,46 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
     ``base_policy`` replaces the preset ``cfg.preset`` names (programmatic use, e.g. a tiny model in
     tests); ``cfg``'s history, ablation, action-scale and encoder fields apply to it all the same.
     The main process holds the run directory's lock (`icadapt.fileio.DirectoryLock`) throughout, so a
-    second train into the same directory is refused instead of mixing with this one.
+    second train into the same directory is refused instead of mixing with this one. Under
+    ``accelerate launch`` only the main process looks at the directory and writes to it; the others
+    learn from it where to start, or the error that stops the run, and raise that error too rather
+    than wait for a main process that has given up.
     """
     # Mixed precision stays out of the Accelerator: its state is one per process and would refuse
     # a second train() call in the same process with another setting; bf16 is an autocast below.
     accelerator = Accelerator(mixed_precision="no")
-    if not accelerator.is_main_process:
-        return _train(cfg, base_policy, accelerator)
-    with DirectoryLock(cfg.out, "training run"):
-        return _train(cfg, base_policy, accelerator)
+    launched = get_int_from_env(["WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE"], 1)
+    if launched > 1 and accelerator.num_processes == 1:
+        # torchrun (or accelerate launch --multi_gpu) without a GPU: accelerate runs each process alone, and
+        # every one of them would train the whole run into the same directory.
+        raise StateError(f"launched as {launched} processes, but accelerate runs each alone (no GPU it can use); "
+                         "to train on CPUs across processes set ACCELERATE_USE_CPU=1 (gloo), or launch one process")
+    run_dir = Path(cfg.out)
+    with contextlib.ExitStack() as held:
+        def look() -> Path | None:
+            held.enter_context(DirectoryLock(run_dir, "training run"))
+            remove_temporaries(run_dir)
+            remove_temporaries(run_dir / CHECKPOINTS)
+            return _resume_point(run_dir, cfg)
+
+        return _train(cfg, base_policy, accelerator, _on_main(accelerator, look))
+
+
+def _on_main(accelerator: Accelerator, work: Callable[[], Any]) -> Any:
+    """``work()`` run on the main process; every process returns its result, or raises the error it raised
+    on purpose (an `IcadaptError` or an OS error: one the command line reports)."""
+    outcome: list[Any] = [None, None]
+    if accelerator.is_main_process:
+        try:
+            outcome = [work(), None]
+        except (IcadaptError, OSError) as err:
+            outcome = [None, err]
+    if accelerator.num_processes > 1:
+        outcome = broadcast_object_list(outcome, from_process=0)
+    result, error = outcome
+    if error is not None:
+        raise error
+    return result
 
 
 def _resume_point(run_dir: Path, cfg: TrainConfig) -> Path | None:
@@ -454,17 +485,11 @@ def _resume_point(run_dir: Path, cfg: TrainConfig) -> Path | None:
     return last
 
 
-def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Accelerator) -> Path:
+def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Accelerator,
+           resume_from: Path | None) -> Path:
+    """The run, on every process, from ``resume_from`` (the main process's `_resume_point`)."""
     main = accelerator.is_main_process
     run_dir = Path(cfg.out)
-    resume_from = None
-    if main:
-        remove_temporaries(run_dir)
-        remove_temporaries(run_dir / CHECKPOINTS)
-        resume_from = _resume_point(run_dir, cfg)
-    accelerator.wait_for_everyone()  # every process has looked before the main one writes config.json
-    if not main:
-        resume_from = latest_checkpoint(run_dir) if (run_dir / CONFIG_FILE).exists() else None
     set_seed(cfg.seed)
 
     # Data: windows re-expressed under one theta each, drawn from the training dynamics.
@@ -564,6 +589,10 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
                 record = {"step": done, **means, "lr": schedule.get_last_lr()[0],
                           "samples_per_s": samples_per_step * (done - tick_step) / max(now - tick, 1e-9),
                           "grad_norm": None if grad_norm is None else float(grad_norm)}
+                if accelerator.num_processes > 1:
+                    # Each process's own mean: equal only if the processes drew the same batches and noise.
+                    own = torch.stack(losses["loss"]).mean().reshape(1).to(device)
+                    record["process_losses"] = [float(x) for x in accelerator.gather(own)]
                 tick, tick_step, losses = now, done, {}
                 bar.set_postfix(loss=f"{record['loss']:.4f}", sps=f"{record['samples_per_s']:.0f}")
                 if main:
