@@ -21,6 +21,7 @@ from icadapt.checkpoint import (
     CheckpointError,
     latest_checkpoint,
     load_policy,
+    load_training_state,
     read_run_config,
     save_checkpoint,
     write_run_config,
@@ -454,3 +455,29 @@ def test_a_run_with_loader_workers_trains_the_same_weights_and_resumes_to_them(t
     assert checkpoint_digests(resumed) == checkpoint_digests(straight)
     with pytest.raises(ValueError, match="TrainConfig.num_workers must be >= 0"):
         config(data, tmp_path / "d", num_workers=-1)
+
+
+def test_a_checkpoint_written_where_cuda_was_used_restores_its_generator(tmp_path, monkeypatch):
+    # No GPU here: CUDA's generator is faked. On a GPU, dropout and the image augmentation draw from it, so a
+    # resumed run that did not get it back would not take the draws the uninterrupted run takes.
+    policy = DiffusionPolicy(TINY, Normalizer.fit(torch.randn(50, 2), torch.randn(50, 3)), 2, 3)
+    opt = torch.optim.AdamW(param_groups(policy, 1e-3, 1e-3), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    policy(WindowDataset(episodes(), parse_dynamics("none"), 1, 4).sample_batch(np.random.default_rng(0), 4))[0].backward()
+    opt.step()
+    write_run_config(tmp_path, {"note": "hand-made"}, TINY, {"action_dim": 2, "state_dim": 3, "image_shape": None})
+    cuda_state = torch.arange(16, dtype=torch.uint8)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state.clone())
+    restored = []
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, device="cuda": restored.append(state))
+    ckpt = save_checkpoint(tmp_path, 1, policy, None, opt, sched)
+    saved = torch.load(ckpt / "training_state.pt", weights_only=True)
+    assert torch.equal(saved["cuda_rng"], cuda_state)
+    assert all(t.device.type == "cpu" for s in saved["optimizer"]["state"].values() for t in s.values())
+    load_training_state(ckpt, policy, opt, sched)
+    assert len(restored) == 1 and torch.equal(restored[0], cuda_state)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # resumed where there is no CUDA: ignored
+    load_training_state(ckpt, policy, opt, sched)
+    assert len(restored) == 1

@@ -9,7 +9,8 @@ Layout of a run directory::
         model.safetensors            policy weights
         ema.safetensors              EMA weights (when training kept an EMA)
         normalizer.safetensors       fitted action/state ranges
-        training_state.pt            optimizer + LR schedule + torch RNG (tensors and plain values only)
+        training_state.pt            optimizer + LR schedule + torch RNG, and CUDA's where it was used
+                                     (tensors, on the CPU, and plain values only)
         meta.json                    step, and the SHA-256 of every file above
 
 A checkpoint is built in a hidden temporary directory and renamed into place,
@@ -138,8 +139,12 @@ def save_checkpoint(run_dir: Path, step: int, policy: DiffusionPolicy, ema: dict
         if ema is not None:
             save_file(_contiguous(ema), tmp / "ema.safetensors")
         save_file(policy.normalizer.state_tensors(), tmp / "normalizer.safetensors")
-        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "torch_rng": torch.get_rng_state()}, tmp / "training_state.pt")
+        state = {"optimizer": _on_cpu(optimizer.state_dict()), "scheduler": scheduler.state_dict(),
+                 "torch_rng": torch.get_rng_state()}
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            # On a GPU, dropout and augmentation draw from CUDA's generator: a resumed run needs it back.
+            state["cuda_rng"] = torch.cuda.get_rng_state()
+        torch.save(state, tmp / "training_state.pt")
         files = {p.name: _sha256(p) for p in sorted(tmp.iterdir())}
         _fsync_write(tmp / "meta.json", json.dumps({"step": step, "sha256": files}, indent=2))
         if final.exists():
@@ -152,6 +157,17 @@ def save_checkpoint(run_dir: Path, step: int, policy: DiffusionPolicy, ema: dict
     for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
         shutil.rmtree(old)
     return final
+
+
+def _on_cpu(value: Any) -> Any:
+    """``value`` with every tensor in it (in dicts, lists and tuples) on the CPU: an optimizer's state on a GPU."""
+    if torch.is_tensor(value):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {k: _on_cpu(v) for k, v in value.items()}
+    if type(value) in (list, tuple):
+        return type(value)(_on_cpu(v) for v in value)
+    return value
 
 
 def _contiguous(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -199,7 +215,8 @@ def read_tensors(path: Path, expected: dict[str, torch.Tensor] | None = None) ->
 
 def load_training_state(ckpt: Path, policy: DiffusionPolicy, optimizer: torch.optim.Optimizer,
                         scheduler: torch.optim.lr_scheduler.LRScheduler) -> tuple[int, dict[str, torch.Tensor] | None]:
-    """Restore weights, optimizer, schedule and torch RNG from ``ckpt``; returns (step, EMA tensors or None)."""
+    """Restore weights, optimizer, schedule and torch RNG (and CUDA's, when the checkpoint has it and CUDA is
+    here) from ``ckpt``; returns (step, EMA tensors or None)."""
     meta = verify_checkpoint(ckpt)
     expected = policy.state_dict()
     policy.load_state_dict(read_tensors(ckpt / "model.safetensors", expected))
@@ -210,6 +227,8 @@ def load_training_state(ckpt: Path, policy: DiffusionPolicy, optimizer: torch.op
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
+        if "cuda_rng" in state and torch.cuda.is_available():  # written on a GPU, resumed on one
+            torch.cuda.set_rng_state(state["cuda_rng"])
     except (pickle.UnpicklingError, RuntimeError, KeyError, ValueError, EOFError, TypeError, OSError) as exc:
         raise CheckpointError(f"{path}: cannot restore the optimizer/schedule state ({exc})") from None
     return meta["step"], ema
