@@ -52,6 +52,9 @@ if TYPE_CHECKING:
     from icadapt.policy import PolicyConfig
 
 EXPERT = "expert"
+# The source of a policy object handed over in Python (`icadapt.anypolicy.sweep_policy`), before its label: a
+# sweep's description names it, but only the process that holds the object can run it.
+OBJECT = "python:"
 ADAPTERS = ("none", "oracle", "explicit")
 _READY = "ready"  # a worker's first message: it started and can unpickle tasks
 # Seconds a worker gets to exit after being asked before it is terminated.
@@ -118,6 +121,10 @@ class PolicySpec:
         return self.source == EXPERT
 
     @property
+    def is_object(self) -> bool:
+        return self.source.startswith(OBJECT)
+
+    @property
     def inference(self) -> dict[str, int]:
         """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
         return {k: v for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup)) if v is not None}
@@ -138,6 +145,9 @@ class PolicySpec:
     def build(self, task: Task, device: str | torch.device = "cpu") -> Policy:
         """The policy, a run's on ``device`` (its observations come as numpy arrays from envs on the CPU,
         and the policy moves them; the expert and the adapters' own arithmetic stay on the CPU)."""
+        if self.is_object:
+            raise StateError(f"policy {self.source!r} is a Python object that only the process holding it can run "
+                             "(icadapt.anypolicy.sweep_policy); it cannot be rebuilt from its description")
         if self.is_expert:
             nominal: Policy = task.make_expert(noise=self.noise, seed=self.seed)
         else:

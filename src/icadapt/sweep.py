@@ -238,7 +238,8 @@ class Executor(Protocol):
     ) -> None: ...
 
 
-def _jobs(spec: SweepSpec, cells: Sequence[tuple[int, Cell]]) -> list[EpisodeJob]:
+def sweep_jobs(spec: SweepSpec, cells: Sequence[tuple[int, Cell]]) -> list[EpisodeJob]:
+    """The episodes of ``cells`` (index in the sweep, cell), in order: episode k of each gets env seed ``seed + k``."""
     return [job for i, cell in cells for job in episode_jobs(cell.dynamics, spec.episodes, spec.seed, cell=i)]
 
 
@@ -265,7 +266,7 @@ class LocalExecutor:
     ) -> None:
         policy = spec.policy.build(spec.task, resolve_device(str(self.device), "the local executor's device"))
         rollout(
-            spec.task, policy, _jobs(spec, cells), slots=self.slots, workers=self.workers,
+            spec.task, policy, sweep_jobs(spec, cells), slots=self.slots, workers=self.workers,
             traces=spec.traces, on_result=on_result,
         )
 
@@ -305,7 +306,7 @@ class RayExecutor:
         if owns:
             ray.init(address=self.address)
         remote = ray.remote(num_cpus=self.num_cpus)(_ray_batch)
-        jobs = _jobs(spec, cells)
+        jobs = sweep_jobs(spec, cells)
         pending = [
             remote.remote(spec.task, spec.policy, jobs[i : i + self.batch], self.slots, spec.traces)
             for i in range(0, len(jobs), self.batch)
@@ -444,7 +445,7 @@ def training_delta(policy: PolicySpec) -> float | None:
     """The half-width delta of a run's training dynamics ``additive:<dims>:U(-delta,delta)``, if it has one,
     in the env's units, where sweeps perturb: a run with ``action_scale`` s met eps in its own units, s x the
     env's, so its range in the env's is U(-delta / s, delta / s)."""
-    if policy.is_expert:
+    if policy.is_expert or policy.is_object:
         return None
     from icadapt.checkpoint import read_run_config
 
