@@ -26,6 +26,7 @@ import numpy as np
 from icadapt.envs import Policy, Task, make_task
 from icadapt.errors import InputError
 from icadapt.evaluate import OBJECT, EpisodeResult, PolicySpec, rollout
+from icadapt.gym import NAMESPACE, task_name
 from icadapt.sweep import Cell, SweepResult, SweepSpec, run_sweep, sweep_jobs
 
 
@@ -73,9 +74,7 @@ def _task(task: str | Task, obs_mode: str | None) -> Task:
         return task
     if not isinstance(task, str):
         raise InputError(f"sweep_policy: task must be a task name or an icadapt Task, got {type(task).__name__}")
-    if task.startswith("icadapt/"):
-        from icadapt.gym import task_name
-
+    if task.startswith(f"{NAMESPACE}/"):
         task = task_name(task)
     return make_task(task, obs_mode=obs_mode or "state")
 
