@@ -68,6 +68,7 @@ def test_every_metaworld_task_is_registered_by_its_installed_name():
     for name in ALL_V3_ENVIRONMENTS:
         ident = f"icadapt/metaworld-{name}"
         assert ident in gym.registry and icadapt.gym.task_name(ident) == f"metaworld/{name}"
+    assert all(ident in gym.registry for ident in icadapt.gym.env_ids())
     assert gym.spec(PICK_PLACE).max_episode_steps == make_task("metaworld/pick-place-v3").max_episode_steps
 
 
