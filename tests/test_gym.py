@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -186,11 +187,12 @@ def test_a_hand_written_policy_sweeps_as_icadapt_eval_sweeps_the_expert(expert_e
         sweep_policy(Scripted(), PICK_PLACE, GRID, episodes=2, label="other", out=out)
 
 
-def test_a_batched_policy_runs_over_the_worker_pool(expert_eval):
+def test_a_batched_policy_runs_over_the_worker_pool(expert_eval, tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where out=None's temporary directory goes
     task = make_task("metaworld/pick-place-v3")
     result = sweep_policy(task.make_expert(), task, GRID, episodes=2, batched=True, slots=2, workers=1)
     assert outcomes(result.cells) == outcomes(expert_eval.cells)
-    assert result.red is None and result.out_dir.is_dir() and result.plot.is_file()  # out=None: a new temporary dir
+    assert result.red is None and result.out_dir.parent == tmp_path and result.plot.is_file()
 
 
 class Broken:
