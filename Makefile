@@ -8,6 +8,8 @@ export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
 DEMO_PROFILE ?= default
+# pytest-xdist processes for make test; each test file stays on one (module fixtures are built once), one thread each
+TEST_WORKERS ?= 2
 
 .PHONY: install test wheel-check bench demo clean
 
@@ -19,7 +21,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 # The wheel, installed into a new virtual environment outside the checkout, runs fig3 and the demo (smoke).
 wheel-check:
