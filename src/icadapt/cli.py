@@ -121,15 +121,9 @@ def _report(cfg: Any) -> None:
 
 
 def _commands() -> dict[str, Command]:
-    from icadapt.data.collect import CollectConfig
-    from icadapt.data.libero_import import ImportConfig
-    from icadapt.data.lerobot import ExportConfig
-    from icadapt.demo import DemoConfig
-    from icadapt.probe import ProbeConfig
-    from icadapt.report import ReportConfig
-    from icadapt.reproduce import ReproduceConfig
-    from icadapt.sweep import EvalConfig
-    from icadapt.train import TrainConfig
+    # The configs only: a command's own module (torch, simulators) is imported when that command runs.
+    from icadapt.config import (CollectConfig, DemoConfig, EvalConfig, ExportConfig, ImportConfig, ProbeConfig,
+                                ReportConfig, ReproduceConfig, TrainConfig)
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),

@@ -17,15 +17,15 @@ import multiprocessing
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from icadapt.config import PROFILES, DemoConfig, DemoProfile
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.errors import InputError
 from icadapt.evaluate import PolicySpec, record_videos
 from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report
@@ -35,41 +35,6 @@ from icadapt.train import LOG_FILE, TrainConfig, resolve_policy_config, train_or
 
 TASK = "metaworld/pick-place-v3"
 TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"
-
-
-@dataclass(frozen=True)
-class DemoProfile:
-    episodes: int
-    steps: int
-    batch_size: int
-    estimator_lr_scale: float
-    grid: str
-    eval_episodes: int
-    video_eps: float | None
-
-
-PROFILES = {
-    # The estimator at 10x the learning rate: at 3000 steps at batch 64 on pick-place (20 episodes per cell, n_act 2)
-    # 18/19/19/19/16 at eps -0.5..+0.5, where 6000 steps score 19-20/20 everywhere (docs/results/self-delusion/).
-    # 6000 steps at batch 32 cost what 3000 at 64 do.
-    "default": DemoProfile(episodes=60, steps=6000, batch_size=32, estimator_lr_scale=10.0,
-                           grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
-    # CI: the same code path on a budget of seconds; its numbers mean nothing.
-    "smoke": DemoProfile(episodes=4, steps=20, batch_size=8, estimator_lr_scale=10.0, grid="additive:x:-0.5..0.5:3",
-                         eval_episodes=1, video_eps=None),
-}
-
-
-@dataclass(frozen=True)
-class DemoConfig:
-    out: Path = field(default=Path("demo_output"), metadata={"help": "output directory"})
-    profile: str = field(default="default", metadata={"help": f"budget, one of {sorted(PROFILES)}"})
-    fresh: bool = field(default=False, metadata={"help": "start over instead of reusing finished stages"})
-    progress: bool = field(default=True, metadata={"help": "show progress bars"})
-
-    def __post_init__(self) -> None:
-        if self.profile not in PROFILES:
-            raise InputError(f"--profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
 
 
 def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainConfig]:

@@ -10,9 +10,12 @@ the arithmetic of the network is not bit-for-bit the same on a GPU as on a CPU.)
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
 
 from icadapt.errors import InputError
+
+if TYPE_CHECKING:
+    import torch
 
 AUTO = "auto"
 DEVICE_HELP = ("where the policy runs: auto (CUDA when it is available, else the CPU), cpu, cuda or cuda:N; "
@@ -23,6 +26,8 @@ def resolve_device(name: str, flag: str = "--device") -> torch.device:
     """The torch device ``name`` means here (``auto``: CUDA when available, else the CPU); an
     `InputError` naming ``flag`` for a name torch does not know, a kind other than cpu or cuda, or a
     CUDA device this machine does not have."""
+    import torch  # here, not at the top: the command configs check --device, and --help must not load torch
+
     if not isinstance(name, str) or not name:
         raise InputError(f"{flag} must be auto, cpu, cuda or cuda:N, got {name!r}")
     if name == AUTO:

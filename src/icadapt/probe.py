@@ -29,20 +29,20 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol, Sequence
 
 import numpy as np
 import torch
 
+from icadapt.config import ProbeConfig, probe_dim
 from icadapt.data.windows import WindowDataset
-from icadapt.device import AUTO, DEVICE_HELP, resolve_device
-from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_sweep
+from icadapt.device import resolve_device
+from icadapt.dynamics import parse_dynamics, parse_sweep
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError
-from icadapt.sweep import MAX_EPISODES
 
 # The gap (teacher-forced R² minus closed-loop R², averaged over the first steps) above which a
 # policy is called self-deluded: it reads eps from demonstrations but not from its own history.
@@ -129,13 +129,6 @@ def linear_probe(features: np.ndarray, true: np.ndarray, step: np.ndarray, fit: 
     return _readout(step[test], true[test], predict(train, test, lam), max_steps)
 
 
-def _additive_dim(spec: str) -> int:
-    dyn = parse_dynamics(spec)
-    if not isinstance(dyn, (Additive, AdditiveFixed)) or len(dyn.dims) != 1:
-        raise InputError(f"the probe reads one additive dimension; got dynamics {spec!r}")
-    return dyn.dims[0]
-
-
 @dataclass(frozen=True)
 class TeacherForced:
     """Read-outs of eps on demonstration windows: implied by the commands, and the estimator's own
@@ -192,7 +185,7 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
     fitted on the even-numbered episodes of every cell and scored on the odd ones.
     """
     cells = parse_sweep(grid)
-    dim = _additive_dim(cells[0].spec)
+    dim = probe_dim(cells[0].spec)
     jobs = [(cell, seed + k) for cell in cells for k in range(episodes)]
     envs = [DynamicsWrapper(task.make_env(), cell) for cell, _ in jobs]
     try:
@@ -228,29 +221,6 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
         even = np.tile(np.arange(len(jobs)) % episodes % 2 == 0, max_steps)  # rows run step-major over jobs
         embedding = linear_probe(np.concatenate(embedded), true, steps, even, max_steps)
     return ClosedLoop(_readout(steps, true, np.concatenate(implied), max_steps), estimator, embedding)
-
-
-@dataclass(frozen=True)
-class ProbeConfig:
-    """``icadapt probe``: the self-delusion diagnostic of a trained run."""
-
-    run: Path = field(metadata={"help": "training run directory", "positional": True})
-    task: str = field(metadata={"help": "task to roll out in, e.g. metaworld/pick-place-v3"})
-    out: Path | None = field(default=None, metadata={"help": "directory for probe.json and probe.png (default RUN/probe)"})
-    data: Path | None = field(default=None, metadata={"help": "demonstrations for teacher forcing (default: the run's training data)"})
-    grid: str = field(default="additive:x:-0.5..0.5:5", metadata={"help": "fixed eps values for the closed-loop rollouts"})
-    episodes: int = field(default=8, metadata={"help": "closed-loop episodes per eps value"})
-    windows: int = field(default=64, metadata={"help": "teacher-forced windows per step"})
-    steps: int = field(default=30, metadata={"help": "steps since episode start to report"})
-    seed: int = field(default=0, metadata={"help": "seed of windows, eps draws and episodes"})
-    device: str = field(default=AUTO, metadata={"help": DEVICE_HELP})
-
-    def __post_init__(self) -> None:
-        resolve_device(self.device)
-        if not (1 <= self.episodes <= MAX_EPISODES and 2 <= self.windows <= 100_000 and 2 <= self.steps <= 10_000):
-            raise InputError(f"--episodes must be in 1..{MAX_EPISODES}, --windows in 2..100000 and --steps in 2..10000, "
-                             f"got {self.episodes}, {self.windows} and {self.steps}")
-        _additive_dim(parse_sweep(self.grid)[0].spec)
 
 
 @dataclass(frozen=True)
@@ -351,7 +321,7 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     policy = load_policy(cfg.run, device=resolve_device(cfg.device))
     data = cfg.data or Path(train_cfg["data"])
     dynamics = parse_dynamics(train_cfg["train_dynamics"])
-    _additive_dim(dynamics.spec)
+    probe_dim(dynamics.spec)
     pc = policy.config
     dataset = WindowDataset(read_episodes(data, obs_keys=["state"]), dynamics, pc.history, pc.horizon,
                             drop_past_actions=pc.drop_past_actions, drop_past_obs=pc.drop_past_obs,

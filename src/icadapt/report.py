@@ -25,11 +25,12 @@ from __future__ import annotations
 import csv
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from icadapt.claims import INCONCLUSIVE, CellCounts, Evaluated, Results
+from icadapt.config import ReportConfig
 from icadapt.errors import InputError
 from icadapt.evaluate import PolicySpec
 from icadapt.fileio import read_json
@@ -48,16 +49,6 @@ from icadapt.probe import Readout
 from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
 from icadapt.sweep import RED_FILE, sweep_cells, training_delta
-
-
-@dataclass(frozen=True)
-class ReportConfig:
-    dir: Path = field(metadata={"help": "directory whose subdirectories hold sweeps", "positional": True})
-    title: str = field(default="", metadata={"help": "report title (default: the directory name)"})
-    # For a report about more than its sweeps (`icadapt demo`'s budget and videos); a reproduction has its own layout.
-    out: Path | None = field(default=None, metadata={"help": "report file to write, its plot beside it (default DIR/report.md)"})
-    preamble: tuple[str, ...] = field(default=(), metadata={"help": "markdown blocks under the title"})
-    sections: tuple[str, ...] = field(default=(), metadata={"help": "markdown sections after the tables"})
 
 
 @dataclass(frozen=True)

@@ -26,49 +26,22 @@ import shlex
 import shutil
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from icadapt import __version__
 from icadapt.checkpoint import CONFIG_FILE
+from icadapt.config import ReproduceConfig
 from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
 from icadapt.data.collect import collect
-from icadapt.device import AUTO, DEVICE_HELP, resolve_device
+from icadapt.device import resolve_device
 from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import SWEEP_FILE, LocalExecutor, run_sweep
 from icadapt.train import train_or_reuse
-
-
-@dataclass(frozen=True)
-class ReproduceConfig:
-    """``icadapt reproduce``: a shipped recipe (or a TOML file) for one task at one profile."""
-
-    recipe: str = field(metadata={"help": "shipped recipe name (fig3, fig4, fig5, fig6, timevarying) "
-                                          "or a TOML file", "positional": True})
-    task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3 or libero/libero_90/60"})
-    out: Path = field(metadata={"help": "output directory; rerunning into it resumes where it stopped"})
-    profile: str = field(default="cpu", metadata={"help": "budget defined in the recipe: smoke, cpu or paper"})
-    workers: int = field(default=2, metadata={"help": "env worker processes per sweep (0 steps envs in this process)"})
-    progress: bool = field(default=True, metadata={"help": "show progress bars"})
-    fresh: bool = field(default=False, metadata={"help": "delete the output directory (only ever a reproduce "
-                                                 "directory) and start over"})
-    device: str = field(default=AUTO, metadata={"help": "where the sweeps' policies run: " + DEVICE_HELP.partition(": ")[2]
-                                                        + " (not part of the reproduction: it resumes on another "
-                                                        "device; training runs where accelerate puts it)"})
-
-    def __post_init__(self) -> None:
-        if self.workers < 0:
-            raise InputError(f"--workers must be >= 0, got {self.workers}")
-        resolve_device(self.device)
-
-    @property
-    def command(self) -> str:
-        return shlex.join(["icadapt", "reproduce", self.recipe, "--task", self.task, "--profile", self.profile,
-                           "--out", str(self.out)])
 
 
 def _identity(recipe: Recipe, cfg: ReproduceConfig) -> dict[str, Any]:

@@ -39,8 +39,9 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from icadapt import __version__
+from icadapt.config import MAX_EPISODES, EvalConfig
 from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
-from icadapt.device import AUTO, DEVICE_HELP, resolve_device
+from icadapt.device import resolve_device
 from icadapt.envs import Task, make_task
 from icadapt.errors import ExistsError, InputError, StateError
 from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_text_atomic
@@ -57,8 +58,6 @@ CURVE_FILE = "success_curve.png"
 BARS_FILE = "schedules.png"
 RED_FILE = "red.json"
 VIDEO_DIR = "videos"
-# Episodes per cell: 10,000 give a Wilson interval of +-1 point; more is a typo that would run for weeks.
-MAX_EPISODES = 10_000
 _CSV_HEADER = (
     "cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "errors", "wall_time",
 )
@@ -593,50 +592,6 @@ def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
         return None
     write_text_atomic(out / RED_FILE, json.dumps(red.to_dict(), indent=2) + "\n")
     return red
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """``icadapt eval``: one policy over a grid of fixed dynamics or a list of schedules."""
-
-    policy: str = field(metadata={"help": "'expert' or a training run directory"})
-    task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3"})
-    out: Path = field(metadata={"help": "output directory (resumed when it holds the same sweep)"})
-    adapter: str = field(default="none", metadata={"help": "wrap the policy as a nominal one: none, oracle (inverts the "
-                                                          "true dynamics) or explicit (online least-squares estimate)"})
-    adapter_data: str = field(default="", metadata={"help": "demonstrations for the explicit estimator's "
-                                                            "inverse-dynamics model (default: the run's training data)"})
-    n_act: int | None = field(default=None, metadata={"help": "actions executed per chunk before replanning "
-                                                           "(default: as the run was trained)"})
-    n_act_warmup: int | None = field(default=None, metadata={"help": "actions per chunk while the history is short "
-                                                                      "(default: as the run was trained)"})
-    forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
-                                                             "(0, 1]; below 1 tracks dynamics that drift"})
-    sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})
-    schedules: tuple[str, ...] = field(default=(), metadata={"help": "dynamics specs, e.g. 'gaussian:x:0.3' 'powerlaw:x:-0.2,0.25'"})
-    episodes: int = field(default=20, metadata={"help": "episodes per cell; episode k uses seed seed+k in every cell"})
-    seed: int = field(default=0, metadata={"help": "base seed"})
-    obs_mode: str = field(default="state", metadata={"help": "state or pixels"})
-    workers: int = field(default=2, metadata={"help": "env worker processes (0 steps envs in this process)"})
-    slots: int = field(default=4, metadata={"help": "envs run at once; the policy's inference is batched over them"})
-    executor: str = field(default="local", metadata={"help": "local or ray"})
-    address: str | None = field(default=None, metadata={"help": "Ray cluster address ('auto' joins a running one)"})
-    delta: float | None = field(default=None, metadata={"help": "training range half-width for RED (read from the run when omitted)"})
-    traces: bool = field(default=False, metadata={"help": "record per-step commanded and executed actions"})
-    videos: tuple[str, ...] = field(default=(), metadata={"help": "cells (specs or grid values) to record mp4 videos of"})
-    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
-    device: str = field(default=AUTO, metadata={"help": DEVICE_HELP + " (not part of the sweep: it resumes on "
-                                                        "another device); Ray tasks load it on their CPU"})
-
-    def __post_init__(self) -> None:
-        if self.executor not in ("local", "ray"):
-            raise InputError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
-        device = resolve_device(self.device)
-        if self.executor == "ray" and device.type != "cpu" and self.device != AUTO:
-            raise InputError(f"--device {self.device} applies to the local executor; Ray tasks load the policy on "
-                             "their CPU (pass --device cpu or auto with --executor ray)")
-        if (self.sweep is None) == (not self.schedules):
-            raise InputError("give exactly one of --sweep (a grid) and --schedules")
 
 
 def run_eval(cfg: EvalConfig) -> SweepResult:

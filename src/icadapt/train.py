@@ -20,7 +20,6 @@ import json
 import shutil
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -43,13 +42,14 @@ from icadapt.checkpoint import (
     verify_checkpoint,
     write_run_config,
 )
+from icadapt.config import TrainConfig
 from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import Task, make_task, task_families
 from icadapt.errors import ExistsError, IcadaptError, InputError, MissingError, StateError
 from icadapt.fileio import DirectoryLock, remove_temporaries, write_json_atomic, write_text_atomic
-from icadapt.policy.config import ESTIMATORS, INFERENCE_FIELDS, OBS_ENCODERS, PRESETS, PolicyConfig
+from icadapt.policy.config import INFERENCE_FIELDS, PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 from icadapt.progress import progress_bar
@@ -64,105 +64,6 @@ RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensor
 # a run is reused, or resumed, under new values, and a reused run's config.json is updated to them.
 INFERENCE_TRAIN_FIELDS = ("n_act", "n_act_warmup")
 LOG_FILE = "log.jsonl"
-
-
-def _help(default: Any, text: str) -> Any:
-    return field(default=default, metadata={"help": text})
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run. Flat fields, one per command-line flag.
-
-    The defaults are icadapt's design against self-delusion (docs/self-delusion.md): an in-context
-    estimator over K = 8 transitions, each a command with the two changes of the robot's own state
-    after it, and commands that invert its calibrated estimate. The paper's recipe is
-    ``history=1, history_encoding="actions", compensation="learned"``. With no transitions to read
-    (K = 0, or past actions or observations dropped) the history is encoded as the paper does.
-    """
-
-    data: str = _help("", "the demonstrations: an episode file (HDF5), or a LeRobotDataset v3.0 directory "
-                      "(icadapt export-lerobot)")
-    out: str = _help("runs/policy", "run directory: config.json, log.jsonl, checkpoints/")
-    preset: str = _help("cpu", f"policy shape preset, one of {sorted(PRESETS)}")
-    history: int = _help(8, "K: the context holds K+1 observations and K commanded actions (0 = reactive)")
-    train_dynamics: str = _help("additive:x:U(-0.5,0.5)", "dynamics family theta is drawn from, once per window")
-    obs_encoder: str = _help("auto", f"observation encoder, one of {OBS_ENCODERS} or auto "
-                             "(state when the data has no pixels, else the preset's image encoder)")
-    drop_past_actions: bool = _help(False, "ablation: no past-action tokens")
-    drop_past_obs: bool = _help(False, "ablation: only the current observation")
-    action_scale: float = _help(1.0, "s: train on s x demo actions; the policy returns commands / s (paper §5.4)")
-    history_encoding: str = _help("estimator", "how the past reaches the denoiser: estimator (icadapt), actions (the paper), "
-                                  "or transitions")
-    theta_loss_weight: float = _help(1.0, "weight of the estimator's auxiliary dynamics-prediction loss")
-    history_dropout: float = _help(0.0, "probability of hiding each history token in training")
-    # Only the auxiliary loss trains the estimator, and Adam divides the scale of that gradient away, so
-    # theta_loss_weight cannot speed it up; its own learning rate does: raise it for short budgets
-    # (docs/self-delusion.md has the measurements).
-    estimator_lr_scale: float = _help(1.0, "the estimator's learning rate as a multiple of lr (raise it for short runs)")
-    estimator: str = _help("deepsets", "how the estimator reads the transitions: deepsets (pooled learned features) or "
-                           "least-squares (a learned read-out of each executed action, fitted to the commands in closed form)")
-    transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
-    transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
-    n_act: int = _help(2, "actions executed per chunk before replanning, where transitions are read (others keep "
-                       "the preset's, Diffusion Policy's 8): the compensation follows the freshest estimate")
-    n_act_warmup: int = _help(2, "actions executed per chunk while the history is still short (0 = n_act); "
-                              "applies where transitions are read")
-    compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
-                              "estimator only) or learned (the denoiser outputs compensated commands, the paper)")
-    steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
-    batch_size: int = _help(64, "windows per optimizer step and process")
-    lr: float = _help(3e-4, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
-    weight_decay: float = _help(1e-3, "AdamW weight decay, on Linear and attention weights only")
-    warmup_steps: int = _help(200, "linear warm-up steps before the cosine decay")
-    grad_clip: float = _help(1.0, "clip the gradient's global norm to this (0 = no clipping)")
-    ema: bool = _help(True, "keep an exponential moving average of the weights (used for evaluation)")
-    ema_power: float = _help(0.75, "EMA warm-up power: decay at update n is 1 - n^-power")
-    ema_max: float = _help(0.9999, "EMA maximum decay")
-    bf16: bool = _help(False, "bfloat16 autocast for the forward pass")
-    seed: int = _help(0, "seed of every random draw of the run")
-    normalizer_windows: int = _help(20000, "windows sampled to fit the normalizer")
-    num_workers: int = _help(0, "processes that draw the training batches ahead of the loop (a torch DataLoader, "
-                             "pinned memory on CUDA; 0 = in the loop): the same batches either way; "
-                             "worth it for pixels on a GPU")
-    checkpoint_every: int = _help(1000, "save a checkpoint every this many steps (and at the end)")
-    log_every: int = _help(50, "write a log.jsonl line every this many steps")
-    resume: bool = _help(False, "continue the run in out from its last checkpoint")
-    tensorboard: bool = _help(False, "also log to TensorBoard (needs the tensorboard package)")
-    progress: bool = _help(True, "show a progress bar")
-
-    def __post_init__(self) -> None:
-        def need(ok: bool, name: str, expected: str) -> None:
-            if not ok:
-                raise InputError(f"TrainConfig.{name} must be {expected}, got {getattr(self, name)!r}")
-
-        need(bool(self.data), "data", "the path of an episode file or LeRobot dataset")
-        need(bool(self.out), "out", "a directory path")
-        need(self.preset in PRESETS, "preset", f"one of {sorted(PRESETS)}")
-        need(self.history >= 0, "history", ">= 0")
-        need(self.obs_encoder in (*OBS_ENCODERS, "auto"), "obs_encoder", f"one of {(*OBS_ENCODERS, 'auto')}")
-        need(self.action_scale > 0, "action_scale", "> 0")
-        need(self.steps >= 1, "steps", ">= 1")
-        need(self.batch_size >= 1, "batch_size", ">= 1")
-        need(self.lr > 0, "lr", "> 0")
-        need(self.weight_decay >= 0, "weight_decay", ">= 0")
-        need(self.warmup_steps >= 0, "warmup_steps", ">= 0")
-        need(self.grad_clip >= 0, "grad_clip", ">= 0")
-        need(0 < self.ema_power, "ema_power", "> 0")
-        need(0 < self.ema_max < 1, "ema_max", "in (0, 1)")
-        need(self.normalizer_windows >= 1, "normalizer_windows", ">= 1")
-        need(self.num_workers >= 0, "num_workers", ">= 0 (0 draws the batches in the training loop)")
-        need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
-        need(self.log_every >= 1, "log_every", ">= 1")
-        need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
-        need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
-        need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
-        need(self.n_act >= 1, "n_act", ">= 1")
-        need(self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
-        parse_dynamics(self.train_dynamics)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 # Demonstration windows the estimator is calibrated on at every checkpoint (`calibrate`).

@@ -13,40 +13,18 @@ actions are stored as ``labels`` beside the executed ``actions``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from icadapt.config import CollectConfig
 from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import Task, make_task
-from icadapt.errors import InputError, StateError
+from icadapt.errors import StateError
 from icadapt.progress import progress_bar
 from icadapt.provenance import record
-
-
-# A bound far above any demonstration set (the paper's LIBERO task has 50), so that a typo fails at once.
-MAX_EPISODES = 100_000
-
-
-@dataclass(frozen=True)
-class CollectConfig:
-    task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3 or libero/libero_90/60"})
-    out: Path = field(metadata={"help": "HDF5 file to write"})
-    episodes: int = field(default=50, metadata={"help": "expert episodes to roll out (failed ones are dropped)"})
-    seed: int = field(default=0, metadata={"help": "episode k uses env seed seed+k"})
-    obs_mode: str = field(default="state", metadata={"help": "state or pixels"})
-    noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on executed expert actions (DART); labels stay clean"})
-    drop_noops: bool = field(default=True, metadata={"help": "remove no-op steps (OpenVLA's rule)"})
-    overwrite: bool = field(default=False, metadata={"help": "replace an existing output file"})
-    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
-
-    def __post_init__(self) -> None:
-        if not 0 < self.episodes <= MAX_EPISODES:
-            raise InputError(f"--episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
-        if self.noise < 0:
-            raise InputError(f"--noise must be >= 0, got {self.noise}")
 
 
 @dataclass(frozen=True)

@@ -51,12 +51,13 @@ import shutil
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from icadapt.config import ExportConfig
 from icadapt.data.episodes import Episode, EpisodeFile, EpisodeFileError, read_episodes
 from icadapt.dynamics import DIM_NAMES
 from icadapt.errors import ExistsError, InputError, MissingPackageError
@@ -301,21 +302,6 @@ def _stats(numbers: Mapping[str, np.ndarray], counts: Mapping[str, np.ndarray], 
 
 # ---------------------------------------------------------------------------
 # writing
-
-
-@dataclass(frozen=True)
-class ExportConfig:
-    """``icadapt export-lerobot``: an episode file as a LeRobotDataset v3.0 directory."""
-
-    episodes: Path = field(metadata={"help": "the episode file (HDF5) to export", "positional": True})
-    out: Path = field(metadata={"help": "LeRobot dataset directory to write (meta/, data/)"})
-    fps: int = field(default=0, metadata={"help": "frames per second for info.json and timestamps (0 = the "
-                                                 "simulator's control rate: 80 Meta-World, 20 LIBERO)"})
-    overwrite: bool = field(default=False, metadata={"help": "replace an existing LeRobot dataset directory"})
-
-    def __post_init__(self) -> None:
-        if self.fps < 0:
-            raise InputError(f"--fps must be > 0, or 0 for the simulator's control rate; got {self.fps}")
 
 
 @dataclass(frozen=True)

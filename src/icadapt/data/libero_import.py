@@ -14,12 +14,13 @@ from __future__ import annotations
 import dataclasses
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from icadapt.config import ImportConfig
 from icadapt.data.episodes import Episode, EpisodeFile, EpisodeWriter, episode_from_steps, read_episodes
 from icadapt.data.filtering import remove_noops
 from icadapt.envs import make_task
@@ -179,20 +180,6 @@ def import_libero(
 
 
 __all__ = ["ImportReport", "import_libero"]
-
-
-@dataclass(frozen=True)
-class ImportConfig:
-    """``icadapt import-libero``: official LIBERO demonstrations through OpenVLA's processing."""
-
-    src: Path = field(metadata={"help": "an official LIBERO demo file (HDF5)", "positional": True})
-    out: Path = field(metadata={"help": "icadapt episode file to write"})
-    task: str = field(default="libero/libero_90/60", metadata={"help": "the LIBERO task the demos belong to"})
-    image_size: int = field(default=128, metadata={"help": "re-rendered image size"})
-    obs_mode: str = field(default="pixels", metadata={"help": "state or pixels"})
-    wrist_camera: bool = field(default=True, metadata={"help": "also re-render the eye-in-hand camera"})
-    overwrite: bool = field(default=False, metadata={"help": "replace an existing output file"})
-    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
 
 def run_import(cfg: ImportConfig) -> ImportReport:

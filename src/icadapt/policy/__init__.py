@@ -1,7 +1,27 @@
-"""The history-conditioned transformer diffusion policy."""
+"""The history-conditioned transformer diffusion policy.
 
-from icadapt.policy.config import PRESETS, PolicyConfig
-from icadapt.policy.normalizer import Normalizer
-from icadapt.policy.policy import DiffusionPolicy
+Its names load on first use (PEP 562), so that `icadapt.policy.config`, which the command configs read,
+comes without the network and diffusers.
+"""
 
-__all__ = ["PRESETS", "DiffusionPolicy", "Normalizer", "PolicyConfig"]
+import importlib
+
+_EXPORTS = {
+    "PRESETS": "icadapt.policy.config",
+    "PolicyConfig": "icadapt.policy.config",
+    "Normalizer": "icadapt.policy.normalizer",
+    "DiffusionPolicy": "icadapt.policy.policy",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> object:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
