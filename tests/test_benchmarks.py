@@ -55,3 +55,13 @@ def test_eval_benchmark_runs_the_expert_in_process_and_on_workers(tmp_path):
     for r in result["results"]:
         assert r["policy"] == "expert" and r["episodes"] == 2 and r["errors"] == 0
         assert r["episodes_per_minute"] > 0
+
+
+def test_cli_benchmark_times_the_help_of_every_command(tmp_path):
+    from icadapt.cli import _commands
+
+    result = run_benchmark("bench_cli.py", tmp_path / "cli.json")
+    assert set(result) == {"machine", "target_s", "repeats", "results"} and result["repeats"] == 1
+    assert [r["command"] for r in result["results"]] == ["icadapt --help", *(f"icadapt {name} --help"
+                                                                              for name in _commands())]
+    assert all(len(r["seconds"]) == 1 and r["median_s"] > 0 and isinstance(r["met"], bool) for r in result["results"])

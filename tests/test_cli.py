@@ -1,8 +1,15 @@
 """The one CLI, generated from the config dataclasses: every command documents itself and refuses bad flags."""
 
+import json
+import subprocess
+import sys
+
 import pytest
 
 from icadapt.cli import _commands, main
+
+# What a command's own module pulls in; the parsers are built from the configs alone (benchmarks/bench_cli.py times it).
+HEAVY = ("torch", "diffusers", "accelerate", "gymnasium", "metaworld", "mujoco", "ray", "matplotlib", "h5py")
 
 
 def test_the_cli_and_every_command_print_their_help(capsys):
@@ -17,6 +24,18 @@ def test_the_cli_and_every_command_print_their_help(capsys):
             main([name, "--help"])
         assert done.value.code == 0
         assert f"usage: icadapt {name}" in capsys.readouterr().out
+
+
+def test_building_every_commands_parser_imports_no_heavy_package():
+    # A fresh interpreter: this one has imported torch long ago.
+    code = ("import sys, json; from icadapt.cli import _commands, build_parser; build_parser(_commands()); "
+            "print(json.dumps(sorted(m for m in sys.modules if m.partition('.')[0] in %r or m.startswith('icadapt.'))))"
+            % (HEAVY,))
+    loaded = json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
+    assert [m for m in loaded if not m.startswith("icadapt.")] == []
+    # The commands' own modules stay unimported too: only the configs and what they check with.
+    assert set(loaded) <= {"icadapt.cli", "icadapt.config", "icadapt.device", "icadapt.dynamics", "icadapt.errors",
+                           "icadapt.policy", "icadapt.policy.config"}, loaded
 
 
 def test_an_unknown_flag_exits_2_naming_it(capsys):
