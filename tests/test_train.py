@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import shutil
 from pathlib import Path
@@ -15,7 +16,6 @@ from accelerate import Accelerator
 from diffusers import DDPMScheduler
 from torch import nn
 
-import icadapt.train
 from icadapt.checkpoint import (
     CONFIG_FILE,
     CheckpointError,
@@ -43,6 +43,9 @@ from icadapt.train import (
     step_batches,
     train,
 )
+
+# `icadapt.train` is the function of the Python API; the module it comes from, by its full name.
+train_module = importlib.import_module("icadapt.train")
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
 
@@ -135,7 +138,7 @@ class Evil:
 
 def test_resume_continues_the_same_run_from_its_last_step(data, tmp_path, monkeypatch):
     straight = train(config(data, tmp_path / "a"))
-    real_save = icadapt.train.save_checkpoint
+    real_save = train_module.save_checkpoint
     saves = []
 
     def die_at_the_second_checkpoint(*args, **kwargs):
@@ -144,10 +147,10 @@ def test_resume_continues_the_same_run_from_its_last_step(data, tmp_path, monkey
             raise Crash
         real_save(*args, **kwargs)
 
-    monkeypatch.setattr(icadapt.train, "save_checkpoint", die_at_the_second_checkpoint)
+    monkeypatch.setattr(train_module, "save_checkpoint", die_at_the_second_checkpoint)
     with pytest.raises(Crash):
         train(config(data, tmp_path / "b"))
-    monkeypatch.setattr(icadapt.train, "save_checkpoint", real_save)
+    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
     assert saves == [10, 20] and latest_checkpoint(tmp_path / "b").name == "step_00000010"
     assert [r["step"] for r in log(tmp_path / "b")] == [5, 10, 15, 20]  # logged, then died unsaved
     resumed = train(config(data, tmp_path / "b", resume=True))
@@ -387,7 +390,7 @@ def test_train_builds_the_ema_where_prepare_put_the_model(data, tmp_path, monkey
             raise Built
 
     monkeypatch.setattr(Accelerator, "prepare", prepare_elsewhere)
-    monkeypatch.setattr(icadapt.train, "EMA", Spy)
+    monkeypatch.setattr(train_module, "EMA", Spy)
     for cfg in (config(data, tmp_path / "fresh"), config(data, run, resume=True)):  # resumed: a checkpoint's EMA
         with pytest.raises(Built):
             train(cfg)
@@ -439,17 +442,17 @@ def test_a_run_with_loader_workers_trains_the_same_weights_and_resumes_to_them(t
     assert checkpoint_digests(ahead) == checkpoint_digests(straight)  # bit for bit, dropout included
     assert [r["loss"] for r in log(ahead)] == [r["loss"] for r in log(straight)]
 
-    real_save = icadapt.train.save_checkpoint
+    real_save = train_module.save_checkpoint
 
     def die_at_the_second_checkpoint(*args, **kwargs):
         if args[1] == 6:
             raise Crash
         real_save(*args, **kwargs)
 
-    monkeypatch.setattr(icadapt.train, "save_checkpoint", die_at_the_second_checkpoint)
+    monkeypatch.setattr(train_module, "save_checkpoint", die_at_the_second_checkpoint)
     with pytest.raises(Crash):
         train(config(data, tmp_path / "c", num_workers=2, **small))
-    monkeypatch.setattr(icadapt.train, "save_checkpoint", real_save)
+    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
     assert latest_checkpoint(tmp_path / "c").name == "step_00000003"
     resumed = train(config(data, tmp_path / "c", num_workers=1, resume=True, **small))  # workers may change
     assert checkpoint_digests(resumed) == checkpoint_digests(straight)
