@@ -8,9 +8,11 @@ scripted expert over fixed biases, then both success curves in one plot with the
 the policy's RED. The expert replays its nominal actions, so it fails where the bias is large; the
 policy reads the bias from its own history and compensates. ``--out`` must be a new directory.
 
-The ``small`` budget (the default: 30 demonstrations, 3000 steps, 5 cells of 10 episodes) takes about
-10 minutes on 2 CPU cores; ``tiny`` only checks that the example runs (tests/test_api.py), and its
-numbers mean nothing.
+The ``small`` budget (the default: 30 demonstrations, 3000 steps at batch 32, 5 cells of 10 episodes)
+took 24 minutes on 2 CPU cores shared with other jobs (load average 7); there the policy scored 4/10 and
+5/10 at eps = -0.5 and +0.5, where the expert scored 0/10, and 7/10 at eps = 0 (the expert 10/10): 3000
+steps are a short run, `make demo` trains 6000. ``tiny`` only checks that the example runs
+(tests/test_api.py), and its numbers mean nothing.
 """
 
 from __future__ import annotations
