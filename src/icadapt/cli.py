@@ -108,6 +108,12 @@ def _export_lerobot(cfg: Any) -> None:
     print(run_export(cfg))
 
 
+def _export_pretrained(cfg: Any) -> None:
+    from icadapt.pretrained import run_export
+
+    print(f"pretrained policy: {run_export(cfg)}")
+
+
 def _reproduce(cfg: Any) -> None:
     from icadapt.reproduce import run_reproduce
 
@@ -125,6 +131,7 @@ def _commands() -> dict[str, Command]:
     from icadapt.data.libero_import import ImportConfig
     from icadapt.data.lerobot import ExportConfig
     from icadapt.demo import DemoConfig
+    from icadapt.pretrained import ExportPretrainedConfig
     from icadapt.probe import ProbeConfig
     from icadapt.report import ReportConfig
     from icadapt.reproduce import ReproduceConfig
@@ -139,6 +146,8 @@ def _commands() -> dict[str, Command]:
         "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
         "export-lerobot": (ExportConfig, _export_lerobot, "write an episode file as a LeRobotDataset v3.0 directory "
                            "(parquet frames, PNG images), which train --data also reads"),
+        "export-pretrained": (ExportPretrainedConfig, _export_pretrained, "write a training run as a Hugging Face "
+                              "model directory (config.json, safetensors, model card), which --policy also reads"),
         "reproduce": (ReproduceConfig, _reproduce, "run one of the paper's studies (a shipped recipe, or a TOML file) end to end: "
                       "collect, train, sweep, report; reruns resume"),
         "report": (ReportConfig, _report, "one markdown report (plot, tables with CIs, RED, probes) over a directory of sweeps"),

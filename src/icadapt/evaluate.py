@@ -46,7 +46,7 @@ import torch
 from icadapt.dynamics import Dynamics
 from icadapt.envs import DynamicsAware, EpisodeSeeded, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
-from icadapt.errors import InputError, MissingError, StateError
+from icadapt.errors import InputError, StateError
 
 if TYPE_CHECKING:
     from icadapt.policy import PolicyConfig
@@ -62,8 +62,9 @@ _JOIN_TIMEOUT = 5.0
 class PolicySpec:
     """A picklable description of a policy, so that any process can rebuild it.
 
-    ``source`` is ``"expert"`` (the task's scripted expert) or a training run
-    directory (loaded with `icadapt.checkpoint.load_policy`). ``noise`` and
+    ``source`` is ``"expert"`` (the task's scripted expert), a training run
+    directory (loaded with `icadapt.checkpoint.load_policy`), a pretrained
+    directory or a Hugging Face Hub id (`icadapt.pretrained.load_source`). ``noise`` and
     ``seed`` set the expert's Gaussian action noise; they do not apply to a run.
     ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`):
     ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
@@ -141,12 +142,9 @@ class PolicySpec:
         if self.is_expert:
             nominal: Policy = task.make_expert(noise=self.noise, seed=self.seed)
         else:
-            from icadapt.checkpoint import load_policy
+            from icadapt.pretrained import load_source
 
-            run = Path(self.source)
-            if not run.is_dir():
-                raise MissingError(f"policy run directory {str(run)!r} does not exist")
-            nominal = load_policy(run, device=device, **self.inference)
+            nominal = load_source(self.source, device=device, **self.inference)
         if self.adapter == "none":
             return nominal
         from icadapt.adapters import ExplicitEstimator, InverseDynamics, OracleAdapter
@@ -157,9 +155,9 @@ class PolicySpec:
 
         data = self.data
         if not data:
-            from icadapt.checkpoint import read_run_config
+            from icadapt.pretrained import source_config
 
-            data = read_run_config(Path(self.source))["train"]["data"]
+            data = source_config(self.source)["train"]["data"]
         return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims,
                                  forgetting=self.forgetting)
 

@@ -234,7 +234,8 @@ def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: 
 class ProbeConfig:
     """``icadapt probe``: the self-delusion diagnostic of a trained run."""
 
-    run: Path = field(metadata={"help": "training run directory", "positional": True})
+    run: Path = field(metadata={"help": "training run directory, pretrained directory or Hugging Face Hub id",
+                                "positional": True})
     task: str = field(metadata={"help": "task to roll out in, e.g. metaworld/pick-place-v3"})
     out: Path | None = field(default=None, metadata={"help": "directory for probe.json and probe.png (default RUN/probe)"})
     data: Path | None = field(default=None, metadata={"help": "demonstrations for teacher forcing (default: the run's training data)"})
@@ -343,12 +344,12 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
 
 
 def run_probe(cfg: ProbeConfig) -> ProbeReport:
-    from icadapt.checkpoint import load_policy, read_run_config
     from icadapt.data.episodes import read_episodes
+    from icadapt.pretrained import load_source, source_config
 
-    run_cfg = read_run_config(cfg.run)
+    run_cfg = source_config(cfg.run)
     train_cfg = run_cfg["train"]
-    policy = load_policy(cfg.run, device=resolve_device(cfg.device))
+    policy = load_source(cfg.run, device=resolve_device(cfg.device))
     data = cfg.data or Path(train_cfg["data"])
     dynamics = parse_dynamics(train_cfg["train_dynamics"])
     _additive_dim(dynamics.spec)

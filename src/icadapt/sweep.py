@@ -446,9 +446,9 @@ def training_delta(policy: PolicySpec) -> float | None:
     env's, so its range in the env's is U(-delta / s, delta / s)."""
     if policy.is_expert:
         return None
-    from icadapt.checkpoint import read_run_config
+    from icadapt.pretrained import source_config
 
-    config = read_run_config(Path(policy.source))
+    config = source_config(policy.source)
     spec = config["train"].get("train_dynamics")
     if not isinstance(spec, str):
         return None
@@ -599,7 +599,8 @@ def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
 class EvalConfig:
     """``icadapt eval``: one policy over a grid of fixed dynamics or a list of schedules."""
 
-    policy: str = field(metadata={"help": "'expert' or a training run directory"})
+    policy: str = field(metadata={"help": "'expert', a training run directory, a pretrained directory "
+                                          "(icadapt export-pretrained) or a Hugging Face Hub id owner/name[@revision]"})
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3"})
     out: Path = field(metadata={"help": "output directory (resumed when it holds the same sweep)"})
     adapter: str = field(default="none", metadata={"help": "wrap the policy as a nominal one: none, oracle (inverts the "

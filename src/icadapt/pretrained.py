@@ -1,0 +1,501 @@
+"""Policies that can be shared: a trained policy in the Hugging Face model-repository layout.
+
+`save_pretrained` writes one directory that a hub repository can hold as it is::
+
+    config.json                          format, format_version, icadapt_version; the PolicyConfig (inference
+                                         settings included), shapes, which weights and from which checkpoint,
+                                         the TrainConfig, and the training run's provenance
+    model.safetensors                    the weights eval uses (the EMA's, where the run kept one) and, under
+      or model-0000k-of-0000n.safetensors  ``normalizer.``, the fitted ranges; sharded by huggingface_hub's
+      + model.safetensors.index.json     standard splitter past ``max_shard_size``, every tensor bit-exact fp32
+    README.md                            the model card: YAML front matter, the training config, the results
+                                         of the sweeps given (cells with Wilson intervals), the provenance
+
+`from_pretrained` reads such a directory, or a hub id (``owner/name[@revision]``, fetched with
+huggingface_hub's ``snapshot_download``), into the policy `icadapt.checkpoint.load_policy` returns.
+`load_source` and `source_config` are what ``--policy`` goes through: a training run directory, a
+pretrained directory or a hub id. docs/pretrained.md has the layout and where it departs from lerobot's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+from icadapt import __version__, fileio
+from icadapt.errors import ExistsError, InputError, MissingError, StateError
+
+if TYPE_CHECKING:
+    import torch
+
+    from icadapt.policy.policy import DiffusionPolicy
+
+FORMAT = "icadapt-pretrained"
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+INDEX_FILE = "model.safetensors.index.json"
+CARD_FILE = "README.md"
+NORMALIZER_PREFIX = "normalizer."
+# 10^6 bytes, huggingface_hub's unit: a shard of small tensors stays under it, so every file is under 5 MiB
+# (the repository's limit on a tracked file) with room for the safetensors header.
+MAX_SHARD_SIZE = 4_000_000
+WEIGHTS = ("ema", "model")
+REQUIRED_KEYS = frozenset({"format", "format_version", "icadapt_version", "policy", "shapes", "weights"})
+CONFIG_KEYS = REQUIRED_KEYS | {"step", "checkpoint_sha256", "train", "git_commit", "environment", "exported"}
+# owner/name, optionally @revision; an absolute path, ./x or a/b/c is never taken for one.
+_HUB_ID = re.compile(r"(?P<repo>[A-Za-z0-9][\w.-]*/[\w.-]+)(?:@(?P<revision>[\w./-]+))?")
+_SHARD = re.compile(r"model-\d{5}-of-\d{5}\.safetensors")
+
+
+@dataclass(frozen=True)
+class ExportPretrainedConfig:
+    """``icadapt export-pretrained``: a training run as a Hugging Face model directory."""
+
+    run: Path = field(metadata={"help": "training run directory (its newest checkpoint is exported)",
+                                "positional": True})
+    out: Path = field(metadata={"help": "directory to write (config.json, model*.safetensors, README.md)"})
+    sweep: tuple[Path, ...] = field(default=(), metadata={"help": "sweep directories of this policy (icadapt eval "
+                                                                   "--out) whose cells the model card lists"})
+    note: tuple[str, ...] = field(default=(), metadata={"help": "paragraphs for the model card's Notes section"})
+    weights: str = field(default="ema", metadata={"help": "ema (what eval uses; the raw weights where the run kept "
+                                                          "no EMA) or model (the raw weights)"})
+    max_shard_mb: float = field(default=MAX_SHARD_SIZE / 1e6, metadata={
+        "help": "largest weight file in MB (10^6 bytes) before the weights are split into shards"})
+    overwrite: bool = field(default=False, metadata={"help": "replace an existing pretrained directory at --out"})
+
+    def __post_init__(self) -> None:
+        if self.weights not in WEIGHTS:
+            raise InputError(f"--weights must be one of {WEIGHTS}, got {self.weights!r}")
+        if not self.max_shard_mb > 0:
+            raise InputError(f"--max-shard-mb must be > 0, got {self.max_shard_mb}")
+
+
+def run_export(cfg: ExportPretrainedConfig) -> Path:
+    return save_pretrained(cfg.run, cfg.out, sweeps=cfg.sweep, notes=cfg.note, use_ema=cfg.weights == "ema",
+                           max_shard_size=int(cfg.max_shard_mb * 1e6), overwrite=cfg.overwrite)
+
+
+# --- writing -------------------------------------------------------------------------------
+
+
+def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sweeps: Sequence[str | Path] = (),
+                    notes: Sequence[str] = (), use_ema: bool = True, max_shard_size: int = MAX_SHARD_SIZE,
+                    overwrite: bool = False) -> Path:
+    """Write ``source`` (a training run directory, or a policy in memory) as a pretrained directory ``out``.
+
+    A run gives its newest checkpoint's EMA weights (``use_ema``, as `load_policy` does), its training
+    config and provenance; a policy in memory gives the weights it holds and this process's provenance.
+    ``sweeps`` are sweep directories of this policy, whose cells the model card lists. The directory is
+    written whole beside ``out`` and renamed onto it; ``overwrite`` replaces only a pretrained directory.
+    """
+    from huggingface_hub import save_torch_state_dict
+
+    from icadapt.policy.policy import DiffusionPolicy
+    from icadapt.provenance import record
+
+    out = Path(out)
+    if isinstance(source, DiffusionPolicy):
+        policy, meta = source, {"weights": "model", "train": {}, **record()}
+    else:
+        policy, meta = _from_run(Path(source), use_ema)
+    results = [_read_sweep(Path(s)) for s in sweeps]
+    _prepare_out(out, overwrite)
+
+    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    clash = [k for k in tensors if k.startswith(NORMALIZER_PREFIX)]
+    if clash:
+        raise StateError(f"the policy's own weights {clash[:3]} start with {NORMALIZER_PREFIX!r}, the normalizer's "
+                         "prefix in model.safetensors")
+    tensors.update({NORMALIZER_PREFIX + k: v for k, v in policy.normalizer.state_tensors().items()})
+    config = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "icadapt_version": __version__,
+        "policy": policy.config.to_dict(),
+        "shapes": {"action_dim": policy.action_dim, "state_dim": policy.state_dim,
+                   "image_shape": None if policy.image_shape is None else list(policy.image_shape),
+                   "obs_keys": (["state"] if policy.config.uses_state else [])
+                   + (["pixels"] if policy.config.uses_pixels else [])},
+        **meta,
+        "exported": {"icadapt_version": __version__, "git_commit": record()["git_commit"]},
+    }
+    target = Path(os.path.abspath(out))  # messages name ``out`` as given; the renames need its real parent
+    tmp = fileio.temporary_path(target)
+    tmp.mkdir()
+    try:
+        save_torch_state_dict(tensors, tmp, max_shard_size=max_shard_size, metadata={"format": "pt"})
+        fileio.write_json_atomic(tmp / CONFIG_FILE, config, durable=False)
+        card = model_card(config, results, notes, sum(p.numel() for p in policy.parameters()), target)
+        fileio.write_text_atomic(tmp / CARD_FILE, card, durable=False)
+        for path in tmp.iterdir():
+            fileio.fsync_path(path)
+        _replace(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _from_run(run_dir: Path, use_ema: bool) -> tuple[DiffusionPolicy, dict[str, Any]]:
+    from icadapt.checkpoint import latest_checkpoint, load_policy, read_run_config, verify_checkpoint
+
+    if not run_dir.is_dir():
+        raise MissingError(f"{run_dir}: no such run directory")
+    run = read_run_config(run_dir)
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise StateError(f"{run_dir / 'checkpoints'}: no checkpoint yet; train the run before exporting it")
+    digests = verify_checkpoint(ckpt)
+    weights = "ema" if use_ema and (ckpt / "ema.safetensors").exists() else "model"
+    policy = load_policy(run_dir, use_ema=use_ema)
+    return policy, {"weights": weights, "step": digests["step"],
+                    "checkpoint_sha256": {k: digests["sha256"][k] for k in (f"{weights}.safetensors",
+                                                                            "normalizer.safetensors")},
+                    "train": run["train"], "git_commit": run.get("git_commit"),
+                    "environment": run.get("environment")}
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise ExistsError(f"{out}: exists and is not a directory; choose another --out")
+        if not overwrite:
+            raise ExistsError(f"{out}: already exists; pass --overwrite to replace it, or choose another --out")
+        if not is_pretrained(out):
+            raise ExistsError(f"{out}: exists and is not a pretrained icadapt directory ({CONFIG_FILE} with format "
+                              f"{FORMAT!r}); icadapt replaces only such a directory, choose another --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+
+def _replace(tmp: Path, out: Path) -> None:
+    """Rename the finished ``tmp`` onto ``out``; an old directory there is moved aside first, removed after."""
+    old = None
+    if out.exists():
+        old = fileio.temporary_path(out)
+        os.rename(out, old)
+    os.rename(tmp, out)
+    fileio.fsync_path(out.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# --- the model card ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Sweep:
+    path: Path
+    description: dict[str, Any]
+    cells: tuple[tuple[str, float | None, int, int], ...]  # (cell, grid value, successes, episodes), in order
+    red: dict[str, Any] | None
+
+
+def _read_sweep(path: Path) -> _Sweep:
+    description = fileio.read_json(path / "sweep.json", "a sweep's description (written by icadapt eval)")
+    for key in ("task", "policy", "cells", "episodes", "seed"):
+        if key not in description:
+            raise InputError(f"{path / 'sweep.json'}: lacks {key!r}; is {path} a sweep written by icadapt eval?")
+    cells_file = path / "cells.jsonl"
+    if not cells_file.is_file():
+        raise MissingError(f"{cells_file}: missing; the sweep has no finished cell to list")
+    found: dict[str, tuple[float | None, int, int]] = {}
+    for number, line in enumerate(cells_file.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            found[str(row["cell"])] = (None if row["value"] is None else float(row["value"]),
+                                       sum(bool(r["success"]) for r in row["records"]), len(row["records"]))
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise InputError(f"{cells_file}, line {number}: not a finished cell ({err!r})") from None
+    cells = tuple((c, *found[c]) for c in description["cells"] if c in found)
+    red_file = path / "red.json"
+    red = fileio.read_json(red_file, "a sweep's RED (written by icadapt eval)") if red_file.exists() else None
+    return _Sweep(path, description, cells, red)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def _eval_command(sweep: _Sweep, policy: str, overrides: Sequence[tuple[str, Any]]) -> str:
+    d = sweep.description
+    flags = [f"--policy {policy}", f"--task {d['task']['name']}"]
+    if d.get("grid"):
+        flags.append(f"--sweep '{d['grid']}'")
+    else:
+        flags.append("--schedules " + " ".join(f"'{s}'" for s in d.get("schedules", [])))
+    flags += [f"--episodes {d['episodes']}", f"--seed {d['seed']}"]
+    spec = d["policy"]
+    if spec.get("adapter", "none") != "none":
+        flags.append(f"--adapter {spec['adapter']}")
+    obs_mode = d["task"].get("settings", {}).get("obs_mode", "state")
+    if obs_mode != "state":
+        flags.append(f"--obs-mode {obs_mode}")
+    flags += [f"--{key.replace('_', '-')} {value}" for key, value in overrides]
+    return "icadapt eval " + " ".join(flags) + " --out OUT"
+
+
+def _cell_text(successes: int, episodes: int) -> str:
+    from icadapt.metrics import wilson_interval
+
+    lo, hi = wilson_interval(successes, episodes)
+    return f"{successes}/{episodes}, {_pct(successes / episodes)} [{_pct(lo)}, {_pct(hi)}]"
+
+
+def _results_section(sweep: _Sweep, config: dict[str, Any], card_dir: Path) -> list[str]:
+    from icadapt.metrics import wilson_interval
+
+    d = sweep.description
+    spec = d["policy"]
+    policy = config["policy"]
+    differs = [(k, spec[k]) for k in ("n_act", "n_act_warmup") if spec.get(k) not in (None, policy.get(k))]
+    lines = [f"### `{sweep.path.as_posix()}`", "",
+             f"Task `{d['task']['name']}`, {d['episodes']} episodes per cell, episode k with env seed "
+             f"{d['seed']} + k in every cell; swept at commit {d.get('git_commit') or 'unknown'}"
+             + (f", acting with {', '.join(f'{k} {v}' for k, v in differs)}" if differs else "") + ". To rerun it:", "",
+             "```bash", _eval_command(sweep, "THIS_DIRECTORY_OR_HUB_ID", differs), "```", ""]
+    # Where the table's numbers come from, for the repository's check of published tables
+    # (tests/test_doc_numbers.py); markdown does not render it.
+    source = os.path.relpath(Path(os.path.abspath(sweep.path)), card_dir)
+    name = sweep.path.name
+    if all(value is not None for _, value, _, _ in sweep.cells):
+        lines += [f"<!-- numbers from {source}", "transpose", "-->",
+                  f"| value | {name}: successes, rate [95% Wilson] |", "| --- | --- |",
+                  *(f"| {value:+.2f} | {_cell_text(s, n)} |" for _, value, s, n in sweep.cells)]
+    else:
+        lines += [f"<!-- numbers from {source} -->", "| sweep | " + " | ".join(f"`{c}`" for c, _, _, _ in sweep.cells)
+                  + " |", "| --- |" + " --- |" * len(sweep.cells),
+                  f"| {name} | " + " | ".join(_cell_text(s, n) for _, _, s, n in sweep.cells) + " |"]
+    total_s, total_n = sum(s for _, _, s, _ in sweep.cells), sum(n for _, _, _, n in sweep.cells)
+    missing = len(d["cells"]) - len(sweep.cells)
+    lo, hi = wilson_interval(total_s, total_n)
+    lines += ["", f"All {len(sweep.cells)} cells: {total_s}/{total_n} [{_pct(lo)}, {_pct(hi)}]"
+              + (f"; {missing} of the sweep's cells are not finished." if missing else ".")]
+    red = sweep.red
+    if red and isinstance(red.get("negative"), dict) and isinstance(red.get("positive"), dict):
+        lines.append(f"Relative extrapolation distance (red.json, training half-width {red.get('delta')}): mean "
+                     f"{_pct(red['mean'])}, {_pct(red['negative']['red'])} on the negative side, "
+                     f"{_pct(red['positive']['red'])} on the positive.")
+    return lines + [""]
+
+
+def model_card(config: dict[str, Any], sweeps: Sequence[_Sweep] = (), notes: Sequence[str] = (),
+               parameters: int | None = None, card_dir: Path = Path(".")) -> str:
+    """The README.md of a pretrained directory ``card_dir``: YAML front matter, then the policy, its training,
+    the results of ``sweeps`` and where it came from, all from ``config`` (config.json's content) and the
+    sweeps' own files."""
+    from icadapt.provenance import machine
+
+    policy, train = config["policy"], config.get("train") or {}
+    tasks = sorted({s.description["task"]["name"] for s in sweeps})
+    simulators = sorted({t.partition("/")[0] for t in tasks})
+    tags = ["robotics", "diffusion-policy", "imitation-learning", "in-context-adaptation", *simulators]
+    k = policy["history"]
+    design = (f"K = {k} past transitions, `{policy['history_encoding']}` history encoding, `{policy['compensation']}` "
+              "compensation" if k else "K = 0 (reactive: no history)")
+    lines = ["---", "library_name: icadapt", "license: mit", "tags:", *(f"- {t}" for t in tags), "---", "",
+             f"# icadapt diffusion policy: {design}", "",
+             "A transformer diffusion policy over action chunks trained with icadapt's `icadapt train`"
+             + (f" under the action dynamics `{train['train_dynamics']}`" if train.get("train_dynamics") else "")
+             + (f" for {train['steps']} steps" if train.get("steps") else "")
+             + (f", evaluated on {', '.join(f'`{t}`' for t in tasks)}" if tasks else "") + ".", "",
+             "## Use", "", "```bash",
+             "icadapt eval --policy THIS_DIRECTORY_OR_HUB_ID --task TASK --sweep 'additive:x:-1.0..1.0:9' "
+             "--episodes 10 --out OUT",
+             "```", "", "```python", "from icadapt.pretrained import from_pretrained", "",
+             "policy = from_pretrained(\"THIS_DIRECTORY_OR_HUB_ID\")  # what icadapt.checkpoint.load_policy returns",
+             "policy.reset()",
+             "actions = policy.select_action({\"state\": states})  # (N, state_dim) -> (N, action_dim) commands", "```",
+             "", "## Policy", "", "| | |", "| --- | --- |"]
+    shapes = config["shapes"]
+    rows = [("weights", f"{config['weights']}" + (f" at step {config['step']}" if "step" in config else "")),
+            ("parameters", f"{parameters:,}" if parameters is not None else None),
+            ("action / state dims", f"{shapes['action_dim']} / {shapes.get('state_dim')}"),
+            ("image shape", shapes.get("image_shape")),
+            *((f"`{key}`", policy[key]) for key in sorted(policy))]
+    lines += [f"| {name} | {value} |" for name, value in rows if value is not None]
+    lines += ["", "The inference settings (`sampler`, `num_inference_steps`, `ddim_eta`, `n_act`, `n_act_warmup`) are "
+              "the ones eval uses by default; `icadapt eval --n-act` and `from_pretrained(..., n_act=...)` override "
+              "them.", ""]
+    if train:
+        lines += ["## Training", "", "`icadapt train` with (the run's TrainConfig, as recorded):", "",
+                  "| | |", "| --- | --- |", *(f"| `{key}` | `{train[key]}` |" for key in sorted(train)), "",
+                  "The demonstrations (`data`) are not part of this directory; `--adapter explicit` needs them "
+                  "(`--adapter-data`).", ""]
+    if sweeps:
+        lines += ["## Results", "", "Every cell of the sweeps below, as their `cells.jsonl` record it, with 95% "
+                  "Wilson intervals. The same weights, seeds and kernels give the same episodes.", ""]
+        for sweep in sweeps:
+            lines += _results_section(sweep, config, card_dir)
+    exported = config.get("exported") or {}
+    lines += ["## Provenance", "",
+              f"- Trained at commit {config.get('git_commit') or 'unknown'} on {machine(config.get('environment'))}"
+              + (f" (torch {config['environment']['packages'].get('torch')})"
+                 if (config.get("environment") or {}).get("packages") else "") + ".",
+              f"- Exported by icadapt {exported.get('icadapt_version', config['icadapt_version'])} at commit "
+              f"{exported.get('git_commit') or 'unknown'}.",
+              "- A rollout is bit-reproducible only where the numeric kernels are the same (`config.json`'s "
+              "`environment`): elsewhere a last-bit difference can flip an episode.", ""]
+    if notes:
+        lines += ["## Notes", "", *(p for note in notes for p in (note, ""))]
+    lines += ["## Files", "", "- `config.json`: format, the policy config, shapes, the training config and "
+              "provenance", f"- `{WEIGHTS_FILE}` (or its shards and `{INDEX_FILE}`): the weights and, under "
+              f"`{NORMALIZER_PREFIX}`, the normalizer's fitted ranges, float32", "- `README.md`: this card", ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+# --- reading -------------------------------------------------------------------------------
+
+
+def is_pretrained(path: str | Path) -> bool:
+    """Whether ``path`` is a directory whose config.json says it is a pretrained icadapt policy."""
+    config = Path(path) / CONFIG_FILE
+    if not config.is_file():
+        return False
+    try:
+        return fileio.read_json(config).get("format") == FORMAT
+    except InputError:
+        return False
+
+
+def resolve(source: str | Path) -> Path:
+    """The local directory of ``source``: itself, or a hub id's snapshot (fetched, or from the cache)."""
+    path = Path(source)
+    if path.is_dir():
+        return path
+    text = str(source)
+    match = _HUB_ID.fullmatch(text)
+    if path.exists() or match is None:
+        raise MissingError(f"policy {text!r}: no such directory (a training run directory, a pretrained directory "
+                           "or a Hugging Face Hub id owner/name[@revision])")
+    from huggingface_hub import snapshot_download
+
+    try:
+        return Path(snapshot_download(match["repo"], revision=match["revision"], library_name="icadapt",
+                                      library_version=__version__,
+                                      allow_patterns=[CONFIG_FILE, CARD_FILE, "*.safetensors", INDEX_FILE]))
+    except (OSError, ValueError) as err:  # huggingface_hub's HTTP, offline and validation errors are among them
+        reason = " ".join(str(err).split()) or type(err).__name__
+        raise MissingError(f"policy {text!r}: no such directory here, and fetching it as a Hugging Face Hub id "
+                           f"failed ({type(err).__name__}: {reason}); without a network, pass a local pretrained "
+                           "directory") from None
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    """config.json of the pretrained directory ``path``, checked: its format, version and keys."""
+    file = Path(path) / CONFIG_FILE
+    config = fileio.read_json(file, "a pretrained icadapt policy's config")
+    if config.get("format") != FORMAT:
+        raise InputError(f"{file}: format {config.get('format')!r}, expected {FORMAT!r}; is {path} a pretrained "
+                         "icadapt directory (icadapt export-pretrained)?")
+    if config.get("format_version") != FORMAT_VERSION:
+        raise InputError(f"{file}: format_version {config.get('format_version')!r}, this icadapt "
+                         f"({__version__}) reads {FORMAT_VERSION}")
+    unknown = sorted(set(config) - CONFIG_KEYS)
+    if unknown:
+        raise InputError(f"{file}: unknown keys {unknown}; format_version {FORMAT_VERSION} has {sorted(CONFIG_KEYS)}")
+    missing = sorted(REQUIRED_KEYS - set(config))
+    if missing:
+        raise InputError(f"{file}: lacks {missing}")
+    for key in ("policy", "shapes"):
+        if not isinstance(config[key], dict):
+            raise InputError(f"{file}: {key!r} must be a JSON object, got {type(config[key]).__name__}")
+    if config["weights"] not in WEIGHTS:
+        raise InputError(f"{file}: 'weights' must be one of {WEIGHTS}, got {config['weights']!r}")
+    train = config.setdefault("train", {})
+    if not isinstance(train, dict):
+        raise InputError(f"{file}: 'train' must be a JSON object, got {type(train).__name__}")
+    return config
+
+
+def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
+    """Every tensor of the pretrained directory ``path``: model.safetensors, or the shards its index lists."""
+    from icadapt.checkpoint import CheckpointError, read_tensors
+
+    path = Path(path)
+    single, index_file = path / WEIGHTS_FILE, path / INDEX_FILE
+    if single.exists() and index_file.exists():
+        raise InputError(f"{path}: holds both {WEIGHTS_FILE} and {INDEX_FILE}; which weights are meant is ambiguous")
+    try:
+        if not index_file.exists():
+            if not single.exists():
+                raise MissingError(f"{single}: missing (and no {INDEX_FILE} naming shards)")
+            return read_tensors(single)
+        index = fileio.read_json(index_file, "a safetensors index (weight_map: tensor -> shard)")
+        weight_map = index.get("weight_map")
+        if not isinstance(weight_map, dict) or not weight_map:
+            raise InputError(f"{index_file}: 'weight_map' must map each tensor name to its shard")
+        tensors: dict[str, torch.Tensor] = {}
+        for shard in sorted(set(weight_map.values()), key=str):
+            # Shard names are plain file names: an index must not lead out of the directory.
+            if not isinstance(shard, str) or not _SHARD.fullmatch(shard):
+                raise InputError(f"{index_file}: names shard {shard!r}, not a file model-0000k-of-0000n.safetensors")
+            file = path / shard
+            if not file.is_file():
+                raise MissingError(f"{file}: missing; {index_file} lists it")
+            part = read_tensors(file)
+            listed = {k for k, v in weight_map.items() if v == shard}
+            if set(part) != listed:
+                raise InputError(f"{file}: holds {sorted(set(part) - listed)[:5]} that {index_file} does not list "
+                                 f"there, and lacks {sorted(listed - set(part))[:5]} that it does")
+            tensors.update(part)
+        return tensors
+    except CheckpointError as err:
+        raise InputError(str(err)) from None
+
+
+def from_pretrained(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
+    """The pretrained policy at ``source`` (a directory, or a hub id ``owner/name[@revision]``) in eval mode, as
+    `icadapt.checkpoint.load_policy` returns a run's; ``inference`` overrides its inference settings."""
+    from icadapt.checkpoint import CheckpointError, build_policy
+    from icadapt.policy.normalizer import Normalizer
+
+    path = resolve(source)
+    config = read_config(path)
+    tensors = read_weights(path)
+    weights = {k: v for k, v in tensors.items() if not k.startswith(NORMALIZER_PREFIX)}
+    stats = {k[len(NORMALIZER_PREFIX):]: v for k, v in tensors.items() if k.startswith(NORMALIZER_PREFIX)}
+    where = path / (INDEX_FILE if (path / INDEX_FILE).exists() else WEIGHTS_FILE)
+    normalizer = Normalizer.from_tensors(stats, source=f"{where} (tensors {NORMALIZER_PREFIX}*)")
+    try:
+        policy = build_policy(config, normalizer, source=str(path / CONFIG_FILE))
+    except CheckpointError as err:
+        raise InputError(str(err)) from None
+    expected = policy.state_dict()
+    missing, unknown = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
+    wrong = [f"{k}: file {tuple(weights[k].shape)}, model {tuple(v.shape)}"
+             for k, v in expected.items() if k in weights and weights[k].shape != v.shape]
+    if missing or unknown or wrong:
+        raise InputError(f"{where}: does not match the policy {path / CONFIG_FILE} describes (missing {missing[:5]}, "
+                         f"unknown {unknown[:5]}, shape mismatches {wrong[:5]})")
+    policy.load_state_dict(weights)
+    if inference:
+        policy.set_inference(**inference)
+    return policy.to(device).eval()
+
+
+# --- what --policy goes through ------------------------------------------------------------
+
+
+def load_source(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
+    """The policy at ``source``: a training run directory (`load_policy`), a pretrained directory or a hub id."""
+    from icadapt.checkpoint import load_policy
+
+    path = resolve(source)
+    if is_pretrained(path):
+        return from_pretrained(path, device=device, **inference)
+    return load_policy(path, device=device, **inference)
+
+
+def source_config(source: str | Path) -> dict[str, Any]:
+    """What `icadapt.checkpoint.read_run_config` gives of a run (``train``, ``policy``, ``shapes``, provenance),
+    for a run directory, a pretrained directory or a hub id."""
+    from icadapt.checkpoint import read_run_config
+
+    path = resolve(source)
+    return read_config(path) if is_pretrained(path) else read_run_config(path)
