@@ -107,6 +107,13 @@ def exported(rel: str) -> Callable[[Path], None]:
     return damage
 
 
+def pretrained(rel: str) -> Callable[[Path], None]:
+    """The run exported as a pretrained directory at ``rel``."""
+    def damage(ws: Path) -> None:
+        assert main(["export-pretrained", str(ws / "run"), "--out", str(ws / rel)]) == 0
+    return damage
+
+
 def both(*damages: Callable[[Path], None]) -> Callable[[Path], None]:
     def damage(ws: Path) -> None:
         for d in damages:
@@ -302,6 +309,23 @@ CASES = [
     Case("export-out-not-a-dataset", ("export-lerobot", DEMOS, "--out", RUN, "--overwrite"), "not a LeRobot dataset"),
     Case("export-out-a-file", ("export-lerobot", DEMOS, "--out", DEMOS), "demos.hdf5"),
     Case("export-out-unwritable", ("export-lerobot", DEMOS, "--out", "/proc/icadapt-lerobot"), "/proc"),
+    # export-pretrained, and a pretrained directory or hub id as --policy
+    Case("pretrained-run-missing", ("export-pretrained", f"{W}/absent", "--out", f"{W}/pt"), "absent"),
+    Case("pretrained-no-checkpoint", ("export-pretrained", RUN, "--out", f"{W}/pt"), "checkpoints",
+         remove("run/checkpoints")),
+    Case("pretrained-weights", ("export-pretrained", RUN, "--out", f"{W}/pt", "--weights", "best"), "--weights"),
+    Case("pretrained-sweep-missing", ("export-pretrained", RUN, "--out", f"{W}/pt", "--sweep", f"{W}/absent"),
+         "absent"),
+    Case("pretrained-out-exists", ("export-pretrained", RUN, "--out", f"{W}/pt"), "--overwrite", pretrained("pt")),
+    Case("pretrained-out-not-pretrained", ("export-pretrained", RUN, "--out", SWEEP, "--overwrite"),
+         "not a pretrained icadapt directory"),
+    Case("eval-pretrained-format-version", evaluate(policy=f"{W}/pt"), "format_version",
+         both(pretrained("pt"), edit_json("pt/config.json", lambda c: {**c, "format_version": 99}))),
+    Case("eval-pretrained-unknown-key", evaluate(policy=f"{W}/pt"), "colour",
+         both(pretrained("pt"), edit_json("pt/config.json", lambda c: {**c, "colour": "red"}))),
+    Case("eval-pretrained-weights-missing", evaluate(policy=f"{W}/pt"), "model.safetensors",
+         both(pretrained("pt"), remove("pt/model.safetensors.index.json"))),
+    Case("eval-hub-id-offline", evaluate(policy="icadapt-tests/no-such-policy"), "Hugging Face Hub"),
     # demo and import-libero
     Case("demo-profile", ("demo", "--profile", "huge", "--out", f"{W}/demo"), "--profile"),
     Case("import-missing", ("import-libero", f"{W}/absent.hdf5", "--out", f"{W}/x.hdf5"), "absent.hdf5"),
