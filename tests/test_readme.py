@@ -50,6 +50,7 @@ TINY: dict[str, dict[str, str | Callable[[str], str]]] = {
     "probe": {"--episodes": "1", "--grid": "additive:x:-0.5..0.5:2", "--windows": "4", "--steps": "3"},
     "import-libero": {"--image-size": "32"},  # still re-rendered, with both cameras, at a quarter of the width
     "export-lerobot": {},  # as fast as the tiny collection it exports
+    "export-pretrained": {},  # as fast as the 4-step run it exports
     "reproduce": {"--profile": "smoke", "--workers": "0"},  # the recipe's own budget of seconds
     "report": {},
 }

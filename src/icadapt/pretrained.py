@@ -132,6 +132,8 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
         card = model_card(config, results, notes, sum(p.numel() for p in policy.parameters()), target)
         fileio.write_text_atomic(tmp / CARD_FILE, card, durable=False)
         for path in tmp.iterdir():
+            # safetensors writes its files owner-only; they get the mode this process gives a new file.
+            os.chmod(path, (tmp / CONFIG_FILE).stat().st_mode)
             fileio.fsync_path(path)
         _replace(tmp, target)
     except BaseException:
