@@ -10,7 +10,7 @@ def test_the_cli_and_every_command_print_their_help(capsys):
         main(["--help"])
     assert done.value.code == 0
     listing = capsys.readouterr().out
-    assert "success with 95% CIs" in listing  # a help text with a literal percent sign
+    assert "success with 95% CIs" in " ".join(listing.split())  # a literal percent sign, wherever argparse wraps
     for name in _commands():
         assert name in listing
         with pytest.raises(SystemExit) as done:
