@@ -64,6 +64,9 @@ def test_a_run_saved_pretrained_reads_back_as_load_policys_policy(run, tmp_path)
     assert "`train_dynamics` | `additive:x:U(-0.5,0.5)`" in card and "## Provenance" in card
     assert from_pretrained(out, n_act=4).config.n_act == 4  # inference settings override as load_policy's do
     assert source_config(out)["train"] == source_config(run)["train"]
+    in_memory = from_pretrained(save_pretrained(theirs, tmp_path / "from-memory"))  # a policy, not a run
+    assert all(torch.equal(v, b[k]) for k, v in in_memory.state_dict().items())
+    assert read_config(tmp_path / "from-memory")["weights"] == "model"
 
 
 def test_a_sharded_save_reads_back_bit_exact(run, tmp_path):

@@ -97,7 +97,7 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
     from huggingface_hub import save_torch_state_dict
 
     from icadapt.policy.policy import DiffusionPolicy
-    from icadapt.provenance import record
+    from icadapt.provenance import git_commit, record
 
     out = Path(out)
     if isinstance(source, DiffusionPolicy):
@@ -121,7 +121,7 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
                    "obs_keys": (["state"] if policy.config.uses_state else [])
                    + (["pixels"] if policy.config.uses_pixels else [])},
         **meta,
-        "exported": {"icadapt_version": __version__, "git_commit": record()["git_commit"]},
+        "exported": {"icadapt_version": __version__, "git_commit": git_commit()},
     }
     target = Path(os.path.abspath(out))  # messages name ``out`` as given; the renames need its real parent
     tmp = fileio.temporary_path(target)
