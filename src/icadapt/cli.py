@@ -108,6 +108,12 @@ def _export_lerobot(cfg: Any) -> None:
     print(run_export(cfg))
 
 
+def _export_pretrained(cfg: Any) -> None:
+    from icadapt.pretrained import run_export
+
+    print(f"pretrained policy: {run_export(cfg)}")
+
+
 def _reproduce(cfg: Any) -> None:
     from icadapt.reproduce import run_reproduce
 
@@ -122,8 +128,8 @@ def _report(cfg: Any) -> None:
 
 def _commands() -> dict[str, Command]:
     # The configs only: a command's own module (torch, simulators) is imported when that command runs.
-    from icadapt.config import (CollectConfig, DemoConfig, EvalConfig, ExportConfig, ImportConfig, ProbeConfig,
-                                ReportConfig, ReproduceConfig, TrainConfig)
+    from icadapt.config import (CollectConfig, DemoConfig, EvalConfig, ExportConfig, ExportPretrainedConfig,
+                                ImportConfig, ProbeConfig, ReportConfig, ReproduceConfig, TrainConfig)
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
@@ -133,6 +139,8 @@ def _commands() -> dict[str, Command]:
         "import-libero": (ImportConfig, _import_libero, "import official LIBERO demos with OpenVLA's processing"),
         "export-lerobot": (ExportConfig, _export_lerobot, "write an episode file as a LeRobotDataset v3.0 directory "
                            "(parquet frames, PNG images), which train --data also reads"),
+        "export-pretrained": (ExportPretrainedConfig, _export_pretrained, "write a training run as a Hugging Face "
+                              "model directory (config.json, safetensors, model card), which --policy also reads"),
         "reproduce": (ReproduceConfig, _reproduce, "run one of the paper's studies (a shipped recipe, or a TOML file) end to end: "
                       "collect, train, sweep, report; reruns resume"),
         "report": (ReportConfig, _report, "one markdown report (plot, tables with CIs, RED, probes) over a directory of sweeps"),

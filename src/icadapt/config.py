@@ -188,7 +188,8 @@ MAX_EPISODES = 10_000
 class EvalConfig:
     """``icadapt eval``: one policy over a grid of fixed dynamics or a list of schedules."""
 
-    policy: str = field(metadata={"help": "'expert' or a training run directory"})
+    policy: str = field(metadata={"help": "'expert', a training run directory, a pretrained directory "
+                                          "(icadapt export-pretrained) or a Hugging Face Hub id owner/name[@revision]"})
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3"})
     out: Path = field(metadata={"help": "output directory (resumed when it holds the same sweep)"})
     adapter: str = field(default="none", metadata={"help": "wrap the policy as a nominal one: none, oracle (inverts the "
@@ -241,7 +242,8 @@ def probe_dim(spec: str) -> int:
 class ProbeConfig:
     """``icadapt probe``: the self-delusion diagnostic of a trained run."""
 
-    run: Path = field(metadata={"help": "training run directory", "positional": True})
+    run: Path = field(metadata={"help": "training run directory, pretrained directory or Hugging Face Hub id",
+                                "positional": True})
     task: str = field(metadata={"help": "task to roll out in, e.g. metaworld/pick-place-v3"})
     out: Path | None = field(default=None, metadata={"help": "directory for probe.json and probe.png (default RUN/probe)"})
     data: Path | None = field(default=None, metadata={"help": "demonstrations for teacher forcing (default: the run's training data)"})
@@ -333,3 +335,32 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
             raise InputError(f"--profile must be one of {sorted(PROFILES)}, got {self.profile!r}")
+
+
+# 10^6 bytes, huggingface_hub's unit: a shard of small tensors stays under it, so every file is under 5 MiB
+# (the repository's limit on a tracked file) with room for the safetensors header.
+MAX_SHARD_SIZE = 4_000_000
+WEIGHTS = ("ema", "model")
+
+
+@dataclass(frozen=True)
+class ExportPretrainedConfig:
+    """``icadapt export-pretrained``: a training run as a Hugging Face model directory."""
+
+    run: Path = field(metadata={"help": "training run directory (its newest checkpoint is exported)",
+                                "positional": True})
+    out: Path = field(metadata={"help": "directory to write (config.json, model*.safetensors, README.md)"})
+    sweep: tuple[Path, ...] = field(default=(), metadata={"help": "sweep directories of this policy (icadapt eval "
+                                                                   "--out) whose cells the model card lists"})
+    note: tuple[str, ...] = field(default=(), metadata={"help": "paragraphs for the model card's Notes section"})
+    weights: str = field(default="ema", metadata={"help": "ema (what eval uses; the raw weights where the run kept "
+                                                          "no EMA) or model (the raw weights)"})
+    max_shard_mb: float = field(default=MAX_SHARD_SIZE / 1e6, metadata={
+        "help": "largest weight file in MB (10^6 bytes) before the weights are split into shards"})
+    overwrite: bool = field(default=False, metadata={"help": "replace an existing pretrained directory at --out"})
+
+    def __post_init__(self) -> None:
+        if self.weights not in WEIGHTS:
+            raise InputError(f"--weights must be one of {WEIGHTS}, got {self.weights!r}")
+        if not self.max_shard_mb > 0:
+            raise InputError(f"--max-shard-mb must be > 0, got {self.max_shard_mb}")

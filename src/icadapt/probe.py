@@ -313,12 +313,12 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
 
 
 def run_probe(cfg: ProbeConfig) -> ProbeReport:
-    from icadapt.checkpoint import load_policy, read_run_config
     from icadapt.data.episodes import read_episodes
+    from icadapt.pretrained import load_source, source_config
 
-    run_cfg = read_run_config(cfg.run)
+    run_cfg = source_config(cfg.run)
     train_cfg = run_cfg["train"]
-    policy = load_policy(cfg.run, device=resolve_device(cfg.device))
+    policy = load_source(cfg.run, device=resolve_device(cfg.device))
     data = cfg.data or Path(train_cfg["data"])
     dynamics = parse_dynamics(train_cfg["train_dynamics"])
     probe_dim(dynamics.spec)

@@ -446,9 +446,9 @@ def training_delta(policy: PolicySpec) -> float | None:
     env's, so its range in the env's is U(-delta / s, delta / s)."""
     if policy.is_expert or policy.is_object:
         return None
-    from icadapt.checkpoint import read_run_config
+    from icadapt.pretrained import source_config
 
-    config = read_run_config(Path(policy.source))
+    config = source_config(policy.source)
     spec = config["train"].get("train_dynamics")
     if not isinstance(spec, str):
         return None
