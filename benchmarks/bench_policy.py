@@ -3,7 +3,7 @@
     python benchmarks/bench_policy.py [--out benchmarks/results/policy.json] [--smoke]
 
 Training: state observations (Meta-World-like: 21-d state, 4-d actions, additive x dynamics),
-batch 64, the step train.py takes (window sampling, forward, backward, clipping, AdamW, EMA),
+batch 64, the step training.py takes (window sampling, forward, backward, clipping, AdamW, EMA),
 in fp32 and with bf16 autocast. Sampling: ms per ``predict_chunk`` at batch 1 and 16 with full
 DDPM (100 steps) and the few-step DDIM (10 steps).
 
@@ -45,7 +45,7 @@ from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.policy import PRESETS, DiffusionPolicy, PolicyConfig
 from icadapt.provenance import record
-from icadapt.train import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config
+from icadapt.training import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config
 
 from reference_dpt import ReferenceDenoiser, ReferencePolicy
 
@@ -119,7 +119,7 @@ def build_reference(device: torch.device) -> tuple[ReferencePolicy, WindowDatase
 
 def train_step(model: nn.Module, loss: Callable[[dict[str, torch.Tensor]], torch.Tensor], ds: WindowDataset,
                optimizer: torch.optim.Optimizer, batch: int, bf16: bool, device: torch.device) -> Callable[[], None]:
-    """One training step as train.py takes it, on a fresh batch of ``batch`` windows each call."""
+    """One training step as training.py takes it, on a fresh batch of ``batch`` windows each call."""
     model.train()
     ema = EMA(model, TRAIN.ema_power, TRAIN.ema_max)
     rng = np.random.default_rng(0)

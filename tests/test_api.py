@@ -42,11 +42,13 @@ def test_every_exported_name_is_its_modules_own_and_listed():
         icadapt.no_such_name  # noqa: B018
 
 
-def test_train_stays_the_function_when_its_module_is_imported_first():
-    # Importing icadapt.train sets the module on the package; the exported function must win.
-    out = python("import icadapt; from icadapt.train import TrainConfig; import icadapt.train; "
+def test_no_exported_name_is_also_a_submodule_which_importing_would_set_over_it():
+    out = python("import icadapt, icadapt.training, icadapt.config, icadapt.sweep, icadapt.pretrained; "
                  "print(icadapt.train.__module__, icadapt.train.__name__)")
-    assert out.split() == ["icadapt.train", "train"]
+    assert out.split() == ["icadapt.training", "train"]
+    package = ROOT / "src" / "icadapt"
+    submodules = {p.stem for p in package.glob("*.py")} | {p.name for p in package.iterdir() if (p / "__init__.py").exists()}
+    assert not submodules & set(icadapt.__all__)
 
 
 def readme_python() -> str:

@@ -8,7 +8,7 @@ import pytest
 
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.demo import DemoConfig, _train_side_by_side, run_demo
-from icadapt.train import TrainConfig, resolve_policy_config
+from icadapt.training import TrainConfig, resolve_policy_config
 
 
 @pytest.mark.slow

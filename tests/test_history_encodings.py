@@ -8,7 +8,7 @@ from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import DiffusionPolicy, PolicyConfig
-from icadapt.train import calibration_windows, fit_normalizer
+from icadapt.training import calibration_windows, fit_normalizer
 
 
 def toy_dataset(dynamics: str = "additive:x:U(-0.5,0.5)") -> WindowDataset:

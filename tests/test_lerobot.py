@@ -168,7 +168,7 @@ def test_windows_from_the_dataset_are_the_windows_from_the_hdf5(demos: Path, tmp
 @pytest.mark.slow
 def test_training_from_the_dataset_gives_the_weights_training_from_the_hdf5_gives(tmp_path: Path) -> None:
     from icadapt.policy import PolicyConfig
-    from icadapt.train import TrainConfig, train
+    from icadapt.training import TrainConfig, train
 
     rng = np.random.default_rng(0)
     episodes = [Episode(actions=rng.uniform(-1, 1, (12, 2)).astype(np.float32),

@@ -16,7 +16,7 @@ from icadapt.data.collect import CollectConfig, collect
 from icadapt.errors import ExistsError, InputError, MissingError, StateError
 from icadapt.pretrained import (CONFIG_FILE, INDEX_FILE, WEIGHTS_FILE, from_pretrained, load_source, read_config,
                                 save_pretrained, source_config)
-from icadapt.train import TrainConfig, train
+from icadapt.training import TrainConfig, train
 
 TASK = "metaworld/pick-place-v3"
 PUBLISHED = Path(__file__).resolve().parents[1] / "docs" / "results" / "demo" / "pretrained"

@@ -9,7 +9,7 @@ import icadapt
 from icadapt.cli import main
 from icadapt.policy.config import PolicyConfig
 from icadapt.recipe import RecipeError, available_recipes, find_recipe, load_recipe
-from icadapt.train import TrainConfig
+from icadapt.training import TrainConfig
 
 TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")
 RECIPES = ("fig3", "fig4", "fig5", "fig6", "timevarying")

@@ -33,7 +33,7 @@ from icadapt.errors import InputError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.provenance import environment, git_commit
-from icadapt.train import (
+from icadapt.training import (
     EMA,
     StepBatches,
     TrainConfig,
@@ -44,8 +44,7 @@ from icadapt.train import (
     train,
 )
 
-# `icadapt.train` is the function of the Python API; the module it comes from, by its full name.
-train_module = importlib.import_module("icadapt.train")
+train_module = importlib.import_module("icadapt.training")
 
 TINY = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.1, obs_encoder="state")
 
@@ -291,7 +290,7 @@ def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
 
 
 def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_path):
-    from icadapt.train import config_differences
+    from icadapt.training import config_differences
 
     cfg = config(data, tmp_path / "run", history=4, history_encoding="estimator", compensation="inverse")
     policy_cfg = resolve_policy_config(cfg, has_pixels=False)
@@ -307,7 +306,7 @@ def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_
 
 
 def test_a_finished_run_is_reused_under_new_inference_settings(data, tmp_path):
-    from icadapt.train import train_or_reuse
+    from icadapt.training import train_or_reuse
 
     cfg = config(data, tmp_path / "run", history=4, history_encoding="estimator", compensation="inverse",
                  transition_state="all", steps=4, checkpoint_every=4, n_act=8)

@@ -26,7 +26,7 @@ from icadapt.checkpoint import latest_checkpoint, load_policy, read_run_config
 from icadapt.data.episodes import Episode, EpisodeWriter
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
-from icadapt.train import TrainConfig, train
+from icadapt.training import TrainConfig, train
 
 pytestmark = pytest.mark.slow  # each launch starts two interpreters that import torch
 

@@ -9,10 +9,9 @@ example.
 __version__ = "0.1.0"  # the package's version: pyproject.toml reads it from here
 
 import importlib
-import sys
-import types
 
-# Each exported name and the module that defines it: exporting one more is one more line.
+# Each exported name and the module that defines it: exporting one more is one more line. No name is also a
+# submodule's (hence icadapt.training): importing a submodule sets it on the package, over the name.
 _EXPORTS = {
     # a task, and the action dynamics its env executes commands under
     "make_task": "icadapt.envs",
@@ -25,8 +24,10 @@ _EXPORTS = {
     "read_episodes": "icadapt.data.episodes",
     # training, and a trained policy
     "TrainConfig": "icadapt.config",
-    "train": "icadapt.train",
+    "train": "icadapt.training",
     "load_policy": "icadapt.checkpoint",
+    "save_pretrained": "icadapt.pretrained",  # the Hugging Face model layout (docs/pretrained.md)
+    "from_pretrained": "icadapt.pretrained",
     # sweeps over dynamics, and reading their results
     "EvalConfig": "icadapt.config",
     "run_eval": "icadapt.sweep",
@@ -35,6 +36,7 @@ _EXPORTS = {
     "LocalExecutor": "icadapt.sweep",
     "run_sweep": "icadapt.sweep",
     "load_cells": "icadapt.sweep",
+    "sweep_policy": "icadapt.anypolicy",  # any object with reset() and select_action(obs)
     "SuccessRate": "icadapt.metrics",
     "wilson_interval": "icadapt.metrics",
     "red_from_counts": "icadapt.metrics",
@@ -56,15 +58,3 @@ def __getattr__(name: str) -> object:
 
 def __dir__() -> list[str]:
     return sorted({*globals(), *_EXPORTS})
-
-
-class _Package(types.ModuleType):
-    def __setattr__(self, name: str, value: object) -> None:
-        # The import system sets each submodule it loads on its package: `icadapt.train`, the module,
-        # loaded by any import, must not hide `icadapt.train`, the function exported under its name.
-        if name in _EXPORTS and isinstance(value, types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

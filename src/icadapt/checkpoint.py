@@ -3,7 +3,7 @@
 Layout of a run directory::
 
     config.json                      TrainConfig, resolved PolicyConfig, data shapes
-    log.jsonl                        training log (train.py)
+    log.jsonl                        training log (training.py)
     checkpoints/latest               name of the newest complete checkpoint
     checkpoints/step_00001000/
         model.safetensors            policy weights

@@ -79,7 +79,7 @@ def _eval(cfg: Any) -> None:
 
 
 def _train(cfg: Any) -> None:
-    from icadapt.train import train
+    from icadapt.training import train
 
     print(f"run directory: {train(cfg)}")
 

@@ -4,7 +4,7 @@ They live apart from the code that runs them, and this module imports nothing he
 torch, no simulator, no matplotlib), so that ``icadapt --help`` and ``icadapt COMMAND --help`` build
 every parser in well under a second, and a notebook can write a config before anything loads
 (`benchmarks/bench_cli.py` times it; `tests/test_cli.py` checks that torch stays unimported).
-Each command's module imports its config from here (``from icadapt.train import TrainConfig`` works).
+Each command's module imports its config from here (``from icadapt.training import TrainConfig`` works).
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
 from icadapt.policy import PolicyConfig
-from icadapt.train import LOG_FILE, TrainConfig, resolve_policy_config, train_or_reuse
+from icadapt.training import LOG_FILE, TrainConfig, resolve_policy_config, train_or_reuse
 
 TASK = "metaworld/pick-place-v3"
 TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"

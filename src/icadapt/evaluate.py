@@ -114,7 +114,7 @@ class PolicySpec:
     def of_run(cls, run: str, policy: PolicyConfig) -> PolicySpec:
         """Run ``run`` with the inference settings of ``policy`` (what it resolves to) spelled out: a sweep
         records them, and its cells are not reused for the run once it is set to act otherwise
-        (`icadapt.train.train_or_reuse` updates a reused run's inference settings)."""
+        (`icadapt.training.train_or_reuse` updates a reused run's inference settings)."""
         return cls(source=run, n_act=policy.n_act, n_act_warmup=policy.n_act_warmup)
 
     @property

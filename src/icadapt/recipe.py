@@ -40,7 +40,7 @@ from icadapt.errors import InputError
 from icadapt.evaluate import ADAPTERS, EXPERT, PolicySpec
 from icadapt.policy.config import PRESETS, PolicyConfig
 from icadapt.sweep import SweepSpec
-from icadapt.train import TrainConfig, resolve_policy_config
+from icadapt.training import TrainConfig, resolve_policy_config
 
 # Package data, read through importlib.resources: an installed icadapt finds them wherever it is installed.
 RECIPE_DIR: Traversable = files("icadapt") / "recipes"

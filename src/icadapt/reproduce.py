@@ -41,7 +41,7 @@ from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import SWEEP_FILE, LocalExecutor, run_sweep
-from icadapt.train import train_or_reuse
+from icadapt.training import train_or_reuse
 
 
 def _identity(recipe: Recipe, cfg: ReproduceConfig) -> dict[str, Any]:
