@@ -8,7 +8,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # loadfile hands files out in collection order, so that the longest one (every recipe at its smoke budget)
 # starts at once and the other process works through the rest meanwhile, instead of starting it last and
 # running it alone at the end.
-LONGEST_FIRST = ("test_reproduce.py", "test_crash_matrix.py", "test_demo.py", "test_readme.py")
+LONGEST_FIRST = ("test_reproduce.py", "test_crash_matrix.py", "test_readme.py", "test_libero.py")
 
 
 def pytest_collection_modifyitems(items):
