@@ -18,9 +18,9 @@ import os
 import secrets
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-from icadapt.errors import BusyError, InputError, MissingError
+from icadapt.errors import BusyError, ExistsError, InputError, MissingError
 
 LOCK_FILE = ".icadapt.lock"
 
@@ -37,6 +37,32 @@ def fsync_path(path: Path) -> None:
 def temporary_path(path: Path) -> Path:
     """A hidden sibling of ``path`` that `remove_temporaries` recognises: ``.NAME.<random>.tmp``."""
     return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+
+
+def check_directory_out(out: Path, overwrite: bool, replaceable: Callable[[Path], bool], kind: str) -> None:
+    """Refuse ``--out`` unless it is free, or ``overwrite`` is set and it holds ``kind`` (``replaceable``
+    recognises one): a directory is written whole and renamed onto ``out``, so only its own kind is replaced."""
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise ExistsError(f"{out}: exists and is not a directory; choose another --out")
+        if not overwrite:
+            raise ExistsError(f"{out}: already exists; pass --overwrite to replace it, or choose another --out")
+        if not replaceable(out):
+            raise ExistsError(f"{out}: exists and is not {kind}; icadapt replaces only such a directory, "
+                              "choose another --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+
+def replace_directory(tmp: Path, out: Path) -> None:
+    """Rename the finished directory ``tmp`` onto ``out``; an old one there is moved aside first, removed after."""
+    old = None
+    if out.exists():
+        old = temporary_path(out)
+        os.rename(out, old)
+    os.rename(tmp, out)
+    fsync_path(out.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def write_text_atomic(path: str | Path, text: str, *, durable: bool = True) -> None:

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 from icadapt import __version__, fileio
 from icadapt.config import MAX_SHARD_SIZE, WEIGHTS, ExportPretrainedConfig
-from icadapt.errors import ExistsError, InputError, MissingError, StateError
+from icadapt.errors import InputError, MissingError, StateError
 
 if TYPE_CHECKING:
     import torch
@@ -79,7 +79,8 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
     else:
         policy, meta = _from_run(Path(source), use_ema)
     results = [_read_sweep(Path(s)) for s in sweeps]
-    _prepare_out(out, overwrite)
+    fileio.check_directory_out(out, overwrite, is_pretrained,
+                               f"a pretrained icadapt directory ({CONFIG_FILE} with format {FORMAT!r})")
 
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     clash = [k for k in tensors if k.startswith(NORMALIZER_PREFIX)]
@@ -109,7 +110,7 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
             # safetensors writes its files owner-only; they get the mode this process gives a new file.
             os.chmod(path, (tmp / CONFIG_FILE).stat().st_mode)
             fileio.fsync_path(path)
-        _replace(tmp, target)
+        fileio.replace_directory(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -133,30 +134,6 @@ def _from_run(run_dir: Path, use_ema: bool) -> tuple[DiffusionPolicy, dict[str, 
                                                                             "normalizer.safetensors")},
                     "train": run["train"], "git_commit": run.get("git_commit"),
                     "environment": run.get("environment")}
-
-
-def _prepare_out(out: Path, overwrite: bool) -> None:
-    if out.exists() or out.is_symlink():
-        if not out.is_dir():
-            raise ExistsError(f"{out}: exists and is not a directory; choose another --out")
-        if not overwrite:
-            raise ExistsError(f"{out}: already exists; pass --overwrite to replace it, or choose another --out")
-        if not is_pretrained(out):
-            raise ExistsError(f"{out}: exists and is not a pretrained icadapt directory ({CONFIG_FILE} with format "
-                              f"{FORMAT!r}); icadapt replaces only such a directory, choose another --out")
-    out.parent.mkdir(parents=True, exist_ok=True)
-
-
-def _replace(tmp: Path, out: Path) -> None:
-    """Rename the finished ``tmp`` onto ``out``; an old directory there is moved aside first, removed after."""
-    old = None
-    if out.exists():
-        old = fileio.temporary_path(out)
-        os.rename(out, old)
-    os.rename(tmp, out)
-    fileio.fsync_path(out.parent)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 # --- the model card ------------------------------------------------------------------------

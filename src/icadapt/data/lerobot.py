@@ -46,7 +46,6 @@ import io
 import json
 import math
 import os
-import secrets
 import shutil
 import time
 import warnings
@@ -60,8 +59,8 @@ import numpy as np
 from icadapt.config import ExportConfig
 from icadapt.data.episodes import Episode, EpisodeFile, EpisodeFileError, read_episodes
 from icadapt.dynamics import DIM_NAMES
-from icadapt.errors import ExistsError, InputError, MissingPackageError
-from icadapt.fileio import read_json
+from icadapt.errors import InputError, MissingPackageError
+from icadapt.fileio import check_directory_out, read_json, replace_directory, temporary_path
 
 __all__ = [
     "CODEBASE_VERSION",
@@ -353,15 +352,7 @@ def _arrow_type(pa: Any, column: _Column | None, dtype: str) -> Any:
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
-    if out.exists() or out.is_symlink():
-        if not out.is_dir():
-            raise ExistsError(f"{out}: exists and is not a directory; choose another --out")
-        if not overwrite:
-            raise ExistsError(f"{out}: already exists; pass --overwrite to replace it, or choose another --out")
-        if not is_lerobot_dataset(out):
-            raise ExistsError(f"{out}: exists and is not a LeRobot dataset (no {INFO}); icadapt replaces only a "
-                              "dataset, choose another --out")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    check_directory_out(out, overwrite, is_lerobot_dataset, f"a LeRobot dataset (no {INFO})")
     if not os.access(out.parent, os.W_OK | os.X_OK):
         raise PermissionError(f"cannot write LeRobot dataset {out}: directory {out.parent} is not writable")
 
@@ -417,7 +408,7 @@ def export_lerobot(source: str | Path | EpisodeFile, out: str | Path, *, fps: in
     schema = pa.schema([(c.feature, _arrow_type(pa, c, c.dtype.name)) for _, c in ordered]
                        + [(name, _arrow_type(pa, None, dtype)) for name, dtype in DEFAULT_FEATURES.items()])
 
-    tmp = target.parent / f".{target.name}.{secrets.token_hex(4)}.tmp"
+    tmp = temporary_path(target)
     try:
         tmp.mkdir()
     except OSError as exc:  # os.access cannot see every refusal (a read-only mount, /proc, ...)
@@ -465,7 +456,7 @@ def export_lerobot(source: str | Path | EpisodeFile, out: str | Path, *, fps: in
             "obs": [{"key": key, **column.describe()} for key, column in obs.items()],
             "episodes": [{"attrs": episode.attrs} for episode in episodes.episodes],
         })
-        _replace(tmp, target)
+        replace_directory(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -540,22 +531,6 @@ def _write_tasks(pa: Any, pq: Any, path: Path, tasks: list[str]) -> None:
         "creator": {"library": "pyarrow", "version": pa.__version__},
     }
     pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas)}), path, compression="snappy")
-
-
-def _replace(tmp: Path, out: Path) -> None:
-    """Rename the finished ``tmp`` onto ``out``; an old dataset there is moved aside first, removed after."""
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.{secrets.token_hex(4)}.old.tmp"
-        os.rename(out, old)
-    os.rename(tmp, out)
-    fd = os.open(out.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------
