@@ -1,15 +1,21 @@
-"""Evaluation throughput: episodes per minute of a sweep with the rollout engine.
+"""Evaluation throughput: learned-policy episodes per minute, in one lane against two, side by side.
 
-    python benchmarks/bench_eval.py [--run RUN_DIR] [--workers 2] [--slots 4] [--out benchmarks/results/eval.json]
-                                    [--smoke]
+    python benchmarks/bench_eval.py [--cases NAME ...] [--episodes N] [--out benchmarks/results/eval.json] [--smoke]
 
-Measures the scripted expert on Meta-World pick-place (and a trained policy when
-``--run`` names its run directory) over the cells of a small additive grid, so
-that both successful (short) and failing (full-length) episodes count, once
-in-process with one slot, then with the worker configuration asked for and with
-twice its slots. Times include starting the workers, as a sweep's do.
-Prints a table and writes the numbers as JSON. ``--smoke`` shrinks the budget to a few episodes
-on one worker, for tests: its numbers mean nothing.
+Each case is a policy on a task, run over the same episodes (two cells of an additive grid, episode k of
+each seeded k) twice in one sitting: the way `icadapt eval` runs by default (one lane: the policy in
+this process, ``--workers 2 --slots 4``), then in two lanes (`icadapt.lanes`: each process with its own
+copy of the policy and 4 env slots stepped in process). Times include starting the workers and the
+lanes, as a sweep's do. Each case reports episodes/min, steps/s, the ratio of the two, and whether the
+two runs' episodes agreed one by one (success, steps, theta).
+
+Cases: the scripted expert and the demo's published in-context policy on Meta-World pick-place (state),
+and, for pick-place pixels and LIBERO #60 state and pixels, a policy of the same architecture
+(`cpu` preset, icadapt's design) trained for one step on two expert demonstrations. Its weights do
+not matter to the cost of an episode, but an untrained policy fails, so its episodes run to the
+task's step limit: compare steps/s across cases, episodes/min within one.
+Prints a table and writes the numbers as JSON. ``--smoke`` runs two episodes of the first two cases,
+for tests: its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -18,95 +24,117 @@ import argparse
 import json
 import os
 import platform
+import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
 from icadapt.evaluate import PolicySpec, episode_jobs, rollout  # noqa: E402
+from icadapt.lanes import rollout_lanes  # noqa: E402
 from icadapt.sweep import grid_cells  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+DEMO_POLICY = ROOT / "docs" / "results" / "demo" / "pretrained" / "in-context"
+GRID = "additive:x:-0.3..0.3:2"
 
 
 @dataclass(frozen=True)
-class Budget:
-    """The defaults of the flags that set how much is run."""
-
-    grid: str
-    episodes: int
-    run_episodes: int
-    workers: int
-    slots: int
+class Case:
+    name: str
+    task: str
+    obs_mode: str
+    policy: str  # "expert", "demo" (the published policy) or "untrained" (built here)
+    episodes: int  # per cell
 
 
-BUDGETS = {
-    "full": Budget(grid="additive:x:-0.2..0.2:5", episodes=20, run_episodes=2, workers=2, slots=4),
-    "smoke": Budget(grid="additive:x:-0.2..0.2:2", episodes=1, run_episodes=1, workers=1, slots=1),
-}
+CASES = (
+    Case("pick-place expert", "metaworld/pick-place-v3", "state", "expert", 20),
+    Case("pick-place state", "metaworld/pick-place-v3", "state", "demo", 10),
+    Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 4),
+    Case("libero #60 state", "libero/libero_90/60", "state", "untrained", 2),
+    Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 2),
+)
+BASELINE = {"lanes": 1, "workers": 2, "slots": 4}  # icadapt eval's defaults
+LANES = {"lanes": 2, "workers": 0, "slots": 4}
 
 
-def measure(task_name: str, policy: PolicySpec, grid: str, episodes: int, workers: int, slots: int) -> dict:
-    task = make_task(task_name)
-    jobs = [job for i, c in enumerate(grid_cells(grid)) for job in episode_jobs(c.dynamics, episodes, cell=i)]
-    built = policy.build(task)
+def untrained_run(case: Case, root: Path) -> str:
+    """A run of the `cpu` preset trained one step on two expert episodes of ``case``'s task and observations."""
+    from icadapt.config import CollectConfig, TrainConfig
+    from icadapt.data.collect import collect
+    from icadapt.policy.config import PRESETS
+    from icadapt.training import train
+
+    data = root / f"{case.task.replace('/', '_')}-{case.obs_mode}.hdf5"
+    collect(CollectConfig(task=case.task, out=data, episodes=2, obs_mode=case.obs_mode, progress=False))
+    # As the recipes train on images: the estimator reads state changes, so it sees the state beside the pixels.
+    base = PRESETS["cpu"].replace(pixels_with_state=case.obs_mode == "pixels")
+    return str(train(TrainConfig(data=str(data), out=str(data.with_suffix("")), preset="cpu", steps=1,
+                                 batch_size=4, progress=False, log_every=1, checkpoint_every=1), base))
+
+
+def measure(case: Case, spec: PolicySpec, episodes: int, lanes: int, workers: int, slots: int) -> tuple[dict, list]:
+    task = make_task(case.task, obs_mode=case.obs_mode)
+    jobs = [job for i, c in enumerate(grid_cells(GRID)) for job in episode_jobs(c.dynamics, episodes, cell=i)]
     start = time.perf_counter()
-    results = rollout(task, built, jobs, slots=slots, workers=workers)
+    if lanes == 1:
+        results = rollout(task, spec.build(task), jobs, slots=slots, workers=workers)
+    else:
+        results = rollout_lanes(task, spec, jobs, lanes=lanes, slots=slots, workers=workers)
     seconds = time.perf_counter() - start
     steps = sum(r.steps for r in results)
-    return {
-        "task": task_name,
-        "policy": policy.label,
-        "grid": grid,
-        "episodes": len(results),
-        "successes": sum(r.success for r in results),
-        "errors": sum(r.error is not None for r in results),
-        "workers": workers,
-        "slots": slots,
-        "seconds": seconds,
-        "steps": steps,
-        "episodes_per_minute": 60.0 * len(results) / seconds,
-        "steps_per_second": steps / seconds,
-    }
+    row = {"case": case.name, "task": case.task, "obs_mode": case.obs_mode, "policy": case.policy,
+           "lanes": lanes, "workers": workers, "slots": slots, "episodes": len(results),
+           "successes": sum(r.success for r in results), "errors": sum(r.error is not None for r in results),
+           "seconds": seconds, "steps": steps, "episodes_per_minute": 60.0 * len(results) / seconds,
+           "steps_per_second": steps / seconds}
+    return row, [r.outcome() for r in results]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    full = BUDGETS["full"]
-    parser.add_argument("--task", default="metaworld/pick-place-v3")
-    parser.add_argument("--grid", help=f"cells the episodes are spread over (default {full.grid})")
-    parser.add_argument("--episodes", type=int, help=f"episodes per cell for the expert (default {full.episodes})")
-    parser.add_argument("--run", type=Path, default=None, help="a training run directory to measure as well")
-    parser.add_argument("--run-episodes", type=int, help=f"episodes per cell for --run (default {full.run_episodes})")
-    parser.add_argument("--workers", type=int, help=f"default {full.workers}")
-    parser.add_argument("--slots", type=int, help=f"default {full.slots}")
+    parser.add_argument("--cases", nargs="+", choices=[c.name for c in CASES], help="default: all")
+    parser.add_argument("--episodes", type=int, help="episodes per cell for every case (default: each case's)")
     parser.add_argument("--out", type=Path, default=RESULTS / "eval.json")
-    parser.add_argument("--smoke", action="store_true",
-                        help=f"a test that it runs: the defaults become {asdict(BUDGETS['smoke'])}")
+    parser.add_argument("--smoke", action="store_true", help="a test that it runs: one episode per cell of the "
+                                                             "first two cases")
     args = parser.parse_args()
-    # A flag given wins over the budget's default.
-    for name, value in asdict(BUDGETS["smoke" if args.smoke else "full"]).items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-
-    cases = [(PolicySpec(), args.episodes)]
-    if args.run is not None:
-        cases.append((PolicySpec(str(args.run)), args.run_episodes))
-    rows = []
-    for policy, episodes in cases:
-        for workers, slots in ((0, 1), (args.workers, args.slots), (args.workers, 2 * args.slots)):
-            rows.append(measure(args.task, policy, args.grid, episodes, workers, slots))
-            r = rows[-1]
-            print(f"{r['policy']:>24}  workers {workers}  slots {slots:>2}  {r['episodes']:>4} episodes  "
-                  f"{r['seconds']:7.1f} s  {r['episodes_per_minute']:7.1f} episodes/min  "
-                  f"{r['steps_per_second']:7.0f} steps/s  success {r['successes']}/{r['episodes']}")
+    cases = [c for c in CASES if args.cases is None or c.name in args.cases]
+    if args.smoke:
+        cases, args.episodes = [c for c in cases if c.policy != "untrained"][:2], 1
+    rows, comparisons = [], []
+    load = [os.getloadavg()]
+    with tempfile.TemporaryDirectory() as scratch:
+        for case in cases:
+            source = {"expert": "expert", "demo": str(DEMO_POLICY)}.get(case.policy) or untrained_run(case,
+                                                                                                   Path(scratch))
+            episodes = args.episodes or case.episodes
+            base, base_outcomes = measure(case, PolicySpec(source), episodes, **BASELINE)
+            two, two_outcomes = measure(case, PolicySpec(source), episodes, **LANES)
+            rows += [base, two]
+            same = sum(a == b for a, b in zip(base_outcomes, two_outcomes))
+            comparisons.append({"case": case.name, "episodes": len(base_outcomes), "same_outcomes": same,
+                                "speedup": two["episodes_per_minute"] / base["episodes_per_minute"]})
+            load.append(os.getloadavg())
+            for r in (base, two):
+                print(f"{r['case']:>20}  lanes {r['lanes']}  workers {r['workers']}  slots {r['slots']}  "
+                      f"{r['episodes']:>3} episodes  {r['seconds']:7.1f} s  {r['episodes_per_minute']:6.1f} "
+                      f"episodes/min  {r['steps_per_second']:6.1f} steps/s  success {r['successes']}/{r['episodes']}")
+            c = comparisons[-1]
+            print(f"{c['case']:>20}  two lanes / one: {c['speedup']:.2f}x, same outcomes {same}/{c['episodes']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    # The load average says how much of the machine other processes took while this ran.
-    machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "load_average": os.getloadavg()}
-    report = {"machine": machine, "results": rows}
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    # The load averages (before, then after each case) say how much of the machine other processes took.
+    machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
+               "load_average": load}
+    report = {"machine": machine, "grid": GRID, "baseline": BASELINE, "lanes": LANES, "results": rows,
+              "comparisons": comparisons}
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    tmp.replace(args.out)
     print(f"wrote {args.out}")
 
 

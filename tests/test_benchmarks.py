@@ -48,13 +48,17 @@ def test_policy_benchmark_runs_and_sets_icadapt_against_the_reference(tmp_path):
 
 
 @pytest.mark.slow
-def test_eval_benchmark_runs_the_expert_in_process_and_on_workers(tmp_path):
+def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
     result = run_benchmark("bench_eval.py", tmp_path / "eval.json")
-    assert set(result) == {"machine", "results"}
-    assert [(r["workers"], r["slots"]) for r in result["results"]] == [(0, 1), (1, 1), (1, 2)]
-    for r in result["results"]:
-        assert r["policy"] == "expert" and r["episodes"] == 2 and r["errors"] == 0
-        assert r["episodes_per_minute"] > 0
+    assert {"machine", "grid", "baseline", "lanes", "results", "comparisons"} <= set(result)
+    rows = result["results"]
+    assert [(r["case"], r["lanes"]) for r in rows] == [
+        ("pick-place expert", 1), ("pick-place expert", 2), ("pick-place state", 1), ("pick-place state", 2)]
+    for r in rows:
+        assert r["episodes"] == 2 and r["errors"] == 0 and r["episodes_per_minute"] > 0
+    # The same seeds in one lane and in two: the same episodes.
+    assert [(c["case"], c["same_outcomes"]) for c in result["comparisons"]] == [
+        ("pick-place expert", 2), ("pick-place state", 2)]
 
 
 def test_cli_benchmark_times_the_help_of_every_command(tmp_path):

@@ -20,6 +20,8 @@ from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_swee
 from icadapt.errors import InputError
 from icadapt.policy.config import ESTIMATORS, OBS_ENCODERS, PRESETS
 
+LANES_HELP = ("processes that each run their own copy of the policy over their share of the episodes (on a CPU, "
+              "inference is most of a learned policy's time: 2 lanes use 2 cores)")
 
 # --- collect --------------------------------------------------------------------------------------
 
@@ -208,7 +210,9 @@ class EvalConfig:
     seed: int = field(default=0, metadata={"help": "base seed"})
     obs_mode: str = field(default="state", metadata={"help": "state or pixels"})
     workers: int = field(default=2, metadata={"help": "env worker processes (0 steps envs in this process)"})
-    slots: int = field(default=4, metadata={"help": "envs run at once; the policy's inference is batched over them"})
+    slots: int = field(default=4, metadata={"help": "envs run at once per lane; the policy's inference is batched "
+                                                    "over them"})
+    lanes: int = field(default=1, metadata={"help": LANES_HELP})
     executor: str = field(default="local", metadata={"help": "local or ray"})
     address: str | None = field(default=None, metadata={"help": "Ray cluster address ('auto' joins a running one)"})
     delta: float | None = field(default=None, metadata={"help": "training range half-width for RED (read from the run when omitted)"})
@@ -221,6 +225,10 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.executor not in ("local", "ray"):
             raise InputError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
+        if self.lanes < 1:
+            raise InputError(f"--lanes must be >= 1, got {self.lanes}")
+        if self.lanes > 1 and self.executor == "ray":
+            raise InputError("--lanes applies to the local executor; Ray spreads episodes over its own workers")
         device = resolve_device(self.device)
         if self.executor == "ray" and device.type != "cpu" and self.device != AUTO:
             raise InputError(f"--device {self.device} applies to the local executor; Ray tasks load the policy on "
@@ -283,7 +291,9 @@ class ReproduceConfig:
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3 or libero/libero_90/60"})
     out: Path = field(metadata={"help": "output directory; rerunning into it resumes where it stopped"})
     profile: str = field(default="cpu", metadata={"help": "budget defined in the recipe: smoke, cpu or paper"})
-    workers: int = field(default=2, metadata={"help": "env worker processes per sweep (0 steps envs in this process)"})
+    workers: int = field(default=2, metadata={"help": "env worker processes per sweep and lane (0 steps envs in the "
+                                                      "lane's process)"})
+    lanes: int = field(default=1, metadata={"help": LANES_HELP})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
     fresh: bool = field(default=False, metadata={"help": "delete the output directory (only ever a reproduce "
                                                  "directory) and start over"})
@@ -294,6 +304,8 @@ class ReproduceConfig:
     def __post_init__(self) -> None:
         if self.workers < 0:
             raise InputError(f"--workers must be >= 0, got {self.workers}")
+        if self.lanes < 1:
+            raise InputError(f"--lanes must be >= 1, got {self.lanes}")
         resolve_device(self.device)
 
     @property

@@ -5,6 +5,7 @@ calling process and sees a batch with one row per env slot; the envs live in
 ``workers`` processes started with the ``spawn`` context (MuJoCo GL contexts do
 not survive a fork), each building its envs lazily from the picklable `Task`
 and wrapping them in `DynamicsWrapper`. ``workers=0`` steps them in-process.
+`icadapt.lanes` runs several of these, each in its own process with its own policy.
 
 Determinism: episode k of a cell is ``env.reset(seed=base_seed + k)`` and its
 theta is ``dynamics.sample(np.random.default_rng(base_seed + k))`` (the wrapper
@@ -406,7 +407,7 @@ class _Slots:
             self._discard(slot)
 
 
-def _exit_with_parent(parent: int) -> None:
+def exit_with_parent(parent: int) -> None:
     """Ask Linux to SIGTERM this process when its parent dies (a killed parent cannot stop its workers)."""
     if not sys.platform.startswith("linux"):
         return
@@ -420,7 +421,7 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _worker_main(conn: Any, task: Task, render: bool, parent: int) -> None:
-    _exit_with_parent(parent)
+    exit_with_parent(parent)
     # OMP_NUM_THREADS=1 is already in this process's environment (set before spawn, so it
     # held when numpy loaded); torch reads its own setting, if a policy module pulled it in.
     if "torch" in sys.modules:
@@ -440,7 +441,7 @@ def _worker_main(conn: Any, task: Task, render: bool, parent: int) -> None:
 
 
 @contextlib.contextmanager
-def _worker_environ() -> Iterator[None]:
+def one_thread_environ() -> Iterator[None]:
     """Spawned children inherit os.environ as it is at start(); several simulators on two
     cores slow six-fold when each uses all cores, so each worker gets one thread."""
     saved = os.environ.get("OMP_NUM_THREADS")
@@ -459,7 +460,7 @@ class _Worker:
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
         self.process = ctx.Process(target=_worker_main, args=(child, task, render, os.getpid()), daemon=True)
-        with _worker_environ():
+        with one_thread_environ():
             self.process.start()
         child.close()
 

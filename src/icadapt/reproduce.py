@@ -232,7 +232,8 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan) -> 
     for job in plan.trains:
         with manifest.stage(f"train/{job.name}"):
             _say(f"train {job.name}: {train_or_reuse(replace(job.config, progress=cfg.progress), job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
-    executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots, device=str(resolve_device(cfg.device)))
+    executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots, device=str(resolve_device(cfg.device)),
+                             lanes=cfg.lanes)
     for job in plan.evals:
         with manifest.stage(f"eval/{job.sweep}/{job.entry}"):
             result = run_sweep(job.spec, job.out, executor=executor, progress=cfg.progress, print_results=False)

@@ -46,6 +46,7 @@ from icadapt.envs import Task, make_task
 from icadapt.errors import ExistsError, InputError, StateError
 from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_text_atomic
 from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, episode_jobs, record_videos, rollout
+from icadapt.lanes import rollout_lanes
 from icadapt.metrics import REDResult, SuccessRate, format_red, red_from_counts
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.progress import progress_bar
@@ -244,30 +245,37 @@ def sweep_jobs(spec: SweepSpec, cells: Sequence[tuple[int, Cell]]) -> list[Episo
 
 @dataclass(frozen=True)
 class LocalExecutor:
-    """The process-based engine: ``slots`` envs over ``workers`` spawned processes, one policy here.
+    """The process-based engine: ``slots`` envs over ``workers`` spawned processes, per lane.
 
-    All pending cells' episodes form one queue, so slots do not idle at cell boundaries. The policy
-    runs on ``device`` (a torch device or its name, `icadapt.device.resolve_device`), the envs on the
-    CPU; the device is not part of the sweep's description, so a sweep resumes on another one.
+    With one lane the policy runs here; with ``lanes`` > 1 each lane is a process with its own copy of
+    the policy (`icadapt.lanes`), so that inference, most of a learned policy's time, uses as many cores.
+    All pending cells' episodes form one queue (per lane), so slots do not idle at cell boundaries. The
+    policy runs on ``device`` (a torch device or its name, `icadapt.device.resolve_device`), the envs on
+    the CPU; the device is not part of the sweep's description, so a sweep resumes on another one.
     """
 
     workers: int = 2
     slots: int = 4
     device: str = "cpu"
+    lanes: int = 1
 
     def __post_init__(self) -> None:
-        if self.workers < 0 or self.slots <= 0:
-            raise InputError(f"local executor needs workers >= 0 and slots > 0, got {self.workers}, {self.slots}")
+        if self.workers < 0 or self.slots <= 0 or self.lanes <= 0:
+            raise InputError(f"local executor needs workers >= 0, slots > 0 and lanes > 0, got {self.workers}, "
+                             f"{self.slots}, {self.lanes}")
         resolve_device(str(self.device), "the local executor's device")
 
     def run(
         self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
     ) -> None:
-        policy = spec.policy.build(spec.task, resolve_device(str(self.device), "the local executor's device"))
-        rollout(
-            spec.task, policy, sweep_jobs(spec, cells), slots=self.slots, workers=self.workers,
-            traces=spec.traces, on_result=on_result,
-        )
+        device = resolve_device(str(self.device), "the local executor's device")
+        jobs = sweep_jobs(spec, cells)
+        if self.lanes > 1:
+            rollout_lanes(spec.task, spec.policy, jobs, lanes=self.lanes, slots=self.slots, workers=self.workers,
+                          traces=spec.traces, device=str(device), on_result=on_result)
+            return
+        rollout(spec.task, spec.policy.build(spec.task, device), jobs, slots=self.slots, workers=self.workers,
+                traces=spec.traces, on_result=on_result)
 
 
 def _ray_batch(task: Task, policy: PolicySpec, jobs: list[EpisodeJob], slots: int, traces: bool) -> list[EpisodeResult]:
@@ -604,7 +612,7 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
     device = str(resolve_device(cfg.device))
     executor: Executor = (
         RayExecutor(address=cfg.address) if cfg.executor == "ray"
-        else LocalExecutor(workers=cfg.workers, slots=cfg.slots, device=device)
+        else LocalExecutor(workers=cfg.workers, slots=cfg.slots, device=device, lanes=cfg.lanes)
     )
     return run_sweep(spec, cfg.out, executor=executor, delta=cfg.delta, progress=cfg.progress, video_cells=cfg.videos,
                      device=device)
