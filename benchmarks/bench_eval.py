@@ -1,21 +1,22 @@
-"""Evaluation throughput: learned-policy episodes per minute, in one lane against two, side by side.
+"""Evaluation throughput: learned-policy episodes per minute, in one lane and in two, side by side.
 
     python benchmarks/bench_eval.py [--cases NAME ...] [--episodes N] [--out benchmarks/results/eval.json] [--smoke]
 
 Each case is a policy on a task, run over the same episodes (two cells of an additive grid, episode k of
-each seeded k) twice in one sitting: the way `icadapt eval` runs by default (one lane: the policy in
-this process, ``--workers 2 --slots 4``), then in two lanes (`icadapt.lanes`: each process with its own
-copy of the policy and 4 env slots stepped in process). Times include starting the workers and the
-lanes, as a sweep's do. Each case reports episodes/min, steps/s, the ratio of the two, and whether the
-two runs' episodes agreed one by one (success, steps, theta).
+each seeded k) three times in one sitting: the way `icadapt eval` runs by default (one lane: the policy
+in this process, ``--workers 2 --slots 4``); the same with twice the slots, as many envs as the next
+has, so that what batching alone wins is told apart; and in two lanes (`icadapt.lanes`: each process
+with its own copy of the policy and 4 env slots stepped in it). Times include starting the workers and
+the lanes, as a sweep's do. Each case reports episodes/min, steps/s, each setting's ratio to the first,
+and how many of the episodes agreed with the first's one by one (success, steps, theta).
 
 Cases: the scripted expert and the demo's published in-context policy on Meta-World pick-place (state),
 and, for pick-place pixels and LIBERO #60 state and pixels, a policy of the same architecture
 (`cpu` preset, icadapt's design) trained for one step on two expert demonstrations. Its weights do
-not matter to the cost of an episode, but an untrained policy fails, so its episodes run to the
-task's step limit: compare steps/s across cases, episodes/min within one.
-Prints a table and writes the numbers as JSON. ``--smoke`` runs two episodes of the first two cases,
-for tests: its numbers mean nothing.
+not change what a step costs, but an untrained policy fails every episode, so its episodes are cut
+at ``--step-cap`` steps (a benchmark's budget, not the task's limit): compare steps/s across cases,
+episodes/min within one. Prints a table and writes the numbers as JSON. ``--smoke`` runs one episode
+per cell of the first two cases, cut at 20 steps, for tests: its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import os
 import platform
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -52,14 +53,17 @@ class Case:
 
 
 CASES = (
-    Case("pick-place expert", "metaworld/pick-place-v3", "state", "expert", 20),
-    Case("pick-place state", "metaworld/pick-place-v3", "state", "demo", 10),
-    Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 4),
-    Case("libero #60 state", "libero/libero_90/60", "state", "untrained", 2),
-    Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 2),
+    Case("pick-place expert", "metaworld/pick-place-v3", "state", "expert", 16),
+    Case("pick-place state", "metaworld/pick-place-v3", "state", "demo", 8),
+    Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 8),
+    Case("libero #60 state", "libero/libero_90/60", "state", "untrained", 8),
+    Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 4),
 )
-BASELINE = {"lanes": 1, "workers": 2, "slots": 4}  # icadapt eval's defaults
-LANES = {"lanes": 2, "workers": 0, "slots": 4}
+SETTINGS = (
+    {"lanes": 1, "workers": 2, "slots": 4},  # icadapt eval's defaults: the baseline
+    {"lanes": 1, "workers": 2, "slots": 8},
+    {"lanes": 2, "workers": 0, "slots": 4},
+)
 
 
 def untrained_run(case: Case, root: Path) -> str:
@@ -77,8 +81,11 @@ def untrained_run(case: Case, root: Path) -> str:
                                  batch_size=4, progress=False, log_every=1, checkpoint_every=1), base))
 
 
-def measure(case: Case, spec: PolicySpec, episodes: int, lanes: int, workers: int, slots: int) -> tuple[dict, list]:
+def measure(case: Case, spec: PolicySpec, episodes: int, step_cap: int | None, lanes: int, workers: int,
+            slots: int) -> tuple[dict, list]:
     task = make_task(case.task, obs_mode=case.obs_mode)
+    if step_cap is not None:
+        task = replace(task, max_episode_steps=min(step_cap, task.max_episode_steps))
     jobs = [job for i, c in enumerate(grid_cells(GRID)) for job in episode_jobs(c.dynamics, episodes, cell=i)]
     start = time.perf_counter()
     if lanes == 1:
@@ -88,7 +95,7 @@ def measure(case: Case, spec: PolicySpec, episodes: int, lanes: int, workers: in
     seconds = time.perf_counter() - start
     steps = sum(r.steps for r in results)
     row = {"case": case.name, "task": case.task, "obs_mode": case.obs_mode, "policy": case.policy,
-           "lanes": lanes, "workers": workers, "slots": slots, "episodes": len(results),
+           "max_episode_steps": task.max_episode_steps, "lanes": lanes, "workers": workers, "slots": slots, "episodes": len(results),
            "successes": sum(r.success for r in results), "errors": sum(r.error is not None for r in results),
            "seconds": seconds, "steps": steps, "episodes_per_minute": 60.0 * len(results) / seconds,
            "steps_per_second": steps / seconds}
@@ -99,9 +106,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", choices=[c.name for c in CASES], help="default: all")
     parser.add_argument("--episodes", type=int, help="episodes per cell for every case (default: each case's)")
+    parser.add_argument("--step-cap", type=int, default=60, help="steps an untrained policy's episode is cut at")
     parser.add_argument("--out", type=Path, default=RESULTS / "eval.json")
     parser.add_argument("--smoke", action="store_true", help="a test that it runs: one episode per cell of the "
-                                                             "first two cases")
+                                                             "first two cases, cut at 20 steps")
     args = parser.parse_args()
     cases = [c for c in CASES if args.cases is None or c.name in args.cases]
     if args.smoke:
@@ -112,26 +120,27 @@ def main() -> None:
         for case in cases:
             source = {"expert": "expert", "demo": str(DEMO_POLICY)}.get(case.policy) or untrained_run(case,
                                                                                                    Path(scratch))
-            episodes = args.episodes or case.episodes
-            base, base_outcomes = measure(case, PolicySpec(source), episodes, **BASELINE)
-            two, two_outcomes = measure(case, PolicySpec(source), episodes, **LANES)
-            rows += [base, two]
-            same = sum(a == b for a, b in zip(base_outcomes, two_outcomes))
-            comparisons.append({"case": case.name, "episodes": len(base_outcomes), "same_outcomes": same,
-                                "speedup": two["episodes_per_minute"] / base["episodes_per_minute"]})
+            cap = 20 if args.smoke else args.step_cap if case.policy == "untrained" else None
+            measured = [measure(case, PolicySpec(source), args.episodes or case.episodes, cap, **setting)
+                        for setting in SETTINGS]
+            (base, base_outcomes), *_ = measured
+            for row, outcomes in measured:
+                rows.append(row)
+                comparisons.append({"case": case.name, "lanes": row["lanes"], "slots": row["slots"],
+                                    "episodes": len(outcomes),
+                                    "same_outcomes": sum(a == b for a, b in zip(base_outcomes, outcomes)),
+                                    "speedup": row["episodes_per_minute"] / base["episodes_per_minute"]})
+                c = comparisons[-1]
+                print(f"{row['case']:>20}  lanes {row['lanes']}  workers {row['workers']}  slots {row['slots']}  "
+                      f"{row['episodes']:>3} episodes  {row['seconds']:7.1f} s  {row['episodes_per_minute']:6.1f} "
+                      f"episodes/min  {row['steps_per_second']:6.1f} steps/s  {c['speedup']:.2f}x  "
+                      f"same as the first {c['same_outcomes']}/{c['episodes']}  success {row['successes']}")
             load.append(os.getloadavg())
-            for r in (base, two):
-                print(f"{r['case']:>20}  lanes {r['lanes']}  workers {r['workers']}  slots {r['slots']}  "
-                      f"{r['episodes']:>3} episodes  {r['seconds']:7.1f} s  {r['episodes_per_minute']:6.1f} "
-                      f"episodes/min  {r['steps_per_second']:6.1f} steps/s  success {r['successes']}/{r['episodes']}")
-            c = comparisons[-1]
-            print(f"{c['case']:>20}  two lanes / one: {c['speedup']:.2f}x, same outcomes {same}/{c['episodes']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     # The load averages (before, then after each case) say how much of the machine other processes took.
     machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
                "load_average": load}
-    report = {"machine": machine, "grid": GRID, "baseline": BASELINE, "lanes": LANES, "results": rows,
-              "comparisons": comparisons}
+    report = {"machine": machine, "grid": GRID, "settings": SETTINGS, "results": rows, "comparisons": comparisons}
     tmp = args.out.with_name(args.out.name + ".tmp")
     tmp.write_text(json.dumps(report, indent=2) + "\n")
     tmp.replace(args.out)

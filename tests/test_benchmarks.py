@@ -50,15 +50,16 @@ def test_policy_benchmark_runs_and_sets_icadapt_against_the_reference(tmp_path):
 @pytest.mark.slow
 def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
     result = run_benchmark("bench_eval.py", tmp_path / "eval.json")
-    assert {"machine", "grid", "baseline", "lanes", "results", "comparisons"} <= set(result)
+    assert {"machine", "grid", "settings", "results", "comparisons"} <= set(result)
+    settings = [(s["lanes"], s["slots"]) for s in result["settings"]]
+    assert settings == [(1, 4), (1, 8), (2, 4)]
+    cases = ("pick-place expert", "pick-place state")
     rows = result["results"]
-    assert [(r["case"], r["lanes"]) for r in rows] == [
-        ("pick-place expert", 1), ("pick-place expert", 2), ("pick-place state", 1), ("pick-place state", 2)]
+    assert [(r["case"], r["lanes"], r["slots"]) for r in rows] == [(c, *s) for c in cases for s in settings]
     for r in rows:
         assert r["episodes"] == 2 and r["errors"] == 0 and r["episodes_per_minute"] > 0
     # The same seeds in one lane and in two: the same episodes.
-    assert [(c["case"], c["same_outcomes"]) for c in result["comparisons"]] == [
-        ("pick-place expert", 2), ("pick-place state", 2)]
+    assert all(c["same_outcomes"] == 2 for c in result["comparisons"])
 
 
 def test_cli_benchmark_times_the_help_of_every_command(tmp_path):
