@@ -11,7 +11,7 @@ DEMO_PROFILE ?= default
 # pytest-xdist processes for make test; each test file stays on one (module fixtures are built once), one thread each
 TEST_WORKERS ?= 2
 
-.PHONY: install test wheel-check bench demo clean
+.PHONY: install test wheel-check bench bench-demo demo clean
 
 install: $(STAMP)
 
@@ -34,6 +34,10 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_policy.py
 	$(PY) benchmarks/bench_eval.py
 	$(PY) benchmarks/bench_cli.py
+
+# make demo at a baseline commit and at this checkout, one after the other (about twice the demo's time)
+bench-demo: $(STAMP)
+	$(PY) benchmarks/bench_demo.py $(if $(BASELINE),--baseline $(BASELINE),)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

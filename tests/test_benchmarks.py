@@ -17,11 +17,11 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def run_benchmark(script: str, out: Path) -> dict:
+def run_benchmark(script: str, out: Path, timeout: float = 300) -> dict:
     # One thread, as the suite runs (conftest.py); the benchmark itself reads OMP_NUM_THREADS.
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, str(BENCHMARKS / script), "--smoke", "--out", str(out)], check=True, env=env,
-                   timeout=300)
+                   timeout=timeout)
     return json.loads(out.read_text())
 
 
@@ -60,6 +60,20 @@ def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
         assert r["episodes"] == 2 and r["errors"] == 0 and r["episodes_per_minute"] > 0
     # The same seeds in one lane and in two: the same episodes.
     assert all(c["same_outcomes"] == 2 for c in result["comparisons"])
+
+
+@pytest.mark.slow
+def test_demo_benchmark_runs_the_baseline_and_this_checkout_and_reads_their_result_bars(tmp_path):
+    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", timeout=900)
+    assert result["profile"] == "smoke" and len(result["baseline"]) == 40 and result["speedup"] > 0
+    assert set(result["sides"]) == {"baseline", "this checkout"}
+    for side in result["sides"].values():
+        assert side["seconds"] > 0 and isinstance(side["bar"]["met"], bool)
+        assert set(side["bar"]["cells"]) == {"in-context", "reactive"}
+        assert list(side["bar"]["cells"]["reactive"]) == ["-0.50", "+0.00", "+0.50"]  # the smoke grid
+    trees = subprocess.run(["git", "-C", str(BENCHMARKS.parent), "worktree", "list", "--porcelain"],
+                           capture_output=True, text=True, check=True).stdout
+    assert not [line for line in trees.splitlines() if line.endswith("/baseline")]  # its worktree is removed
 
 
 def test_cli_benchmark_times_the_help_of_every_command(tmp_path):

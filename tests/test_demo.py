@@ -7,7 +7,10 @@ from dataclasses import replace
 import pytest
 
 from icadapt.data.collect import CollectConfig, collect
-from icadapt.demo import DemoConfig, _train_side_by_side, run_demo
+from icadapt.demo import DemoConfig, _train_and_sweep, run_demo
+from icadapt.envs import make_task
+from icadapt.evaluate import PolicySpec
+from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
 
 
@@ -45,7 +48,10 @@ def test_a_failed_run_stops_the_run_beside_it_and_raises_its_error(tmp_path):
     long = TrainConfig(data=str(data), out=str(tmp_path / "long"), preset="cpu", obs_encoder="state", history=0,
                        steps=10**6, batch_size=8, normalizer_windows=256, progress=False)
     broken = replace(long, data=str(tmp_path / "missing.hdf5"), out=str(tmp_path / "broken"))
-    runs = {"long": long, "broken": broken}
+    runs = {name: (c, resolve_policy_config(c, False)) for name, c in {"long": long, "broken": broken}.items()}
+    sweeps = {name: (SweepSpec(task=make_task("metaworld/reach-v3"), policy=PolicySpec.of_run(c.out, p),
+                               grid="additive:x:-0.5..0.5:2", episodes=1), tmp_path / "sweeps" / name)
+              for name, (c, p) in runs.items()}
     with pytest.raises(Exception, match="missing.hdf5"):
-        _train_side_by_side({name: (c, resolve_policy_config(c, False)) for name, c in runs.items()}, progress=False)
+        _train_and_sweep(runs, sweeps, progress=False)
     assert multiprocessing.active_children() == []

@@ -5,7 +5,7 @@ Stages, each reused when rerun (``fresh=True`` starts over):
 1. collect scripted pick-place demonstrations, executed with action noise (DART-style, labels clean);
 2. train the in-context policy and the reactive baseline (K = 0) under the same randomization, side by
    side in two processes that split the cores between them;
-3. sweep both over fixed additive x biases;
+3. sweep both over fixed additive x biases, each as soon as its training ends, on the cores then free;
 4. write ``report.md`` with `icadapt.report` over the sweeps (the paper-style plot, every cell with its
    interval, RED), headed by the demo's budget and followed by rollout videos.
 """
@@ -35,6 +35,7 @@ from icadapt.training import LOG_FILE, TrainConfig, resolve_policy_config, train
 
 TASK = "metaworld/pick-place-v3"
 TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"
+SLOTS = 4  # envs per sweep process, stepped in it: the policy's inference is batched over them
 
 
 def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainConfig]:
@@ -60,6 +61,13 @@ def _train_one(cfg: TrainConfig, policy_cfg: PolicyConfig, threads: int) -> str:
     return train_or_reuse(cfg, policy_cfg)
 
 
+def _sweep_one(spec: SweepSpec, out: Path) -> SweepResult:
+    """Sweep ``out``'s cells (reusing those finished) with ``SLOTS`` envs in this process."""
+    torch.set_num_threads(1)
+    return run_sweep(spec, out, executor=LocalExecutor(workers=0, slots=SLOTS), progress=False,
+                     print_results=False)
+
+
 def _logged_step(run: Path) -> int:
     """The last step ``run``'s log.jsonl records (0 before its first line)."""
     try:
@@ -69,34 +77,56 @@ def _logged_step(run: Path) -> int:
     return json.loads(lines[-1])["step"] if lines else 0
 
 
-def _train_side_by_side(runs: dict[str, tuple[TrainConfig, PolicyConfig]], progress: bool) -> None:
-    """Train (or reuse) every run at once, one process each, the cores split between them.
+def _train_and_sweep(runs: dict[str, tuple[TrainConfig, PolicyConfig]], sweeps: dict[str, tuple[SweepSpec, Path]],
+                     progress: bool) -> dict[str, SweepResult]:
+    """Train (or reuse) every run at once, one process each, the cores split between them; sweep each as it ends.
 
     The small transformer's steps are too small to keep two threads busy: on 2 cores, one thread
-    each, the demo's two 3000-step runs side by side took 9.1-11.3 min, one after the other 14.6.
-    One bar follows both through their logs. A run that fails stops the others at once (leaving
-    the last checkpoint each wrote; a rerun resumes from it) and raises its error.
+    each, the demo's two runs side by side took 9.1-11.3 min, one after the other 14.6. A run whose
+    training ends while another still trains is swept on the core it freed; the last one to end is
+    swept on every core then free, in lanes (`icadapt.lanes`: inference is most of a sweep's time).
+    One bar follows the trainings through their logs. A run that fails stops the others at once
+    (leaving the last checkpoint each wrote, and the cells each sweep wrote; a rerun resumes from them)
+    and raises its error.
     """
-    threads = max(1, len(os.sched_getaffinity(0)) // len(runs))
-    # A Pool, not a ProcessPoolExecutor: leaving its block on an error terminates the workers still training.
+    cores = len(os.sched_getaffinity(0))
+    threads = max(1, cores // len(runs))
+    training_left = dict.fromkeys(runs)
+    # A Pool, not a ProcessPoolExecutor: leaving its block on an error terminates the workers still running.
     with multiprocessing.get_context("spawn").Pool(len(runs)) as pool:
-        pending = {name: pool.apply_async(_train_one, (c, p, threads)) for name, (c, p) in runs.items()}
+        training = {name: pool.apply_async(_train_one, (c, p, threads)) for name, (c, p) in runs.items()}
+        sweeping: dict[str, multiprocessing.pool.AsyncResult] = {}
         with progress_bar(total=sum(c.steps for c, _ in runs.values()), desc=f"train {' + '.join(runs)}",
-                  disable=not progress) as bar:
-            while not all(r.ready() for r in pending.values()):
-                for name, r in pending.items():
+                          disable=not progress) as bar:
+            while len(training_left) > 1 or not training[next(iter(training_left))].ready():
+                for name, r in [*training.items(), *sweeping.items()]:
                     if r.ready() and not r.successful():
-                        print(f"train {name}: failed, stopping the others")
+                        print(f"{'sweep' if name in sweeping else 'train'} {name}: failed, stopping the others")
                         r.get()  # raises the run's own error, its traceback attached
+                for name in [n for n in training_left if training[n].ready()]:
+                    if len(training_left) == 1:
+                        break  # the last run is swept here, on every free core
+                    print(f"train {name}: {training[name].get()} -> {runs[name][0].out}")
+                    del training_left[name]
+                    sweeping[name] = pool.apply_async(_sweep_one, sweeps[name])  # on the core it freed
                 time.sleep(2)
                 bar.update(sum(_logged_step(Path(c.out)) for c, _ in runs.values()) - bar.n)
             bar.update(bar.total - bar.n)
-        for name, r in pending.items():
-            print(f"train {name}: {r.get()} -> {runs[name][0].out}")
+        last = next(iter(training_left))
+        print(f"train {last}: {training[last].get()} -> {runs[last][0].out}")
+        spec, out = sweeps[last]
+        free = cores - sum(not r.ready() for r in sweeping.values())
+        lanes = max(1, min(free, len(spec.cells) * spec.episodes))
+        results = {last: run_sweep(spec, out, executor=LocalExecutor(workers=0, slots=SLOTS, lanes=lanes),
+                                   progress=progress, print_results=False)}
+        for name, r in sweeping.items():
+            r.get()
+            results[name] = _sweep_one(*sweeps[name])  # every cell is finished: read back, nothing runs
         # Let the workers exit by themselves: terminated (as leaving the block does), one still shutting down
         # skips its exit handlers, and the semaphore tqdm made in it leaks (resource_tracker warns at exit).
         pool.close()
         pool.join()
+    return {name: results[name] for name in runs}
 
 
 def run_demo(cfg: DemoConfig) -> Path:
@@ -115,13 +145,9 @@ def run_demo(cfg: DemoConfig) -> Path:
     task = make_task(TASK)
     policies = _policies(out, data, profile)
     resolved = {name: resolve_policy_config(c, False, proprio_dims=task.proprio_dims) for name, c in policies.items()}
-    _train_side_by_side({name: (c, resolved[name]) for name, c in policies.items()}, cfg.progress)
-    results: dict[str, SweepResult] = {}
-    for name, train_cfg in policies.items():
-        spec = SweepSpec(task=task, policy=PolicySpec.of_run(train_cfg.out, resolved[name]), grid=profile.grid,
-                         episodes=profile.eval_episodes)
-        results[name] = run_sweep(spec, out / "sweeps" / name, executor=LocalExecutor(workers=0, slots=4),
-                                  progress=cfg.progress, print_results=False)
+    sweeps = {name: (SweepSpec(task=task, policy=PolicySpec.of_run(c.out, resolved[name]), grid=profile.grid,
+                               episodes=profile.eval_episodes), out / "sweeps" / name) for name, c in policies.items()}
+    results = _train_and_sweep({name: (c, resolved[name]) for name, c in policies.items()}, sweeps, cfg.progress)
 
     sections: list[str] = []
     if profile.video_eps is not None:
