@@ -9,7 +9,7 @@ import signal
 import pytest
 
 from icadapt.errors import BusyError, InputError, MissingError
-from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, remove_temporaries, write_json_atomic
+from icadapt.fileio import LOCK_FILE, DirectoryLock, atomic_path, read_json, remove_temporaries, write_json_atomic
 
 
 def test_write_json_atomic_replaces_the_file_whole_and_leaves_no_temporary(tmp_path):
@@ -34,11 +34,26 @@ def test_read_json_names_the_file_and_what_it_should_hold(tmp_path, content, exp
 def test_remove_temporaries_takes_only_what_a_killed_writer_leaves(tmp_path):
     (tmp_path / ".cells.jsonl.1a2b.tmp").write_text("torn")
     (tmp_path / ".tmp_step_00000010_abcd").mkdir()
+    (tmp_path / ".ep0.mp4.1a2b.tmp.mp4").write_text("torn")  # a writer that reads the format from the name
     (tmp_path / "cells.jsonl").write_text("kept")
     (tmp_path / ".hidden").write_text("kept")
+    (tmp_path / ".hidden.mp4").write_text("kept")
     removed = remove_temporaries(tmp_path)
-    assert sorted(p.name for p in removed) == [".cells.jsonl.1a2b.tmp", ".tmp_step_00000010_abcd"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".hidden", "cells.jsonl"]
+    assert sorted(p.name for p in removed) == [".cells.jsonl.1a2b.tmp", ".ep0.mp4.1a2b.tmp.mp4",
+                                               ".tmp_step_00000010_abcd"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".hidden", ".hidden.mp4", "cells.jsonl"]
+
+
+def test_an_atomic_path_publishes_whole_or_not_at_all(tmp_path):
+    target = tmp_path / "video.mp4"
+    with atomic_path(target, keep_suffix=True) as tmp:
+        assert tmp.parent == tmp_path and tmp.name.endswith(".tmp.mp4") and not target.exists()
+        tmp.write_text("new")
+    assert target.read_text() == "new"
+    with pytest.raises(RuntimeError), atomic_path(target, durable=False) as tmp:
+        tmp.write_text("torn")
+        raise RuntimeError("the writer failed")
+    assert target.read_text() == "new" and [p.name for p in tmp_path.iterdir()] == ["video.mp4"]
 
 
 def _hold(directory, ready, release) -> None:

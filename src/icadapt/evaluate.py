@@ -48,6 +48,7 @@ from icadapt.dynamics import Dynamics
 from icadapt.envs import DynamicsAware, EpisodeSeeded, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError, StateError
+from icadapt.fileio import atomic_path
 
 if TYPE_CHECKING:
     from icadapt.policy import PolicyConfig
@@ -745,12 +746,11 @@ def record_videos(
         if res.frames is None:
             raise StateError(f"no frames for episode {res.index} of {dynamics.spec!r}: {res.error}")
         path = out / f"{stem}_ep{res.index}.mp4"
-        tmp = path.with_name(f".{path.name}.tmp.mp4")
         # macro_block_size=1: keep the env's frame size (64x64 is not what ffmpeg would pick).
-        with imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1, quality=8) as writer:
+        with atomic_path(path, durable=False, keep_suffix=True) as tmp, imageio.get_writer(
+                tmp, fps=fps, codec="libx264", macro_block_size=1, quality=8) as writer:
             for frame in res.frames:
                 writer.append_data(frame)
-        os.replace(tmp, path)
         paths.append(path)
     return paths
 

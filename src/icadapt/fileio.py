@@ -1,11 +1,13 @@
 """Files icadapt writes and reads back: atomic writes, JSON objects checked on read, one writer per directory.
 
-Durability: `write_text_atomic` writes a temporary file beside the target, fsyncs it, renames it over
-the target and, with ``durable=True``, fsyncs the directory so that the rename itself survives a power
-cut. Results and run state (cells, configs, checkpoint pointers) need that; a report or plot that can be
-regenerated from them passes ``durable=False``. A crash at any moment leaves the old file or the new one,
-plus at most a hidden ``.NAME.*.tmp`` that `remove_temporaries` clears when the directory is next opened
-by its writer.
+Durability: every file icadapt writes goes through `atomic_path` (or `write_text_atomic`, which uses
+it): the writer writes a temporary file beside the target, which is fsynced and renamed over the target
+and, with ``durable=True``, the directory is fsynced so that the rename itself survives a power cut.
+Results and run state (cells, configs, checkpoint pointers) need that; a report, plot or video that can
+be regenerated from them passes ``durable=False``. A crash at any moment leaves the old file or the new
+one, plus at most a hidden ``.NAME.*.tmp`` that `remove_temporaries` clears when the directory is next
+opened by its writer. Directories written whole (checkpoints, exports) are renamed into place the same
+way (`replace_directory`); an HDF5 episode file is fsynced and renamed by its writer.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import os
 import secrets
 import shutil
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from icadapt.errors import BusyError, ExistsError, InputError, MissingError
 
@@ -34,9 +36,10 @@ def fsync_path(path: Path) -> None:
         os.close(fd)
 
 
-def temporary_path(path: Path) -> Path:
-    """A hidden sibling of ``path`` that `remove_temporaries` recognises: ``.NAME.<random>.tmp``."""
-    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+def temporary_path(path: Path, suffix: str = "") -> Path:
+    """A hidden sibling of ``path`` that `remove_temporaries` recognises: ``.NAME.<random>.tmp``, then
+    ``suffix`` (for a writer that reads the format from the name)."""
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp{suffix}")
 
 
 def check_directory_out(out: Path, overwrite: bool, replaceable: Callable[[Path], bool], kind: str) -> None:
@@ -65,21 +68,28 @@ def replace_directory(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def write_text_atomic(path: str | Path, text: str, *, durable: bool = True) -> None:
-    """Replace ``path`` by ``text`` in one rename (see the module docstring for ``durable``)."""
+@contextlib.contextmanager
+def atomic_path(path: str | Path, *, durable: bool = True, keep_suffix: bool = False) -> Iterator[Path]:
+    """A temporary path beside ``path`` for the block to write; renamed over ``path`` when the block ends,
+    deleted if it raises (see the module docstring for ``durable``). The temporary name ends in ``.tmp``,
+    or with ``keep_suffix`` in ``.tmp`` and ``path``'s suffix, for a writer that reads the format from it."""
     path = Path(path)
-    tmp = temporary_path(path)
+    tmp = temporary_path(path, path.suffix if keep_suffix else "")
     try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
+        fsync_path(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     if durable:
         fsync_path(path.parent)
+
+
+def write_text_atomic(path: str | Path, text: str, *, durable: bool = True) -> None:
+    """Replace ``path`` by ``text`` in one rename (see the module docstring for ``durable``)."""
+    with atomic_path(path, durable=durable) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def write_json_atomic(path: str | Path, data: Any, *, durable: bool = True) -> None:
@@ -104,7 +114,7 @@ def read_json(path: str | Path, what: str = "a JSON object") -> dict[str, Any]:
 
 
 def remove_temporaries(directory: str | Path) -> list[Path]:
-    """Delete what an interrupted writer left in ``directory``: ``.*.tmp`` files and ``.tmp_*`` directories.
+    """Delete what an interrupted writer left in ``directory``: ``.*.tmp[.SUFFIX]`` files and ``.tmp_*`` directories.
 
     Only the directory's writer may call this (it holds the `DirectoryLock`), since another writer's
     temporaries look the same. Returns what was removed.
@@ -114,7 +124,7 @@ def remove_temporaries(directory: str | Path) -> list[Path]:
         name = entry.name
         if name.startswith(".tmp_") and entry.is_dir():
             shutil.rmtree(entry, ignore_errors=True)
-        elif name.startswith(".") and name.endswith(".tmp") and entry.is_file():
+        elif name.startswith(".") and (name.endswith(".tmp") or name.endswith(".tmp" + entry.suffix)) and entry.is_file():
             entry.unlink(missing_ok=True)
         else:
             continue

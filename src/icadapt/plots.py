@@ -21,8 +21,6 @@ from __future__ import annotations
 import csv
 import math
 import operator
-import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -36,6 +34,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from icadapt.errors import InputError
+from icadapt.fileio import atomic_path
 from icadapt.metrics import REDResult, format_interval, format_mean, in_distribution_mean, red_from_counts, wilson_interval
 
 _DPI = 120
@@ -115,31 +114,16 @@ def _colours(n: int) -> list[Any]:
     return list(matplotlib.colormaps["turbo"](np.linspace(0.05, 0.95, n)))
 
 
-def _temp_beside(path: Path) -> Path:
-    # Same directory, so the final os.replace is a rename within one file system. A fresh
-    # name opened normally (not mkstemp) keeps the user's umask permissions on the result.
-    return path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-
-
 def _publish(fig: Figure, png: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> Path:
     png.parent.mkdir(parents=True, exist_ok=True)
     csv_path = png.with_suffix(".csv")
-    temps: list[Path] = []
-    try:
-        tmp_csv = _temp_beside(csv_path)
-        temps.append(tmp_csv)
+    # Regenerated from the sweeps, so not durable. The CSV is renamed first: if that fails, no PNG is published.
+    with atomic_path(png, durable=False) as tmp_png, atomic_path(csv_path, durable=False) as tmp_csv:
         with tmp_csv.open("x", newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
             writer.writerow(header)
             writer.writerows(rows)
-        tmp_png = _temp_beside(png)
-        temps.append(tmp_png)
         fig.savefig(tmp_png, format="png", dpi=_DPI)
-        os.replace(tmp_csv, csv_path)
-        os.replace(tmp_png, png)
-    finally:
-        for t in temps:
-            t.unlink(missing_ok=True)
     return png
 
 

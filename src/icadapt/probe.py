@@ -28,7 +28,6 @@ the measure of self-delusion (docs/self-delusion.md).
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -43,6 +42,7 @@ from icadapt.dynamics import parse_dynamics, parse_sweep
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError
+from icadapt.fileio import atomic_path, write_text_atomic
 
 # The gap (teacher-forced R² minus closed-loop R², averaged over the first steps) above which a
 # policy is called self-deluded: it reads eps from demonstrations but not from its own history.
@@ -306,9 +306,8 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
         ax.legend(fontsize=8)
     fig.suptitle(title or report.summary(), fontsize=9)
     fig.tight_layout()
-    tmp = out_png.with_name(f".{out_png.name}.tmp")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, out_png)
+    with atomic_path(out_png, durable=False) as tmp:  # regenerated from probe.json
+        fig.savefig(tmp, format="png")
     return out_png
 
 
@@ -334,8 +333,6 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     out.mkdir(parents=True, exist_ok=True)
     record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "grid": cfg.grid,
               "episodes": cfg.episodes, "windows": cfg.windows, "seed": cfg.seed}
-    tmp = out / ".probe.json.tmp"
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, out / "probe.json")
+    write_text_atomic(out / "probe.json", json.dumps(record, indent=2))
     plot_probe(report, out / "probe.png", title=f"{Path(cfg.run).name}: {report.summary()}")
     return report

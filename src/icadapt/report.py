@@ -23,7 +23,6 @@ Nothing in either is typed by hand: rerun the command to refresh it.
 from __future__ import annotations
 
 import csv
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +32,7 @@ from icadapt.claims import INCONCLUSIVE, CellCounts, Evaluated, Results
 from icadapt.config import ReportConfig
 from icadapt.errors import InputError
 from icadapt.evaluate import PolicySpec
-from icadapt.fileio import read_json
+from icadapt.fileio import read_json, write_text_atomic
 from icadapt.metrics import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
@@ -247,9 +246,7 @@ def _blocks(blocks: Sequence[str]) -> list[str]:
 
 
 def _write(out: Path, lines: list[str]) -> Path:
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, out)
+    write_text_atomic(out, "\n".join(lines) + "\n", durable=False)  # regenerated from the sweeps
     return out
 
 

@@ -32,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 
 from icadapt.envs.base import ScriptedExpert, Task
+from icadapt.fileio import write_text_atomic
 from icadapt.errors import InputError
 
 SETTLE_STEPS = 10
@@ -80,10 +81,7 @@ def configure_libero() -> Path | None:
     config = config_dir / "config.yaml"
     if not config.is_file() or config.read_text() != text:
         config_dir.mkdir(parents=True, exist_ok=True)
-        # Atomic: spawned workers may configure at the same moment.
-        tmp = config.with_name(f".config.{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, config)
+        write_text_atomic(config, text, durable=False)  # atomic: spawned workers may configure at the same moment
     os.environ["LIBERO_CONFIG_PATH"] = str(config_dir)
     return config_dir
 
