@@ -1,9 +1,11 @@
 """SIGKILL at several moments of collect, train, eval and reproduce: the plain rerun finishes and gives the
 result an uninterrupted run gives, and the killed process's env workers do not outlive it.
 
-Each command runs as `icadapt` would from a shell, in its own process group, and is killed (with its
-workers) the moment a file shows it reached the moment the case names. Results are compared where they
-are deterministic on one machine: episode arrays, checkpoint weights, cells episode by episode.
+Each command to kill runs as `icadapt` would from a shell, in its own process group, and is killed (with its
+workers) the moment a file shows it reached the moment the case names. The uninterrupted reference and the
+plain rerun go through the CLI's entry point in this process: a fresh interpreter would spend most of their
+time importing torch. Results are compared where they are deterministic on one machine: episode arrays,
+checkpoint weights, cells episode by episode.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 from safetensors.torch import load_file
 
 from icadapt.checkpoint import latest_checkpoint
+from icadapt.cli import main
 from icadapt.data.episodes import read_episodes
 
 pytestmark = pytest.mark.slow
@@ -39,10 +42,10 @@ def env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
-def run(argv: list[str]) -> subprocess.CompletedProcess:
-    done = subprocess.run(argv, env=env(), capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return done
+def run(argv: list[str]) -> None:
+    """``argv`` (an `icadapt` command line) through the CLI's entry point, in this process."""
+    assert argv[:3] == icadapt(), argv
+    assert main(argv[3:]) == 0, argv
 
 
 def kill_when(argv: list[str], reached: Callable[[], bool], timeout: float = 300) -> None:
