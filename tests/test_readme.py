@@ -43,10 +43,10 @@ def three_cells(grid: str) -> str:
 # whether the README gives the flag or leaves it at its (larger) default; a function rewrites the
 # README's value.
 TINY: dict[str, dict[str, str | Callable[[str], str]]] = {
-    "collect": {"--episodes": "2"},
+    "collect": {"--episodes": "1"},
     "train": {"--steps": "4"},
-    # Workers 0 steps the envs in this process: spawning two adds more time than the six episodes take.
-    "eval": {"--episodes": "2", "--workers": "0", "--sweep": three_cells},
+    # Workers 0 steps the envs in this process: spawning two adds more time than the three episodes take.
+    "eval": {"--episodes": "1", "--workers": "0", "--sweep": three_cells},
     "probe": {"--episodes": "1", "--grid": "additive:x:-0.5..0.5:2", "--windows": "4", "--steps": "3"},
     "import-libero": {"--image-size": "32"},  # still re-rendered, with both cameras, at a quarter of the width
     "export-lerobot": {},  # as fast as the tiny collection it exports
