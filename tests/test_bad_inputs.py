@@ -37,8 +37,9 @@ def workspace(tmp_path_factory) -> Path:
     ws = tmp_path_factory.mktemp("workspace")
     commands = [
         ["collect", "--task", TASK, "--episodes", "3", "--out", f"{ws}/demos.hdf5", "--no-progress"],
+        # Replanning every 8 actions, not 2: its sweep runs each episode to the step limit on a quarter of the chunks.
         ["train", "--data", f"{ws}/demos.hdf5", "--out", f"{ws}/run", "--steps", "2", "--batch-size", "4",
-         "--checkpoint-every", "2", "--normalizer-windows", "64", "--no-progress"],
+         "--checkpoint-every", "2", "--normalizer-windows", "64", "--n-act", "8", "--no-progress"],
         ["eval", "--policy", f"{ws}/run", "--task", TASK, "--sweep", GRID, "--episodes", "1", "--workers", "0",
          "--out", f"{ws}/sweeps/run", "--no-progress"],
     ]

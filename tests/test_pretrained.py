@@ -33,12 +33,15 @@ def reference_actions(policy, states: np.ndarray, seed: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    """A real 4-step run of icadapt's default design (K = 8, estimator) on 2 pick-place demonstrations."""
+    """A real 4-step run of icadapt's default design (K = 8, estimator) on 2 pick-place demonstrations.
+
+    It replans every 8 actions, not every 2: the sweeps below run its episodes to the step limit, on a
+    quarter of the chunks."""
     root = tmp_path_factory.mktemp("pretrained")
     data = root / "demos.hdf5"
     collect(CollectConfig(task=TASK, out=data, episodes=2, progress=False))
     return Path(train(TrainConfig(data=str(data), out=str(root / "run"), preset="cpu", obs_encoder="state", steps=4,
-                                  batch_size=4, checkpoint_every=4, log_every=2, normalizer_windows=64,
+                                  batch_size=4, checkpoint_every=4, log_every=2, normalizer_windows=64, n_act=8,
                                   progress=False)))
 
 
