@@ -56,9 +56,10 @@ def episodes(n: int = 2, T: int = 10, seed: int = 0) -> list[Episode]:
                     rewards=np.zeros(T, np.float32), dones=np.eye(T, dtype=np.uint8)[-1]) for _ in range(n)]
 
 
-@pytest.fixture()
-def data(tmp_path) -> Path:
-    path = tmp_path / "demos.hdf5"
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    """Two toy episodes; only read, so one file serves every test."""
+    path = tmp_path_factory.mktemp("data") / "demos.hdf5"
     with EpisodeWriter(path, task="toy", settings={}) as writer:
         for ep in episodes():
             writer.add(ep)
@@ -167,8 +168,7 @@ def test_resume_continues_the_same_run_from_its_last_step(data, tmp_path, monkey
     assert read_run_config(longer)["train"]["steps"] == 30
 
 
-def test_refuses_runs_it_cannot_continue(data, tmp_path):
-    run = train(config(data, tmp_path / "run", steps=10))
+def test_refuses_runs_it_cannot_continue(data, run, tmp_path):
     with pytest.raises(FileExistsError, match="already holds a run"):
         train(config(data, run, steps=10))
     with pytest.raises(CheckpointError, match=r"config.json.*lr: saved 0.001, now 0.01"):
@@ -177,9 +177,8 @@ def test_refuses_runs_it_cannot_continue(data, tmp_path):
         train(config(data, tmp_path / "empty", resume=True))
 
 
-def test_a_run_killed_before_its_first_checkpoint_starts_over_and_a_torn_log_line_is_dropped(data, tmp_path):
+def test_a_run_killed_before_its_first_checkpoint_starts_over_and_a_torn_log_line_is_dropped(data, run, tmp_path):
     reference = train(config(data, tmp_path / "reference", steps=20))
-    run = train(config(data, tmp_path / "run", steps=10))
     with open(run / "log.jsonl", "a") as f:
         f.write('{"step": 12, "lo')  # killed while logging step 12
     with pytest.warns(UserWarning, match=r"log.jsonl, line 3: dropped a torn last line"):
@@ -201,9 +200,15 @@ def test_a_run_killed_before_its_first_checkpoint_starts_over_and_a_torn_log_lin
         assert torch.equal(x, y), name
 
 
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory) -> Path:
+    return train(config(data, tmp_path_factory.mktemp("trained") / "run", steps=10))
+
+
 @pytest.fixture()
-def run(data, tmp_path) -> Path:
-    return train(config(data, tmp_path / "run", steps=10))
+def run(trained, tmp_path) -> Path:
+    """A 10-step run of its own: a copy of one trained once (a copied run resumes where it lies, as a test below checks)."""
+    return Path(shutil.copytree(trained, tmp_path / "run"))
 
 
 def test_an_evaluation_may_override_how_a_run_replans_and_says_so(run):
@@ -333,8 +338,7 @@ def test_pixel_episodes_train_the_presets_image_encoder(tmp_path):
     assert action.shape == (2, 2) and np.isfinite(action).all()
 
 
-def test_a_run_keeps_the_machine_it_started_on_and_warns_when_resumed_on_another(data, tmp_path):
-    run = train(config(data, tmp_path / "a", steps=10))
+def test_a_run_keeps_the_machine_it_started_on_and_warns_when_resumed_on_another(data, run):
     saved = read_run_config(run)
     assert saved["environment"] == environment() and saved["git_commit"] == git_commit()
     (run / CONFIG_FILE).write_text(json.dumps({**saved, "environment": {**saved["environment"], "cpu": "another CPU"}}))
@@ -343,8 +347,8 @@ def test_a_run_keeps_the_machine_it_started_on_and_warns_when_resumed_on_another
     assert read_run_config(run)["environment"]["cpu"] == "another CPU"  # its first session's, still
 
 
-def test_a_copied_run_resumes_where_it_now_lies(data, tmp_path):
-    first = train(config(data, tmp_path / "a", steps=10))
+def test_a_copied_run_resumes_where_it_now_lies(data, run, tmp_path):
+    first = run
     shutil.copytree(first, tmp_path / "b")
     moved = train(config(data, tmp_path / "b", steps=20, resume=True))
     assert latest_checkpoint(moved).name == "step_00000020"
@@ -369,10 +373,9 @@ class Built(Exception):
     """Stops a training once its EMA is built."""
 
 
-def test_train_builds_the_ema_where_prepare_put_the_model(data, tmp_path, monkeypatch):
+def test_train_builds_the_ema_where_prepare_put_the_model(data, run, tmp_path, monkeypatch):
     # On a GPU accelerator.prepare moves the model off the CPU; an EMA built before it would copy every weight
     # back to the CPU at every step. Here prepare moves the model to the meta device, standing for CUDA.
-    run = train(config(data, tmp_path / "run", steps=10))
     real_prepare = Accelerator.prepare
 
     def prepare_elsewhere(self, *args, **kwargs):
