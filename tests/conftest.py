@@ -4,11 +4,23 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-# The longest test files, measured with `make test`'s --durations, are collected first: pytest-xdist's
-# loadfile hands files out in collection order, so that the longest one (every recipe at its smoke budget)
-# starts at once and the other process works through the rest meanwhile, instead of starting it last and
-# running it alone at the end.
-LONGEST_FIRST = ("test_reproduce.py", "test_crash_matrix.py", "test_readme.py", "test_libero.py")
+# The test files that take about a minute or more, longest first (CPU seconds per file in make test), are
+# collected first: pytest-xdist's loadfile hands files out in collection order (pytest_configure below), so
+# the longest one (every recipe at its smoke budget) starts at once while the other process works through
+# the rest, and the files handed out last, to whichever process is free, are short: both end at about one time.
+LONGEST_FIRST = (
+    "test_reproduce.py", "test_readme.py", "test_train_distributed.py", "test_libero.py", "test_demo.py",
+    "test_evaluate.py", "test_gpu_benchmark.py", "test_train.py", "test_crash_matrix.py", "test_api.py",
+    "test_benchmarks.py", "test_policy.py",
+)
+
+
+def pytest_configure(config):
+    # pytest-xdist (3.x) otherwise hands out the files with the most tests first, whatever their length: the
+    # recipes' file (9 tests) started 18th of 37, and the demo's, the GPU script's and the two-process training's
+    # (2 tests each, a minute or more) last.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(items):
