@@ -74,6 +74,18 @@ def config(data: Path, out: Path, **changes) -> TrainConfig:
     return TrainConfig(**(base | changes))
 
 
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory) -> Path:
+    return train(config(data, tmp_path_factory.mktemp("trained") / "run", steps=10))
+
+
+@pytest.fixture()
+def run(trained, tmp_path) -> Path:
+    """A 10-step run of the test's own: a copy of one trained once (a copied run resumes where it lies, as
+    test_a_copied_run_resumes_where_it_now_lies checks)."""
+    return Path(shutil.copytree(trained, tmp_path / "run"))
+
+
 def log(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
 
@@ -198,17 +210,6 @@ def test_a_run_killed_before_its_first_checkpoint_starts_over_and_a_torn_log_lin
     for (name, x), (_, y) in zip(load_policy(fresh).state_dict().items(), load_policy(reference).state_dict().items(),
                                  strict=True):
         assert torch.equal(x, y), name
-
-
-@pytest.fixture(scope="module")
-def trained(data, tmp_path_factory) -> Path:
-    return train(config(data, tmp_path_factory.mktemp("trained") / "run", steps=10))
-
-
-@pytest.fixture()
-def run(trained, tmp_path) -> Path:
-    """A 10-step run of its own: a copy of one trained once (a copied run resumes where it lies, as a test below checks)."""
-    return Path(shutil.copytree(trained, tmp_path / "run"))
 
 
 def test_an_evaluation_may_override_how_a_run_replans_and_says_so(run):
@@ -348,11 +349,10 @@ def test_a_run_keeps_the_machine_it_started_on_and_warns_when_resumed_on_another
 
 
 def test_a_copied_run_resumes_where_it_now_lies(data, run, tmp_path):
-    first = run
-    shutil.copytree(first, tmp_path / "b")
+    shutil.copytree(run, tmp_path / "b")
     moved = train(config(data, tmp_path / "b", steps=20, resume=True))
     assert latest_checkpoint(moved).name == "step_00000020"
-    assert latest_checkpoint(first).name == "step_00000010"  # the original is untouched
+    assert latest_checkpoint(run).name == "step_00000010"  # the original is untouched
     with pytest.raises(CheckpointError, match="different config"):
         train(config(data, tmp_path / "b", steps=30, resume=True, lr=5e-4))
 
