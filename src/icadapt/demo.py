@@ -26,7 +26,7 @@ from icadapt.config import PROFILES, DemoConfig, DemoProfile
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.evaluate import PolicySpec, record_videos
+from icadapt.evaluate import PolicySpec, exit_with_parent, record_videos
 from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
@@ -93,7 +93,8 @@ def _train_and_sweep(runs: dict[str, tuple[TrainConfig, PolicyConfig]], sweeps: 
     threads = max(1, cores // len(runs))
     training_left = dict.fromkeys(runs)
     # A Pool, not a ProcessPoolExecutor: leaving its block on an error terminates the workers still running.
-    with multiprocessing.get_context("spawn").Pool(len(runs)) as pool:
+    # Each worker exits with this process, however it ends (a killed demo would leave its trainings running).
+    with multiprocessing.get_context("spawn").Pool(len(runs), exit_with_parent, (os.getpid(),)) as pool:
         training = {name: pool.apply_async(_train_one, (c, p, threads)) for name, (c, p) in runs.items()}
         sweeping: dict[str, multiprocessing.pool.AsyncResult] = {}
         with progress_bar(total=sum(c.steps for c, _ in runs.values()), desc=f"train {' + '.join(runs)}",
