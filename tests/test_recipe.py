@@ -1,15 +1,18 @@
 """Recipes: every shipped recipe (icadapt/recipes/) resolves for both simulators at every profile; bad ones are named."""
 
+import dataclasses
 import re
 from pathlib import Path
 
 import pytest
 
 import icadapt
+from icadapt.checkpoint import load_policy
 from icadapt.cli import main
+from icadapt.data.collect import collect
 from icadapt.policy.config import PolicyConfig
 from icadapt.recipe import RecipeError, available_recipes, find_recipe, load_recipe
-from icadapt.training import TrainConfig
+from icadapt.training import TrainConfig, train_or_reuse
 
 TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")
 RECIPES = ("fig3", "fig4", "fig5", "fig6", "timevarying")
@@ -138,6 +141,26 @@ def test_a_policy_like_another_starts_from_its_fields(tmp_path):
     assert k2.train == {**nominal.train, "history": 2} and k2.model == nominal.model == {"layers": 2}
     job = recipe.plan(TASKS[0], "smoke", tmp_path / "out").trains[2]
     assert (job.config.history, job.config.train_dynamics, job.policy.layers) == (2, "none", 2)
+
+
+def test_a_recipes_n_act_reaches_the_trained_policy_and_a_replaced_model_field_is_refused(tmp_path):
+    """A is icadapt's design (it reads transitions), where TrainConfig's n_act sets the policy's: written on the
+    policy it reaches the weights' config; written in its model table, where training would replace it, it is
+    refused rather than dropped."""
+    four = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nn_act = 4\nn_act_warmup = 3', 1)))
+    plan = four.plan(TASKS[0], "smoke", tmp_path / "out")
+    collect(dataclasses.replace(plan.collect, episodes=2, progress=False))
+    job = plan.trains[0]
+    config = dataclasses.replace(job.config, steps=2, batch_size=4, normalizer_windows=64, progress=False)
+    assert train_or_reuse(config, job.policy, job.base) == "trained"
+    assert (load_policy(job.config.out).config.n_act, load_policy(job.config.out).config.n_act_warmup) == (4, 3)
+    assert (plan.evals[0].spec.policy.n_act, plan.evals[0].spec.policy.n_act_warmup) == (4, 3)
+    hidden = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nmodel = { n_act = 4, layers = 2 }', 1)))
+    with pytest.raises(RecipeError, match=r"policy 'A' model: \['n_act'\] are replaced by the TrainConfig fields"):
+        hidden.plan(TASKS[0], "smoke", tmp_path / "out2")
+    reactive = VALID.replace('name = "nominal"\nhistory = 0', 'name = "nominal"\nhistory = 0\nmodel = { n_act = 4 }')
+    plan = load_recipe(write(tmp_path, reactive)).plan(TASKS[0], "smoke", tmp_path / "out3")
+    assert plan.trains[1].policy.n_act == 4  # no transitions to read: the model table owns it
 
 
 def test_a_baseline_forgetting_reaches_the_explicit_estimator_and_nothing_else(tmp_path):

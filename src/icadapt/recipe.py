@@ -200,6 +200,7 @@ class Recipe:
                          **{**merged["train"], **p.train})
             base = _build(f"{at} model", PRESETS[cfg.preset].replace, **p.model) if p.model else None
             resolved = _build(at, resolve_policy_config, cfg, collect.obs_mode == "pixels", base, task_obj.proprio_dims)
+            _check_model_kept(f"{at} model", p.model, resolved)
             trains.append(TrainJob(p.name, cfg, base, resolved))
         settings = _build(f"{where} [eval]", EvalSettings, **merged["eval"])
         runs = {j.name: j for j in trains}
@@ -224,6 +225,16 @@ class Recipe:
         data = str(demos) if baseline.adapter == "explicit" else ""
         return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
                       data=data, forgetting=baseline.forgetting)
+
+
+def _check_model_kept(where: str, model: Mapping[str, Any], resolved: PolicyConfig) -> None:
+    """Refuse a ``model`` field that training replaces: where transitions are read, the TrainConfig fields
+    ``n_act``, ``n_act_warmup``, ``estimator`` and ``transition_steps`` set the policy's own (a value
+    written on the policy's shape would otherwise be dropped without a word)."""
+    replaced = sorted(k for k, v in model.items() if getattr(resolved, k) != v)
+    if replaced:
+        raise RecipeError(f"{where}: {replaced} are replaced by the TrainConfig fields of the same name for a policy "
+                          "that reads transitions; set them on the policy itself")
 
 
 def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
