@@ -15,20 +15,15 @@ from icadapt.cli import main
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.errors import ExistsError, InputError, MissingError, StateError
 from icadapt.pretrained import (CONFIG_FILE, INDEX_FILE, WEIGHTS_FILE, from_pretrained, load_source, read_config,
-                                save_pretrained, source_config)
+                                recorded_actions, save_pretrained, source_config)
 from icadapt.training import TrainConfig, train
 
 TASK = "metaworld/pick-place-v3"
-PUBLISHED = Path(__file__).resolve().parents[1] / "docs" / "results" / "demo" / "pretrained"
-REFERENCE = PUBLISHED / "reference_actions.json"
-
-
-def reference_actions(policy, states: np.ndarray, seed: int) -> np.ndarray:
-    """The commands ``policy`` gives one env slot fed ``states`` in turn, its chunks' noise from one generator
-    seeded ``seed``: the history it builds is its own commands, as in a rollout."""
-    policy.reset()
-    generator = torch.Generator().manual_seed(seed)
-    return np.stack([policy.select_action({"state": s[None]}, generator=generator)[0] for s in states])
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+# Every published pretrained directory, as (group, name): a group's reference_actions.json records them all.
+PUBLISHED = sorted((p.parent.relative_to(RESULTS).as_posix(), name)
+                   for p in RESULTS.glob("*/pretrained/reference_actions.json")
+                   for name in json.loads(p.read_text())["actions"])
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +53,7 @@ def test_a_run_saved_pretrained_reads_back_as_load_policys_policy(run, tmp_path)
     assert ours.normalizer.state_tensors().keys() == theirs.normalizer.state_tensors().keys()
     assert all(torch.equal(v, theirs.normalizer.state_tensors()[k]) for k, v in ours.normalizer.state_tensors().items())
     assert ours.config == theirs.config and not ours.training
-    np.testing.assert_array_equal(reference_actions(ours, _states(), 3), reference_actions(theirs, _states(), 3))
+    np.testing.assert_array_equal(recorded_actions(ours, _states(), 3), recorded_actions(theirs, _states(), 3))
     config = read_config(out)
     assert config["weights"] == "ema" and config["step"] == 4 and config["train"]["steps"] == 4
     assert config["git_commit"] == json.loads((run / CONFIG_FILE).read_text())["git_commit"]
@@ -155,13 +150,17 @@ def test_bad_pretrained_directories_are_refused_naming_the_file_or_key(run, tmp_
     assert not (tmp_path / "pt2").exists()
 
 
-@pytest.mark.parametrize("name", ["in-context", "reactive"])
-def test_a_published_demo_policy_gives_its_recorded_actions(name):
-    """docs/results/demo/pretrained/NAME, as published, acts as it did when exported (reference_actions.json:
+def test_every_headline_policy_is_published():
+    assert [name for group, name in PUBLISHED if group == "demo/pretrained"] == ["in-context", "reactive"]
+
+
+@pytest.mark.parametrize(("group", "name"), PUBLISHED)
+def test_a_published_policy_gives_its_recorded_actions(group, name):
+    """docs/results/GROUP/NAME, as published, acts as it did when exported (GROUP/reference_actions.json:
     demonstration states fed in turn, the chunks' noise seeded). Exact on the kernels that wrote it; the tolerance
     leaves room for another machine's last bits."""
-    reference = json.loads(REFERENCE.read_text())
-    policy = from_pretrained(PUBLISHED / name)
+    reference = json.loads((RESULTS / group / "reference_actions.json").read_text())
+    policy = from_pretrained(RESULTS / group / name)
     expected = np.asarray(reference["actions"][name], dtype=np.float32)
-    actions = reference_actions(policy, np.asarray(reference["states"], dtype=np.float32), reference["seed"])
+    actions = recorded_actions(policy, np.asarray(reference["states"], dtype=np.float32), reference["seed"])
     np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-4)

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
+import numpy as np
+
 from icadapt import __version__, fileio
 from icadapt.config import MAX_SHARD_SIZE, WEIGHTS, ExportPretrainedConfig
 from icadapt.errors import InputError, MissingError, StateError
@@ -260,7 +262,7 @@ def model_card(config: dict[str, Any], sweeps: Sequence[_Sweep] = (), notes: Seq
              "## Use", "", "```bash",
              "icadapt eval --policy THIS_DIRECTORY_OR_HUB_ID --task TASK --sweep 'additive:x:-1.0..1.0:9' "
              "--episodes 10 --out OUT",
-             "```", "", "```python", "from icadapt.pretrained import from_pretrained", "",
+             "```", "", "```python", "from icadapt import from_pretrained", "",
              "policy = from_pretrained(\"THIS_DIRECTORY_OR_HUB_ID\")  # what icadapt.checkpoint.load_policy returns",
              "policy.reset()",
              "actions = policy.select_action({\"state\": states})  # (N, state_dim) -> (N, action_dim) commands", "```",
@@ -430,6 +432,18 @@ def from_pretrained(source: str | Path, device: str | torch.device = "cpu", **in
     if inference:
         policy.set_inference(**inference)
     return policy.to(device).eval()
+
+
+def recorded_actions(policy: DiffusionPolicy, states: np.ndarray, seed: int) -> np.ndarray:
+    """The commands ``policy`` gives one env slot fed ``states`` (T, state_dim) in turn, every chunk's noise from
+    one torch generator seeded ``seed``; the history it builds is its own commands, as in a rollout. A
+    fingerprint of weights and code: the published policies' are kept beside them (docs/results/*/pretrained/
+    reference_actions.json) for a download or another machine to be checked against."""
+    import torch
+
+    policy.reset()
+    generator = torch.Generator().manual_seed(seed)
+    return np.stack([policy.select_action({"state": s[None]}, generator=generator)[0] for s in states])
 
 
 # --- what --policy goes through ------------------------------------------------------------
