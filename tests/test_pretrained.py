@@ -101,6 +101,15 @@ def test_eval_takes_a_pretrained_directory_and_scores_what_the_run_scores(run, t
     assert f"| -0.20 | {successes}/1, {100 * successes}% [" in card
     assert "<!-- numbers from ../sweep-pt\ntranspose" in card
     assert "--sweep 'additive:x:-0.2..0.2:2' --episodes 1 --seed 0" in card and "A smoke run." in card
+    assert "### `../sweep-pt`" in card  # named as a reader beside the card finds it, not by this machine's path
+    # A side whose success stays above half to the grid's edge has only a lower bound on its RED: the card says so.
+    red = {"delta": 0.5, "mean": 0.2, "lower_bound": True, "negative": {"red": 0.0, "lower_bound": True},
+           "positive": {"red": 0.4, "lower_bound": False}}
+    (tmp_path / "sweep-pt" / "red.json").write_text(json.dumps(red))
+    assert main(["export-pretrained", str(run), "--out", str(tmp_path / "carded"), "--sweep",
+                 str(tmp_path / "sweep-pt"), "--overwrite"]) == 0
+    assert ("half-width 0.5): mean ≥20%, ≥0% on the negative side, 40% on the positive (≥: the grid ends"
+            in (tmp_path / "carded" / "README.md").read_text())
 
 
 def test_a_hub_id_without_a_network_is_a_clear_error(monkeypatch):

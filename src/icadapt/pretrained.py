@@ -209,14 +209,15 @@ def _results_section(sweep: _Sweep, config: dict[str, Any], card_dir: Path) -> l
     spec = d["policy"]
     policy = config["policy"]
     differs = [(k, spec[k]) for k in ("n_act", "n_act_warmup") if spec.get(k) not in (None, policy.get(k))]
-    lines = [f"### `{sweep.path.as_posix()}`", "",
+    # Named relative to the card, as a reader of the repository or hub that holds both finds it.
+    source = os.path.relpath(Path(os.path.abspath(sweep.path)), card_dir)
+    lines = [f"### `{Path(source).as_posix()}`", "",
              f"Task `{d['task']['name']}`, {d['episodes']} episodes per cell, episode k with env seed "
              f"{d['seed']} + k in every cell; swept at commit {d.get('git_commit') or 'unknown'}"
              + (f", acting with {', '.join(f'{k} {v}' for k, v in differs)}" if differs else "") + ". To rerun it:", "",
              "```bash", _eval_command(sweep, "THIS_DIRECTORY_OR_HUB_ID", differs), "```", ""]
     # Where the table's numbers come from, for the repository's check of published tables
     # (tests/test_doc_numbers.py); markdown does not render it.
-    source = os.path.relpath(Path(os.path.abspath(sweep.path)), card_dir)
     name = sweep.path.name
     if all(value is not None for _, value, _, _ in sweep.cells):
         lines += [f"<!-- numbers from {source}", "transpose", "-->",
@@ -233,9 +234,16 @@ def _results_section(sweep: _Sweep, config: dict[str, Any], card_dir: Path) -> l
               + (f"; {missing} of the sweep's cells are not finished." if missing else ".")]
     red = sweep.red
     if red and isinstance(red.get("negative"), dict) and isinstance(red.get("positive"), dict):
+        from icadapt.metrics import format_interval
+
+        def text(value: float, side: dict[str, Any]) -> str:  # ≥: success is above half as far as the grid goes
+            return format_interval(value, bool(side.get("lower_bound")), None)
+
+        neg, pos = red["negative"], red["positive"]
+        bound = " (≥: the grid ends before success falls to half)" if red.get("lower_bound") else ""
         lines.append(f"Relative extrapolation distance (red.json, training half-width {red.get('delta')}): mean "
-                     f"{_pct(red['mean'])}, {_pct(red['negative']['red'])} on the negative side, "
-                     f"{_pct(red['positive']['red'])} on the positive.")
+                     f"{text(red['mean'], red)}, {text(neg['red'], neg)} on the negative side, "
+                     f"{text(pos['red'], pos)} on the positive{bound}.")
     return lines + [""]
 
 
