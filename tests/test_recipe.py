@@ -15,10 +15,10 @@ from icadapt.recipe import RecipeError, available_recipes, find_recipe, load_rec
 from icadapt.training import TrainConfig, train_or_reuse
 
 TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")
-RECIPES = ("fig3", "fig4", "fig5", "fig6", "timevarying")
+RECIPES = ("fig3", "fig4", "fig5", "fig6", "mt10", "timevarying")
 
 
-def test_the_five_recipes_are_shipped():
+def test_the_six_recipes_are_shipped():
     assert set(available_recipes()) == set(RECIPES)
 
 

@@ -286,7 +286,7 @@ class ReportConfig:
 class ReproduceConfig:
     """``icadapt reproduce``: a shipped recipe (or a TOML file) for one task at one profile."""
 
-    recipe: str = field(metadata={"help": "shipped recipe name (fig3, fig4, fig5, fig6, timevarying) "
+    recipe: str = field(metadata={"help": "shipped recipe name (fig3, fig4, fig5, fig6, mt10, timevarying) "
                                           "or a TOML file", "positional": True})
     task: str = field(metadata={"help": "task name, e.g. metaworld/pick-place-v3 or libero/libero_90/60"})
     out: Path = field(metadata={"help": "output directory; rerunning into it resumes where it stopped"})
