@@ -24,7 +24,9 @@ from icadapt.dynamics import (
     Sinusoid,
     Step,
     parse_dynamics,
+    parse_grid,
     parse_sweep,
+    with_grid_points,
 )
 
 EXAMPLES = [
@@ -424,6 +426,23 @@ def test_sweep_over_one_number_of_any_family() -> None:
     ]
     assert [d.sigma for d in parse_sweep("gaussian:x:0.1..0.3:3")] == [0.1, 0.2, 0.3]
     assert parse_sweep("additive:x+y:=0.3,-1..1:2")[0] == AdditiveFixed((0, 1), (0.3, -1.0))
+
+
+def test_a_grid_gives_each_point_its_value_and_its_family() -> None:
+    """The value is the number the grid wrote, for every family: exactly the one its family's spec shows."""
+    for spec in ("additive:x:-1.0..1.0:21", "affine:x:k=0.5..1.5:5,b=U(-0.5,0.5)", "step:x:0,-0.5..0.5:3@50",
+                 "additive:x+y:=0.3,-1..1:2", "gaussian:x:0.1..0.3:3"):
+        points = parse_grid(spec)
+        assert [d for _, d in points] == parse_sweep(spec)
+        assert all(repr(v).removesuffix(".0") in d.spec for v, d in points)
+    assert [v for v, _ in parse_grid("additive:x:-1.0..1.0:21")][:3] == [-1.0, -0.9, -0.8]
+
+
+def test_a_grids_point_count_is_replaced_in_place() -> None:
+    assert with_grid_points("additive:x:-1.0..1.0:21", 3) == "additive:x:-1.0..1.0:3"
+    assert with_grid_points("affine:x:k=1,b=-1e-1..2.5E0:9", 4) == "affine:x:k=1,b=-1e-1..2.5E0:4"
+    assert with_grid_points("step:x:0,-0.5..0.5:11@50", 2) == "step:x:0,-0.5..0.5:2@50"
+    assert with_grid_points("additive:x:-1..1", 3) == "additive:x:-1..1"  # malformed: parse_grid names it
 
 
 @pytest.mark.parametrize(

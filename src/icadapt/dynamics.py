@@ -63,7 +63,9 @@ __all__ = [
     "Sinusoid",
     "Step",
     "parse_dynamics",
+    "parse_grid",
     "parse_sweep",
+    "with_grid_points",
 ]
 
 TABLE_LENGTH = 1024
@@ -791,7 +793,13 @@ MAX_GRID_POINTS = 1001
 
 
 def parse_sweep(spec: str) -> list[Dynamics]:
-    """The families of a sweep: one number of a spec written as a grid ``lo..hi:n`` (lo < hi, n >= 2).
+    """The families of a sweep: one number of a spec written as a grid ``lo..hi:n`` (lo < hi, n >= 2)."""
+    return [family for _, family in parse_grid(spec)]
+
+
+def parse_grid(spec: str) -> list[tuple[float, Dynamics]]:
+    """The points of a sweep grid, each its grid value and the family it gives: one number of a spec written
+    as ``lo..hi:n`` (lo < hi, n >= 2).
 
     ``additive:x:-1.0..1.0:13`` gives 13 fixed-eps families ``additive:x:=-1`` ... ``additive:x:=1``;
     for several dims the bare grid sets every dim (``additive:x+y:-1..1:3`` gives ``=-1,-1`` ...).
@@ -824,6 +832,13 @@ def parse_sweep(spec: str) -> list[Dynamics]:
         head, tail = text[: match.start()], text[match.end() :]
         templates = [head + _fmt(v) + tail for v in _grid_values(low, high, n)]
     try:
-        return [parse_dynamics(item) for item in templates]
+        return [(v, parse_dynamics(item)) for v, item in zip(_grid_values(low, high, n), templates, strict=True)]
     except ValueError as err:
         raise fail(str(err)) from None
+
+
+def with_grid_points(spec: str, n: int) -> str:
+    """``spec`` with its grid's point count set to ``n`` (a recipe profile's ``grid_points``); a spec without
+    a well-formed grid comes back as it is, for `parse_grid` to name what is wrong with it."""
+    match = _GRID.search(spec)
+    return spec if match is None else spec[: match.start("n")] + str(n) + spec[match.end("n") :]

@@ -35,6 +35,7 @@ from typing import Any
 
 from icadapt.claims import ClaimBinding, PaperNumber
 from icadapt.data.collect import CollectConfig
+from icadapt.dynamics import with_grid_points
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
 from icadapt.evaluate import ADAPTERS, EXPERT, PolicySpec
@@ -53,8 +54,6 @@ SECTIONS = ("collect", "train", "eval", "task")
 _TOP_KEYS = ("description", *SECTIONS, "policies", "baselines", "sweeps", "paper", "claims", "profiles")
 # Entry and sweep names become directory names.
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-# The point count of a sweep grid "lo..hi:n" (icadapt.dynamics.parse_sweep), which eval.grid_points replaces.
-_GRID_POINTS = re.compile(r"(\.\.[-+0-9.eE]+):(\d+)")
 # Fields icadapt reproduce sets itself, with where their value comes from.
 _SET_BY_REPRODUCE: dict[type, dict[str, str]] = {
     CollectConfig: {"task": "--task", "out": f"DIR/{DEMOS_FILE}", "overwrite": "a finished file is reused",
@@ -208,7 +207,7 @@ class Recipe:
         for sweep in self.sweeps:
             grid = sweep.grid
             if grid is not None and settings.grid_points is not None:
-                grid = _GRID_POINTS.sub(rf"\g<1>:{settings.grid_points}", grid, count=1)
+                grid = with_grid_points(grid, settings.grid_points)
             for entry in sweep.policies:
                 spec = _build(f"{where} sweep {sweep.name!r}", SweepSpec, task=task_obj,
                               policy=self._policy_spec(entry, runs, data), grid=grid, schedules=sweep.schedules,

@@ -29,7 +29,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import re
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -40,7 +39,7 @@ import numpy as np
 
 from icadapt import __version__
 from icadapt.config import MAX_EPISODES, EvalConfig
-from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_sweep
+from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_grid
 from icadapt.device import resolve_device
 from icadapt.envs import Task, make_task
 from icadapt.errors import ExistsError, InputError, StateError
@@ -62,7 +61,6 @@ VIDEO_DIR = "videos"
 _CSV_HEADER = (
     "cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "errors", "wall_time",
 )
-_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 
 
 @dataclass(frozen=True)
@@ -74,29 +72,9 @@ class Cell:
     dynamics: Dynamics
 
 
-def _grid_numbers(families: Sequence[Dynamics]) -> list[float]:
-    """The number that varies along a sweep grid, read from each family's spec.
-
-    The specs of one grid differ only where the grid was written (a bare additive
-    grid sets every dim alike), so the first number that differs between them is
-    the grid value.
-    """
-    numbers = [[float(m) for m in _NUMBER.findall(d.spec)] for d in families]
-    width = len(numbers[0])
-    if any(len(n) != width for n in numbers):
-        raise InputError(f"sweep families {[d.spec for d in families]} do not share one shape")
-    for i in range(width):
-        column = [n[i] for n in numbers]
-        if len(set(column)) > 1:
-            return column
-    raise InputError(f"sweep families {[d.spec for d in families]} do not vary")
-
-
 def grid_cells(spec: str) -> tuple[Cell, ...]:
-    """The cells of a grid sweep such as ``additive:x:-1.0..1.0:21`` (see `icadapt.dynamics.parse_sweep`)."""
-    families = parse_sweep(spec)
-    values = _grid_numbers(families)
-    return tuple(Cell(d.spec, v, d) for d, v in zip(families, values))
+    """The cells of a grid sweep such as ``additive:x:-1.0..1.0:21`` (see `icadapt.dynamics.parse_grid`)."""
+    return tuple(Cell(d.spec, v, d) for v, d in parse_grid(spec))
 
 
 def schedule_cells(specs: Sequence[str]) -> tuple[Cell, ...]:
