@@ -143,13 +143,10 @@ class ExplicitEstimator(_NominalWrapper):
     ``sum_i w_i (â_i - k c_i - b)^2 + prior * ((k - 1)^2 + b^2)`` where c_i is its own command,
     â_i the executed action the inverse-dynamics model reads from the state changes after it,
     and ``w_i = forgetting ** age``. Steps where â_i lies at the action bound are left out:
-    there the simulator clipped the execution, which no affine map explains. Leaving out large
-    read-outs truncates the regression on its response, which biases k low (0.7-0.8 on x where
-    DART demonstrations are replayed at k = 1); selecting instead on the execution the estimate
-    predicts, ``|k c_i + b| < bound``, removes that bias offline but feeds the estimate's errors
-    back into which steps it sees: in closed loop on Meta-World, after a step change of b, it read
-    k = -1.2 (and b off by up to 3.8 with a stronger prior on k) where this rule stays within 0.1
-    of b, at the same success rates on fixed dynamics.
+    there the simulator clipped the execution, which no affine map explains. This biases k low;
+    selecting instead on the execution the estimate predicts, ``|k c_i + b| < bound``, would feed
+    the estimate's errors back into which steps it sees, which is worse in closed loop
+    (docs/design-notes.md#explicit-selection).
     """
 
     def __init__(self, nominal: Policy, model: InverseDynamics, motion_dims: Sequence[int],

@@ -31,8 +31,7 @@ class PolicyConfig:
     token (the paper's §5.2 ablations). ``sampler="ddpm"`` runs all
     ``num_train_timesteps`` steps; ``num_inference_steps`` and ``ddim_eta`` apply to DDIM only.
     ``ddim_eta=1`` adds the DDPM posterior noise on DDIM's coarse grid; ``0`` is deterministic DDIM,
-    which cannot undo an early misstep: on a model overfit to 20 windows it left one chunk in
-    twenty off by up to 2 (actions in [-1, 1]) where eta 1 stayed within 0.15.
+    which cannot undo an early misstep (docs/design-notes.md#ddim-eta).
     ``action_scale`` s: the policy works in units of s x the env's action units
     (see ``icadapt.data.windows`` for the exact semantics).
 
@@ -46,9 +45,8 @@ class PolicyConfig:
     the denoiser never sees a raw past command it could copy.
     ``transition_steps`` m: each transition token also sees the next m - 1 state changes after the one
     its command produced, o[t-k+1] - o[t-k], ..., o[t-k+m] - o[t-k+m-1] (masked where not yet
-    observed). A position-controlled arm follows its target with a lag: on Meta-World a command's
-    motion shows mostly one step later, and a linear read-out of the executed x action from one
-    state change explains 42% of its variance, from two consecutive changes 70%.
+    observed): a position-controlled arm follows its target with a lag, so a command's motion
+    shows mostly one step later (docs/design-notes.md#transition-steps).
     ``transition_dims`` are the state entries a transition token shows (empty: all of them); the
     robot's own (``Task.proprio_dims``) are where a command's effect lies, while an object's change
     (a slip, a drop, a push) is evidence of contact, not of the dynamics, and in closed loop takes
@@ -176,11 +174,11 @@ class PolicyConfig:
         return cls(**data)
 
 
-# paper: the DP-T shape of the paper's image experiments (ANCHORS.md), a history of 2 obs + 1 action.
+# paper: the shape of Diffusion Policy's transformer (DP-T) in the paper's image experiments, a history
+# of 2 obs + 1 action.
 # cpu: small enough to train in minutes on two cores. Its one self-attention layer over the context
 # lets tokens compare an observation change with the action that caused it before the chunk reads
-# them; on the toy task of tests/test_policy.py it cut the history model's error from about 0.15 to 0.06
-# after 1000 steps, where DP-T's per-token MLP (cond_layers=0) learns the comparison much more slowly.
+# them, which DP-T's per-token MLP (cond_layers=0) learns much more slowly (docs/design-notes.md#cpu-preset).
 PRESETS: dict[str, PolicyConfig] = {
     "paper": PolicyConfig(
         history=1, horizon=16, n_act=8, width=256, layers=8, heads=4, dropout=0.3, obs_encoder="resnet18"

@@ -244,9 +244,9 @@ class DiffusionPolicy(nn.Module):
         """Fit how the estimator's read-out is turned into the estimate used at run time, on windows ``batch``.
 
         Trained by squared error, the estimator predicts the posterior mean of theta, which is pulled
-        toward the middle of the training range, most at its edges (slope about 0.88 on Meta-World
-        pick-place); certainty-equivalent compensation then leaves a residual bias that pick-place
-        does not tolerate. Per dimension, the read-out is regressed on the truth and the fit inverted,
+        toward the middle of the training range, most at its edges; certainty-equivalent compensation
+        then leaves a residual bias that pick-place does not tolerate
+        (docs/design-notes.md#estimator-calibration). Per dimension, the read-out is regressed on the truth and the fit inverted,
         so that E[estimate | theta] = theta on these windows, and the estimate is bounded at
         ``extrapolation`` times the largest coefficient seen in training (zero on a dimension
         training never perturbed), so that a transition unlike any in training (a dropped object, a
