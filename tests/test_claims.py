@@ -173,15 +173,21 @@ def test_paper_numbers_are_measured_where_the_recipe_says():
 def test_claim_and_number_tables_are_checked_key_by_key():
     with pytest.raises(ValueError, match="unknown claim 'history'; known claims"):
         ClaimBinding.parse("history", {}, "fig4.toml [claims.history]")
-    with pytest.raises(ValueError, match=r"\[claims.randomization-needed\]: expected exactly the keys .* missing \['abs_eps'\]"):
+    with pytest.raises(ValueError, match=r"\[claims.randomization-needed\]: missing \['abs_eps'\]; expected the keys"):
         ClaimBinding.parse("randomization-needed", {"sweep": "s", "policy": "a", "worse": ["b"]},
                            "[claims.randomization-needed]")
     with pytest.raises(ValueError, match=r"abs_eps: expected \[lo, hi\]"):
         ClaimBinding.parse("randomization-needed", {"sweep": "s", "policy": "a", "worse": ["b"], "abs_eps": [0.2]}, "c")
     with pytest.raises(ValueError, match="metric must be one of"):
         PaperNumber.parse({"what": "w", "sweep": "s", "policy": "p", "metric": "mean", "value": 0.4, "quote": "q"}, "p")
-    with pytest.raises(ValueError, match="unknown keys \\['policyy'\\]"):
+    with pytest.raises(ValueError, match="unknown PaperNumber field 'policyy'"):
         PaperNumber.parse({"policyy": "p"}, "p")
+    number = {"what": "w", "sweep": "s", "policy": "p", "metric": "red", "value": 0.4, "quote": "q"}
+    with pytest.raises(ValueError, match=r"p.value: expected float, got str '0.4'"):
+        PaperNumber.parse({**number, "value": "0.4"}, "p")
+    with pytest.raises(ValueError, match=r"p: missing \['quote'\]; expected the keys"):
+        PaperNumber.parse({k: v for k, v in number.items() if k != "quote"}, "p")
+    assert PaperNumber.parse(number, "p").value == 0.4
 
 
 @pytest.mark.parametrize(("low", "high", "outcome"), [

@@ -25,15 +25,14 @@ target on RED (``RED >= 55%``) is met only when the interval's lower bound reach
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import typing
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from icadapt.dynamics import parse_dynamics
 from icadapt.errors import InputError
+from icadapt.fields import build, read_fields, typed
 from icadapt.metrics import SuccessRate, red_from_counts
 
 MIN_EFFECT = 0.10
@@ -341,43 +340,6 @@ CLAIMS: dict[str, Claim] = {
 }
 
 
-def _value(value: Any, hint: Any, where: str) -> Any:
-    """A claim parameter from its TOML value, checked against the field's type."""
-    if dataclasses.is_dataclass(hint):
-        return parse_params(hint, value, where)
-    if hint is str:
-        if isinstance(value, str) and value:
-            return value
-        raise InputError(f"{where}: expected a non-empty string, got {value!r}")
-    if hint == tuple[str, ...]:
-        if isinstance(value, list) and all(isinstance(v, str) and v for v in value):
-            return tuple(value)
-        raise InputError(f"{where}: expected a list of names, got {value!r}")
-    if hint == tuple[float, float]:
-        if (isinstance(value, list) and len(value) == 2
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-            return (float(value[0]), float(value[1]))
-        raise InputError(f"{where}: expected [lo, hi] (two numbers), got {value!r}")
-    raise TypeError(f"{where}: claim parameters of type {hint} are not supported")
-
-
-def parse_params(cls: type, data: Any, where: str) -> Any:
-    """``cls`` (a parameter dataclass) from a TOML table; ValueError naming ``where`` and the key otherwise."""
-    if not isinstance(data, Mapping):
-        raise InputError(f"{where}: expected a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown, missing = sorted(set(data) - set(names)), [n for n in names if n not in data]
-    if unknown or missing:
-        raise InputError(f"{where}: expected exactly the keys {names}"
-                         + (f"; unknown {unknown}" if unknown else "") + (f"; missing {missing}" if missing else ""))
-    values = {n: _value(data[n], hints[n], f"{where}.{n}") for n in names}
-    try:
-        return cls(**values)
-    except ValueError as err:
-        raise InputError(f"{where}: {err}") from None
-
-
 @dataclass(frozen=True)
 class ClaimBinding:
     """A claim of `CLAIMS` bound to a recipe's sweeps and policies."""
@@ -389,7 +351,7 @@ class ClaimBinding:
     def parse(cls, claim_id: str, data: Any, where: str) -> ClaimBinding:
         if claim_id not in CLAIMS:
             raise InputError(f"{where}: unknown claim {claim_id!r}; known claims: {sorted(CLAIMS)}")
-        return cls(claim_id, parse_params(CLAIMS[claim_id].params, data, where))
+        return cls(claim_id, typed(data, CLAIMS[claim_id].params, where))
 
     @property
     def claim(self) -> Claim:
@@ -433,18 +395,7 @@ class PaperNumber:
 
     @classmethod
     def parse(cls, data: Any, where: str) -> PaperNumber:
-        if not isinstance(data, Mapping):
-            raise InputError(f"{where}: expected a table, got {data!r}")
-        known = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise InputError(f"{where}: unknown keys {unknown}; expected {known}")
-        try:
-            return cls(**data)
-        except TypeError as err:  # a required key is missing
-            raise InputError(f"{where}: {err}; expected the keys {known[:-1]} (and cell for metric 'cell')") from None
-        except ValueError as err:
-            raise InputError(f"{where}: {err}") from None
+        return build(cls, read_fields(cls, data, where, complete=True), where)
 
     def _needs(self, result: Evaluated, label: str, value: float | None) -> bool:
         """Whether the cell ``label`` (grid value ``value``) is one this number is measured on."""

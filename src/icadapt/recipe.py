@@ -24,8 +24,6 @@ from __future__ import annotations
 import dataclasses
 import re
 import tomllib
-import types
-import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib.resources import files
@@ -39,6 +37,7 @@ from icadapt.dynamics import with_grid_points
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
 from icadapt.evaluate import ADAPTERS, EXPERT, PolicySpec
+from icadapt.fields import read_fields, typed
 from icadapt.policy.config import PRESETS, PolicyConfig
 from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
@@ -306,42 +305,9 @@ def _keys(table: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> Non
         raise RecipeError(f"{where}: unknown keys {unknown}; expected some of {list(allowed)}")
 
 
-def _typed(value: Any, annotation: Any, where: str) -> Any:
-    """``value`` checked against a config field's type (TOML gives int, float, bool, str)."""
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
-        options = [a for a in typing.get_args(annotation) if a is not type(None)]
-        annotation = options[0] if len(options) == 1 else annotation
-    if annotation is bool:
-        ok = isinstance(value, bool)
-    elif annotation is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif annotation is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    elif annotation in (str, Path):
-        ok = isinstance(value, str)
-    else:
-        raise RecipeError(f"{where}: a field of type {annotation} cannot be set from a recipe")
-    if not ok:
-        name = getattr(annotation, "__name__", str(annotation))
-        raise RecipeError(f"{where}: expected {name}, got {type(value).__name__} {value!r}")
-    return value
-
-
 def _fields(cls: type, table: Any, where: str) -> dict[str, Any]:
     """A table of ``cls`` field overrides, each checked to be a field of ``cls`` of the right type."""
-    table = _table(table, where)
-    reserved = _SET_BY_REPRODUCE.get(cls, {})
-    hints = typing.get_type_hints(cls)
-    known = [f.name for f in dataclasses.fields(cls) if f.name not in reserved]
-    checked = {}
-    for key, value in table.items():
-        if key in reserved:
-            raise RecipeError(f"{where}: {key!r} is set by icadapt reproduce ({reserved[key]}), not by a recipe")
-        if key not in hints:
-            raise RecipeError(f"{where}: unknown {cls.__name__} field {key!r}; known fields: {known}")
-        checked[key] = _typed(value, hints[key], f"{where}.{key}")
-    return checked
+    return read_fields(cls, table, where, RecipeError, _SET_BY_REPRODUCE.get(cls, {}))
 
 
 def _model_fields(table: Any, where: str) -> dict[str, Any]:
@@ -399,7 +365,7 @@ def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineE
     adapter = _string(data.get("adapter", "none"), f"{where}.adapter")
     if adapter not in ADAPTERS:
         raise RecipeError(f"{where}.adapter: expected one of {list(ADAPTERS)}, got {adapter!r}")
-    forgetting = _typed(data.get("forgetting", 1.0), float, f"{where}.forgetting")
+    forgetting = typed(data.get("forgetting", 1.0), float, f"{where}.forgetting", RecipeError)
     return BaselineEntry(name, source, adapter, float(forgetting))
 
 

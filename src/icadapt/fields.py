@@ -1,0 +1,92 @@
+"""Dataclass fields from parsed TOML: the one type check that recipes and the claims they bind share.
+
+`typed` checks one value as ``tomllib`` gives it (bool, int, float, str, arrays, tables) against a
+field's annotation; `read_fields` checks a table against a dataclass's fields, naming the file's key
+(``where``) in every error. The command line needs neither: argparse converts each flag by its
+field's type (`icadapt.cli`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from icadapt.errors import InputError
+
+
+def _without_none(annotation: Any) -> Any:
+    """``int | None`` -> ``int``; other annotations unchanged."""
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return options[0] if len(options) == 1 else annotation
+    return annotation
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def typed(value: Any, annotation: Any, where: str, error: type[InputError] = InputError) -> Any:
+    """``value`` checked against ``annotation`` (an int is a float too; a list is a tuple); a dataclass
+    annotation reads the value as a table with exactly its fields."""
+    annotation = _without_none(annotation)
+    if dataclasses.is_dataclass(annotation):
+        return build(annotation, read_fields(annotation, value, where, error, complete=True), where, error)
+    if annotation == tuple[str, ...]:
+        if isinstance(value, list) and all(isinstance(v, str) and v for v in value):
+            return tuple(value)
+        raise error(f"{where}: expected a list of names, got {value!r}")
+    if annotation == tuple[float, float]:
+        if isinstance(value, list) and len(value) == 2 and all(_is_number(v) for v in value):
+            return (float(value[0]), float(value[1]))
+        raise error(f"{where}: expected [lo, hi] (two numbers), got {value!r}")
+    if annotation is bool:
+        ok = isinstance(value, bool)
+    elif annotation is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif annotation is float:
+        ok = _is_number(value)
+        value = float(value) if ok else value
+    elif annotation in (str, Path):
+        ok = isinstance(value, str)
+    else:
+        raise error(f"{where}: a field of type {annotation} cannot be set from a file")
+    if not ok:
+        name = getattr(annotation, "__name__", str(annotation))
+        raise error(f"{where}: expected {name}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def read_fields(cls: type, table: Any, where: str, error: type[InputError] = InputError,
+                reserved: Mapping[str, str] = {}, complete: bool = False) -> dict[str, Any]:
+    """A table of ``cls`` field values, each checked to be a field of ``cls`` of the right type; a key in
+    ``reserved`` is refused with where its value comes from instead. ``complete``: every field without a
+    default must be there (a table that is a whole ``cls``, not overrides of one)."""
+    if not isinstance(table, Mapping):
+        raise error(f"{where}: expected a table, got {type(table).__name__} {table!r}")
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in dataclasses.fields(cls) if f.name not in reserved]
+    checked = {}
+    for key, value in table.items():
+        if key in reserved:
+            raise error(f"{where}: {key!r} is set by icadapt reproduce ({reserved[key]}), not by a recipe")
+        if key not in known:
+            raise error(f"{where}: unknown {cls.__name__} field {key!r}; known fields: {known}")
+        checked[key] = typed(value, hints[key], f"{where}.{key}", error)
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if complete and (missing := [n for n in required if n not in checked]):
+        raise error(f"{where}: missing {missing}; expected the keys {known}")
+    return checked
+
+
+def build(cls: type, table: Mapping[str, Any], where: str, error: type[InputError] = InputError) -> Any:
+    """``cls(**table)``, its own validation's errors (a ValueError or TypeError) prefixed with ``where``."""
+    try:
+        return cls(**table)
+    except (ValueError, TypeError) as err:
+        raise error(f"{where}: {err}") from None
