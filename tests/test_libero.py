@@ -1,5 +1,8 @@
 """LIBERO tasks, the scripted expert and the demo importer, on the real simulator (libero_90 #60)."""
 
+import subprocess
+import sys
+
 import h5py
 import numpy as np
 import pytest
@@ -231,3 +234,13 @@ def test_import_replays_official_demos_without_noops(state_env, tmp_path):
         import_libero(src, tmp_path / "other.hdf5", TASK, obs_mode="state", progress=False)
     with pytest.raises(FileExistsError, match="imported.hdf5 exists"):
         import_libero(src, out, TASK, progress=False)
+
+
+def test_loading_libero_prints_no_robosuite_macro_advice():
+    """robosuite's "No private macro file found!" (three lines on every import) is not for icadapt's users;
+    its defaults stay in force."""
+    code = ("from icadapt.envs.libero import _libero_modules; _libero_modules(); import robosuite.macros as m; "
+            "print(m.SIMULATION_TIMESTEP)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert "macro" not in done.stderr and "macro" not in done.stdout
+    assert float(done.stdout.strip().splitlines()[-1]) == 0.002

@@ -22,6 +22,8 @@ import contextlib
 import io
 import json
 import os
+import sys
+import types
 import weakref
 from dataclasses import dataclass
 from importlib.util import find_spec
@@ -86,9 +88,21 @@ def configure_libero() -> Path | None:
     return config_dir
 
 
+def _without_macro_advice() -> None:
+    """robosuite's import warns, in three lines, that it has no private macro file, which only someone
+    tuning robosuite itself can act on. Where there is none, an empty module stands in for it (robosuite's
+    defaults stay in force); a user's own macros_private.py is left to take effect."""
+    spec = find_spec("robosuite")  # finds the package without importing it
+    if spec is None or not spec.submodule_search_locations:
+        return
+    if not any((Path(p) / "macros_private.py").exists() for p in spec.submodule_search_locations):
+        sys.modules.setdefault("robosuite.macros_private", types.ModuleType("robosuite.macros_private"))
+
+
 def _libero_modules():
     if configure_libero() is None:
         raise ImportError("LIBERO is not installed; install the extra: pip install 'icadapt[libero]'")
+    _without_macro_advice()
     from libero.libero import benchmark
     from libero.libero.envs.env_wrapper import ControlEnv, OffScreenRenderEnv
 
