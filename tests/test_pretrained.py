@@ -162,6 +162,7 @@ def test_bad_pretrained_directories_are_refused_naming_the_file_or_key(run, tmp_
 def test_every_headline_policy_is_published():
     """The demo's pair and the policies fig3's claims rest on, each with its recorded actions."""
     assert PUBLISHED == [("demo/pretrained", "in-context"), ("demo/pretrained", "reactive"),
+                         ("fig3-libero-60-epyc/pretrained", "A-icadapt"),
                          ("fig3-pick-place/pretrained", "A"), ("fig3-pick-place/pretrained", "A-icadapt")]
 
 
