@@ -224,6 +224,21 @@ def test_an_evaluation_may_override_how_a_run_replans_and_says_so(run):
         PolicySpec("expert", n_act_warmup=2)
 
 
+def test_an_evaluation_may_sample_a_run_with_fewer_denoising_steps(run):
+    from icadapt.evaluate import PolicySpec
+
+    trained = load_policy(run).config.num_inference_steps
+    spec = PolicySpec(str(run), num_inference_steps=trained // 2)
+    assert spec.build(task=None).config.num_inference_steps == trained // 2
+    assert spec.label == f"run (num_inference_steps {trained // 2})" and PolicySpec.from_dict(spec.to_dict()) == spec
+    # A spec that does not set it describes itself as before it existed, so that older sweeps resume.
+    assert "num_inference_steps" not in PolicySpec(str(run)).to_dict()
+    with pytest.raises(ValueError, match="num_inference_steps applies to a run"):
+        PolicySpec("expert", num_inference_steps=5)
+    with pytest.raises(ValueError, match="num_inference_steps must be an int in"):
+        PolicySpec(str(run), num_inference_steps=10_000).build(task=None)
+
+
 def test_truncated_weights_are_refused_naming_the_file(run):
     path = latest_checkpoint(run) / "model.safetensors"
     path.write_bytes(path.read_bytes()[:-100])

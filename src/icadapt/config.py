@@ -202,6 +202,8 @@ class EvalConfig:
                                                            "(default: as the run was trained)"})
     n_act_warmup: int | None = field(default=None, metadata={"help": "actions per chunk while the history is short "
                                                                       "(default: as the run was trained)"})
+    num_inference_steps: int | None = field(default=None, metadata={
+        "help": "DDIM steps per chunk (default: as the run was trained, 10); fewer sample faster"})
     forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
                                                              "(0, 1]; below 1 tracks dynamics that drift"})
     sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})

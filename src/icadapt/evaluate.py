@@ -75,8 +75,9 @@ class PolicySpec:
     ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
     online least-squares estimate read through an inverse-dynamics model fitted
     on ``data`` (by default the run's training demonstrations) and weighs a step
-    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act`` and
-    ``n_act_warmup`` override the run's (`PolicyConfig`); None keeps what it was trained with.
+    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
+    ``n_act_warmup`` and ``num_inference_steps`` (DDIM's steps per chunk) override the run's
+    (`PolicyConfig`); None keeps what it was trained with.
     Where the policy runs is not part of the spec (the executor says, `build`'s ``device``): a
     sweep's description holds the spec, and a sweep resumed on another device resumes.
     """
@@ -88,6 +89,7 @@ class PolicySpec:
     data: str = ""
     n_act: int | None = None
     n_act_warmup: int | None = None
+    num_inference_steps: int | None = None
     forgetting: float = 1.0
 
     def __post_init__(self) -> None:
@@ -102,6 +104,9 @@ class PolicySpec:
                              f"for {self.source!r}")
         if self.n_act is not None and (self.is_expert or self.n_act < 1):
             raise InputError(f"policy n_act applies to a run and must be >= 1, got {self.n_act} for {self.source!r}")
+        if self.num_inference_steps is not None and (self.is_expert or self.num_inference_steps < 1):
+            raise InputError(f"policy num_inference_steps applies to a run and must be >= 1, got "
+                             f"{self.num_inference_steps} for {self.source!r}")
         if self.adapter not in ADAPTERS:
             raise InputError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
         if self.adapter == "explicit" and self.is_expert and not self.data:
@@ -130,7 +135,9 @@ class PolicySpec:
     @property
     def inference(self) -> dict[str, int]:
         """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
-        return {k: v for k, v in (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup)) if v is not None}
+        overrides = (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup),
+                     ("num_inference_steps", self.num_inference_steps))
+        return {k: v for k, v in overrides if v is not None}
 
     @property
     def label(self) -> str:
@@ -174,16 +181,20 @@ class PolicySpec:
                                  forgetting=self.forgetting)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
+        spec = {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
                 "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup,
                 "forgetting": self.forgetting}
+        # Only where set: the sweeps written before it existed describe themselves as they did, and resume.
+        if self.num_inference_steps is not None:
+            spec["num_inference_steps"] = self.num_inference_steps
+        return spec
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
                    adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
                    n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
-                   forgetting=float(data.get("forgetting", 1.0)))
+                   num_inference_steps=data.get("num_inference_steps"), forgetting=float(data.get("forgetting", 1.0)))
 
 
 @dataclass(frozen=True)

@@ -208,7 +208,8 @@ def _results_section(sweep: _Sweep, config: dict[str, Any], card_dir: Path) -> l
     d = sweep.description
     spec = d["policy"]
     policy = config["policy"]
-    differs = [(k, spec[k]) for k in ("n_act", "n_act_warmup") if spec.get(k) not in (None, policy.get(k))]
+    differs = [(k, spec[k]) for k in ("n_act", "n_act_warmup", "num_inference_steps")
+               if spec.get(k) not in (None, policy.get(k))]
     # Named relative to the card, as a reader of the repository or hub that holds both finds it.
     source = os.path.relpath(Path(os.path.abspath(sweep.path)), card_dir)
     lines = [f"### `{Path(source).as_posix()}`", "",
