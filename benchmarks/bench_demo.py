@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from icadapt.fileio import atomic_path
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 # The last commit before the demo trained and swept side by side and swept in lanes.
@@ -87,9 +89,8 @@ def main() -> None:
               "profile": profile, "baseline": git("rev-parse", args.baseline), "commit": git("rev-parse", "HEAD"),
               "dirty": bool(git("status", "--porcelain")), "sides": sides, "speedup": ratio}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    tmp.replace(args.out)
+    with atomic_path(args.out) as tmp:  # not write_json_atomic: sorted keys would reorder the grid
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 

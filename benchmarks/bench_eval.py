@@ -34,6 +34,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
 from icadapt.evaluate import PolicySpec, episode_jobs, rollout  # noqa: E402
+from icadapt.fileio import atomic_path  # noqa: E402
 from icadapt.lanes import rollout_lanes  # noqa: E402
 from icadapt.sweep import grid_cells  # noqa: E402
 
@@ -141,9 +142,8 @@ def main() -> None:
     machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
                "load_average": load}
     report = {"machine": machine, "grid": GRID, "settings": SETTINGS, "results": rows, "comparisons": comparisons}
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    tmp.replace(args.out)
+    with atomic_path(args.out) as tmp:  # not write_json_atomic: sorted keys would reorder the grid
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.out}")
 
 
