@@ -109,6 +109,16 @@ def read_run_config(run_dir: Path) -> dict[str, Any]:
     return data
 
 
+def run_of(path: str | Path) -> tuple[Path, Path | None]:
+    """``path`` as a run directory and the checkpoint it names: a run itself (None: its newest checkpoint),
+    or one of its checkpoints, ``RUN/checkpoints/step_<N>`` (a learning curve evaluates several)."""
+    path = Path(path)
+    run = path.parent.parent
+    if _STEP_NAME.fullmatch(path.name) and path.parent.name == CHECKPOINTS and (run / CONFIG_FILE).is_file():
+        return run, path
+    return path, None
+
+
 def latest_checkpoint(run_dir: Path) -> Path | None:
     """The newest complete checkpoint directory, or None when the run has none yet."""
     pointer = Path(run_dir) / CHECKPOINTS / LATEST
@@ -127,8 +137,9 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 def save_checkpoint(run_dir: Path, step: int, policy: DiffusionPolicy, ema: dict[str, torch.Tensor] | None,
                     optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
-                    keep: int = 2) -> Path:
-    """Write ``checkpoints/step_<step>`` atomically, point ``latest`` at it, keep the newest ``keep``."""
+                    keep: int = 2, keep_every: int = 0) -> Path:
+    """Write ``checkpoints/step_<step>`` atomically, point ``latest`` at it, keep the newest ``keep`` and,
+    where ``keep_every`` is set, every step that is a multiple of it."""
     root = Path(run_dir) / CHECKPOINTS
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:08d}"
@@ -155,7 +166,8 @@ def save_checkpoint(run_dir: Path, step: int, policy: DiffusionPolicy, ema: dict
         raise
     fileio.write_text_atomic(root / LATEST, final.name)
     for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
-        shutil.rmtree(old)
+        if not (keep_every and _STEP_NAME.fullmatch(old.name) and int(old.name[5:]) % keep_every == 0):
+            shutil.rmtree(old)
     return final
 
 
@@ -256,15 +268,15 @@ def build_policy(run: dict[str, Any], normalizer: Normalizer, *, source: str) ->
 
 def load_policy(run_dir: str | Path, use_ema: bool = True, device: str | torch.device = "cpu",
                 **inference: Any) -> DiffusionPolicy:
-    """The run's newest checkpoint as a policy in eval mode.
+    """The run's newest checkpoint, or the checkpoint ``run_dir`` names (`run_of`), as a policy in eval mode.
 
     ``use_ema`` takes the EMA weights when the run kept an EMA (``ema=False`` runs have only
     the raw weights, which are then used). ``inference`` may override the inference-only settings
     ``sampler``, ``num_inference_steps``, ``ddim_eta`` and ``n_act``.
     """
-    run_dir = Path(run_dir)
+    run_dir, ckpt = run_of(run_dir)
     run = read_run_config(run_dir)
-    ckpt = latest_checkpoint(run_dir)
+    ckpt = ckpt or latest_checkpoint(run_dir)
     if ckpt is None:
         raise CheckpointError(f"{run_dir / CHECKPOINTS}: no checkpoint yet")
     verify_checkpoint(ckpt)

@@ -337,6 +337,12 @@ CLAIMS: dict[str, Claim] = {
         "\"when the action magnitudes were either significantly smaller (0.1x) or larger (5x) than the "
         "perturbation range, the policies failed to learn almost entirely\" (§5.4, Fig. 6)",
         Beats, _judge_beats),
+    # The same claim under fig6's other reading, where the scaled commands reach the simulator as they are.
+    "action-scale-mismatch-undivided": Claim(
+        "A mismatched action scale breaks learning, when the scaled commands reach the simulator undivided.",
+        "\"when the action magnitudes were either significantly smaller (0.1x) or larger (5x) than the "
+        "perturbation range, the policies failed to learn almost entirely\" (§5.4, Fig. 6)",
+        Beats, _judge_beats),
 }
 
 

@@ -141,6 +141,8 @@ class TrainConfig:
                              "pinned memory on CUDA; 0 = in the loop): the same batches either way; "
                              "worth it for pixels on a GPU")
     checkpoint_every: int = _help(1000, "save a checkpoint every this many steps (and at the end)")
+    keep_every: int = _help(0, "also keep every checkpoint whose step is a multiple of this, for a learning curve "
+                            "(eval --policy RUN/checkpoints/step_N); 0 keeps only the newest two")
     log_every: int = _help(50, "write a log.jsonl line every this many steps")
     resume: bool = _help(False, "continue the run in out from its last checkpoint")
     tensorboard: bool = _help(False, "also log to TensorBoard (needs the tensorboard package)")
@@ -168,6 +170,7 @@ class TrainConfig:
         need(self.normalizer_windows >= 1, "normalizer_windows", ">= 1")
         need(self.num_workers >= 0, "num_workers", ">= 0 (0 draws the batches in the training loop)")
         need(self.checkpoint_every >= 1, "checkpoint_every", ">= 1")
+        need(self.keep_every >= 0, "keep_every", ">= 0 (0 keeps only the newest two checkpoints)")
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
         need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
@@ -204,6 +207,9 @@ class EvalConfig:
                                                                       "(default: as the run was trained)"})
     num_inference_steps: int | None = field(default=None, metadata={
         "help": "DDIM steps per chunk (default: as the run was trained, 10); fewer sample faster"})
+    command_units: str | None = field(default=None, metadata={
+        "help": "what the env receives from a run trained with --action-scale s: env (its commands divided by s) or "
+                "model (undivided, s x the env's units); default: as the run was trained, env"})
     forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
                                                              "(0, 1]; below 1 tracks dynamics that drift"})
     sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})
@@ -299,6 +305,9 @@ class ReproduceConfig:
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
     fresh: bool = field(default=False, metadata={"help": "delete the output directory (only ever a reproduce "
                                                  "directory) and start over"})
+    only: tuple[str, ...] = field(default=(), metadata={
+        "help": "run only these entries' sweeps and the trainings they evaluate (default: every policy and baseline), "
+                "e.g. to extend a reproduction with a baseline added to its recipe"})
     device: str = field(default=AUTO, metadata={"help": "where the sweeps' policies run: " + DEVICE_HELP.partition(": ")[2]
                                                         + " (not part of the reproduction: it resumes on another "
                                                         "device; training runs where accelerate puts it)"})
@@ -313,7 +322,7 @@ class ReproduceConfig:
     @property
     def command(self) -> str:
         return shlex.join(["icadapt", "reproduce", self.recipe, "--task", self.task, "--profile", self.profile,
-                           "--out", str(self.out)])
+                           "--out", str(self.out)] + (["--only", *self.only] if self.only else []))
 
 
 @dataclass(frozen=True)

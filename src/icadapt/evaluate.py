@@ -49,6 +49,7 @@ from icadapt.envs import DynamicsAware, EpisodeSeeded, Policy, Task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError, StateError
 from icadapt.fileio import atomic_path
+from icadapt.policy.config import COMMAND_UNITS
 
 if TYPE_CHECKING:
     from icadapt.policy import PolicyConfig
@@ -76,7 +77,8 @@ class PolicySpec:
     online least-squares estimate read through an inverse-dynamics model fitted
     on ``data`` (by default the run's training demonstrations) and weighs a step
     ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
-    ``n_act_warmup`` and ``num_inference_steps`` (DDIM's steps per chunk) override the run's
+    ``n_act_warmup``, ``num_inference_steps`` (DDIM's steps per chunk) and ``command_units`` (``model``
+    sends a run with ``action_scale`` s its commands undivided, s x the env's units) override the run's
     (`PolicyConfig`); None keeps what it was trained with.
     Where the policy runs is not part of the spec (the executor says, `build`'s ``device``): a
     sweep's description holds the spec, and a sweep resumed on another device resumes.
@@ -91,6 +93,7 @@ class PolicySpec:
     n_act_warmup: int | None = None
     num_inference_steps: int | None = None
     forgetting: float = 1.0
+    command_units: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
@@ -107,6 +110,12 @@ class PolicySpec:
         if self.num_inference_steps is not None and (self.is_expert or self.num_inference_steps < 1):
             raise InputError(f"policy num_inference_steps applies to a run and must be >= 1, got "
                              f"{self.num_inference_steps} for {self.source!r}")
+        if self.command_units is not None and (self.is_expert or self.command_units not in COMMAND_UNITS):
+            raise InputError(f"policy command_units applies to a run and must be one of {COMMAND_UNITS}, got "
+                             f"{self.command_units!r} for {self.source!r}")
+        if self.command_units == "model" and self.adapter != "none":
+            raise InputError(f"policy command_units 'model' cannot be combined with adapter {self.adapter!r}: an "
+                             "adapter turns env-unit actions into env-unit commands")
         if self.adapter not in ADAPTERS:
             raise InputError(f"policy adapter must be one of {ADAPTERS}, got {self.adapter!r}")
         if self.adapter == "explicit" and self.is_expert and not self.data:
@@ -133,10 +142,10 @@ class PolicySpec:
         return self.source.startswith(OBJECT)
 
     @property
-    def inference(self) -> dict[str, int]:
+    def inference(self) -> dict[str, int | str]:
         """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
         overrides = (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup),
-                     ("num_inference_steps", self.num_inference_steps))
+                     ("num_inference_steps", self.num_inference_steps), ("command_units", self.command_units))
         return {k: v for k, v in overrides if v is not None}
 
     @property
@@ -145,7 +154,10 @@ class PolicySpec:
         if self.is_expert:
             base = EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
         else:
-            base = Path(self.source).name
+            from icadapt.checkpoint import run_of
+
+            run, checkpoint = run_of(self.source)
+            base = run.name if checkpoint is None else f"{run.name} at step {int(checkpoint.name[5:])}"
             if self.inference:
                 base += f" ({', '.join(f'{k} {v}' for k, v in self.inference.items())})"
         if self.adapter == "none":
@@ -185,8 +197,9 @@ class PolicySpec:
                 "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup,
                 "forgetting": self.forgetting}
         # Only where set: the sweeps written before it existed describe themselves as they did, and resume.
-        if self.num_inference_steps is not None:
-            spec["num_inference_steps"] = self.num_inference_steps
+        for key in ("num_inference_steps", "command_units"):
+            if getattr(self, key) is not None:
+                spec[key] = getattr(self, key)
         return spec
 
     @classmethod
@@ -194,7 +207,8 @@ class PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
                    adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
                    n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
-                   num_inference_steps=data.get("num_inference_steps"), forgetting=float(data.get("forgetting", 1.0)))
+                   num_inference_steps=data.get("num_inference_steps"), forgetting=float(data.get("forgetting", 1.0)),
+                   command_units=data.get("command_units"))
 
 
 @dataclass(frozen=True)

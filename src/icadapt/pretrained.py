@@ -459,7 +459,8 @@ def recorded_actions(policy: DiffusionPolicy, states: np.ndarray, seed: int) -> 
 
 
 def load_source(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
-    """The policy at ``source``: a training run directory (`load_policy`), a pretrained directory or a hub id."""
+    """The policy at ``source``: a training run directory or one of its checkpoints (`load_policy`), a pretrained
+    directory or a hub id."""
     from icadapt.checkpoint import load_policy
 
     path = resolve(source)
@@ -471,7 +472,7 @@ def load_source(source: str | Path, device: str | torch.device = "cpu", **infere
 def source_config(source: str | Path) -> dict[str, Any]:
     """What `icadapt.checkpoint.read_run_config` gives of a run (``train``, ``policy``, ``shapes``, provenance),
     for a run directory, a pretrained directory or a hub id."""
-    from icadapt.checkpoint import read_run_config
+    from icadapt.checkpoint import read_run_config, run_of
 
     path = resolve(source)
-    return read_config(path) if is_pretrained(path) else read_run_config(path)
+    return read_config(path) if is_pretrained(path) else read_run_config(run_of(path)[0])

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import re
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib.resources import files
 from importlib.resources.abc import Traversable
@@ -38,7 +38,7 @@ from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
 from icadapt.evaluate import ADAPTERS, EXPERT, PolicySpec
 from icadapt.fields import read_fields, typed
-from icadapt.policy.config import PRESETS, PolicyConfig
+from icadapt.policy.config import COMMAND_UNITS, PRESETS, PolicyConfig
 from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
 
@@ -103,6 +103,7 @@ class BaselineEntry:
     source: str  # "expert" or the name of one of the recipe's policies
     adapter: str = "none"
     forgetting: float = 1.0  # the explicit estimator's, per step
+    command_units: str | None = None  # "model": the source's commands reach the env undivided by its action scale
 
 
 @dataclass(frozen=True)
@@ -175,6 +176,15 @@ class Recipe:
         """Every evaluable name: the trained policies, then the baselines."""
         return tuple(p.name for p in self.policies) + tuple(b.name for b in self.baselines)
 
+    def runs_of(self, entries: Sequence[str]) -> tuple[str, ...]:
+        """The trained policies that ``entries`` evaluate: a policy itself, a baseline its source."""
+        unknown = [e for e in entries if e not in self.entries]
+        if unknown:
+            raise RecipeError(f"{self.source}: no policy or baseline {unknown}; it has {list(self.entries)}")
+        sources = {b.name: b.source for b in self.baselines}
+        wanted = {sources.get(e, e) for e in entries}
+        return tuple(p.name for p in self.policies if p.name in wanted)
+
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, name: str, source: str) -> Recipe:
         return _parse(data, name, source)
@@ -222,7 +232,7 @@ class Recipe:
         # The explicit estimator fits its inverse-dynamics model on the recipe's demonstrations, whatever it wraps.
         data = str(demos) if baseline.adapter == "explicit" else ""
         return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
-                      data=data, forgetting=baseline.forgetting)
+                      data=data, forgetting=baseline.forgetting, command_units=baseline.command_units)
 
 
 def _check_model_kept(where: str, model: Mapping[str, Any], resolved: PolicyConfig) -> None:
@@ -356,7 +366,7 @@ def _policy(data: dict[str, Any], where: str, earlier: Mapping[str, PolicyEntry]
 
 
 def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineEntry:
-    _keys(data, ("name", "source", "adapter", "forgetting"), where)
+    _keys(data, ("name", "source", "adapter", "forgetting", "command_units"), where)
     name = _name(data.get("name"), f"{where}.name")
     where = f"{where} ({name!r})"
     source = _string(data.get("source"), f"{where}.source")
@@ -366,7 +376,11 @@ def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineE
     if adapter not in ADAPTERS:
         raise RecipeError(f"{where}.adapter: expected one of {list(ADAPTERS)}, got {adapter!r}")
     forgetting = typed(data.get("forgetting", 1.0), float, f"{where}.forgetting", RecipeError)
-    return BaselineEntry(name, source, adapter, float(forgetting))
+    units = data.get("command_units")
+    if units is not None and (source == EXPERT or units not in COMMAND_UNITS):
+        raise RecipeError(f"{where}.command_units: expected one of {list(COMMAND_UNITS)} for one of the recipe's "
+                          f"policies, got {units!r} for {source!r}")
+    return BaselineEntry(name, source, adapter, float(forgetting), units)
 
 
 def _sweep(data: dict[str, Any], where: str, entries: tuple[str, ...]) -> SweepEntry:

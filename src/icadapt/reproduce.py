@@ -211,30 +211,37 @@ def run_reproduce(cfg: ReproduceConfig) -> Path:
     recipe = load_recipe(cfg.recipe)
     out = Path(cfg.out)
     plan = recipe.plan(cfg.task, cfg.profile, out)  # validates everything before anything runs
+    runs = recipe.runs_of(cfg.only) if cfg.only else None
     with DirectoryLock(out, "reproduction"):
-        return _run_stages(cfg, recipe, out, plan)
+        return _run_stages(cfg, recipe, out, plan, runs)
 
 
-def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan) -> Path:
+def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan, runs: tuple[str, ...] | None) -> Path:
+    """The stages, all of them or (``runs``, from ``--only``) those the chosen entries need; the manifest
+    records the whole plan either way, so that a later full run extends it."""
     identity = _identity(recipe, cfg)
     have = _prepare(out, recipe, identity, cfg.fresh)
     if have is not None and (moved := _relocate(out, have)):
         _say(f"{out} was written elsewhere: {moved} run and sweep files now point at it")
     manifest = _Manifest.open(out, identity, have, plan, cfg)
-    _say(f"{recipe.name} on {cfg.task}, profile {cfg.profile}: {len(plan.trains)} policies to train, "
-         f"{len(plan.evals)} sweeps to run, into {out}")
+    trains, evals = plan.trains, plan.evals
+    if runs is not None:
+        trains = tuple(j for j in plan.trains if j.name in runs)
+        evals = tuple(j for j in plan.evals if j.entry in cfg.only)
+    _say(f"{recipe.name} on {cfg.task}, profile {cfg.profile}: {len(trains)} policies to train, "
+         f"{len(evals)} sweeps to run, into {out}")
 
     with manifest.stage("collect"):
         if plan.collect.out.exists():
             _say(f"collect: reusing {plan.collect.out}")
         else:
             _say(f"collect: {collect(replace(plan.collect, progress=cfg.progress))}")
-    for job in plan.trains:
+    for job in trains:
         with manifest.stage(f"train/{job.name}"):
             _say(f"train {job.name}: {train_or_reuse(replace(job.config, progress=cfg.progress), job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
     executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots, device=str(resolve_device(cfg.device)),
                              lanes=cfg.lanes)
-    for job in plan.evals:
+    for job in evals:
         with manifest.stage(f"eval/{job.sweep}/{job.entry}"):
             result = run_sweep(job.spec, job.out, executor=executor, progress=cfg.progress, print_results=False)
             ran = len(result.cells) - result.skipped

@@ -429,7 +429,8 @@ def print_table(cells: Sequence[CellResult], title: str = "") -> None:
 def training_delta(policy: PolicySpec) -> float | None:
     """The half-width delta of a run's training dynamics ``additive:<dims>:U(-delta,delta)``, if it has one,
     in the env's units, where sweeps perturb: a run with ``action_scale`` s met eps in its own units, s x the
-    env's, so its range in the env's is U(-delta / s, delta / s)."""
+    env's, so its range in the env's is U(-delta / s, delta / s), unless its commands reach the env undivided
+    (``command_units`` ``model``), which makes its units the env's."""
     if policy.is_expert or policy.is_object:
         return None
     from icadapt.pretrained import source_config
@@ -440,7 +441,8 @@ def training_delta(policy: PolicySpec) -> float | None:
         return None
     dynamics = parse_dynamics(spec)
     if isinstance(dynamics, Additive) and dynamics.low == -dynamics.high:
-        return dynamics.high / float(config["policy"].get("action_scale", 1.0))
+        units = policy.command_units or config["policy"].get("command_units", "env")
+        return dynamics.high / (float(config["policy"].get("action_scale", 1.0)) if units == "env" else 1.0)
     return None
 
 
@@ -585,7 +587,7 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
     policy = PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data, n_act=cfg.n_act,
                         n_act_warmup=cfg.n_act_warmup, num_inference_steps=cfg.num_inference_steps,
-                        forgetting=cfg.forgetting)
+                        forgetting=cfg.forgetting, command_units=cfg.command_units)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
     device = str(resolve_device(cfg.device))

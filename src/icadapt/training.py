@@ -58,8 +58,8 @@ from icadapt.provenance import environment, kernel_differences
 # Fields that may differ when a run is resumed: how long and how verbosely it goes on, where its
 # directory now lies (a run copied or moved elsewhere resumes there), and how its batches are read
 # (the batches are the same whoever draws them).
-RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "log_every", "tensorboard", "progress", "out",
-                     "num_workers")
+RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "keep_every", "log_every", "tensorboard", "progress",
+                     "out", "num_workers")
 # TrainConfig fields that only set how the trained policy acts (they resolve to PolicyConfig's INFERENCE_FIELDS):
 # a run is reused, or resumed, under new values, and a reused run's config.json is updated to them.
 INFERENCE_TRAIN_FIELDS = ("n_act", "n_act_warmup")
@@ -252,12 +252,16 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
 def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> str:
     """Write ``cfg``'s inference settings into a finished run's config.json; says what changed ("" if nothing)."""
     train, policy = cfg.to_dict(), policy_cfg.to_dict()
+    # A setting newer than the run is left out while it keeps its default, which is what the run did.
+    default = PolicyConfig()
+    changed = {k: policy[k] for k in INFERENCE_FIELDS
+               if saved["policy"].get(k, getattr(default, k)) != policy[k] or k in saved["policy"]}
     updated = {**saved, "train": {**saved["train"], **{k: train[k] for k in INFERENCE_TRAIN_FIELDS}},
-               "policy": {**saved["policy"], **{k: policy[k] for k in INFERENCE_FIELDS}}}
+               "policy": {**saved["policy"], **changed}}
     if updated != saved:
         write_json_atomic(run / CONFIG_FILE, updated)
-    return ", ".join(f"{k} {saved['policy'].get(k)} -> {policy[k]}" for k in INFERENCE_FIELDS
-                     if saved["policy"].get(k) != policy[k])
+    return ", ".join(f"{k} {saved['policy'].get(k, getattr(default, k))} -> {policy[k]}" for k in INFERENCE_FIELDS
+                     if saved["policy"].get(k, getattr(default, k)) != policy[k])
 
 
 def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> dict[str, Any]:
@@ -457,7 +461,8 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
         if main:
             if windows is not None:
                 calibrate(unwrapped, ema, windows)
-            save_checkpoint(run_dir, step, unwrapped, ema.state if ema else None, optimizer, schedule)
+            save_checkpoint(run_dir, step, unwrapped, ema.state if ema else None, optimizer, schedule,
+                            keep_every=cfg.keep_every)
 
     # Step i's batch and noise from a generator seeded by (seed, process, i), drawn here or by loader workers.
     device = accelerator.device

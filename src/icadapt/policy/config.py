@@ -13,8 +13,9 @@ SAMPLERS = ("ddim", "ddpm")
 HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
 COMPENSATIONS = ("learned", "inverse")
 ESTIMATORS = ("deepsets", "least-squares")
+COMMAND_UNITS = ("env", "model")
 # Settings that change only how a trained policy samples and acts, never its weights.
-INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup")
+INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup", "command_units")
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,10 @@ class PolicyConfig:
     ``ddim_eta=1`` adds the DDPM posterior noise on DDIM's coarse grid; ``0`` is deterministic DDIM,
     which cannot undo an early misstep (docs/design-notes.md#ddim-eta).
     ``action_scale`` s: the policy works in units of s x the env's action units
-    (see ``icadapt.data.windows`` for the exact semantics).
+    (see ``icadapt.data.windows`` for the exact semantics). ``command_units`` says what the env
+    receives: ``env`` divides each command by s back into the env's units; ``model`` sends it as
+    the model made it, s x the demonstrated motion (the paper's §5.4 does not say which it ran, and
+    the two readings disagree: docs/results/fig6-pick-place/).
 
     ``history_encoding`` says how the past reaches the denoiser (docs/self-delusion.md):
     ``actions`` is the paper's recipe, one token per past commanded action;
@@ -92,6 +96,7 @@ class PolicyConfig:
     transition_steps: int = 1
     transition_dims: tuple[int, ...] = ()
     estimator: str = "deepsets"
+    command_units: str = "env"
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -122,6 +127,7 @@ class PolicyConfig:
         need(self.sampler in SAMPLERS, "sampler", f"one of {SAMPLERS}")
         need(0.0 <= self.ddim_eta <= 1.0, "ddim_eta", "in [0, 1]")
         need(self.action_scale > 0.0, "action_scale", "> 0")
+        need(self.command_units in COMMAND_UNITS, "command_units", f"one of {COMMAND_UNITS}")
         need(self.history_encoding in HISTORY_ENCODINGS, "history_encoding", f"one of {HISTORY_ENCODINGS}")
         need(self.theta_loss_weight >= 0.0, "theta_loss_weight", ">= 0")
         need(0.0 <= self.history_dropout < 1.0, "history_dropout", "in [0, 1)")

@@ -377,7 +377,8 @@ class DiffusionPolicy(nn.Module):
                       generator: torch.Generator | None = None) -> np.ndarray:
         """One env step for N envs: ``{"state": (N, D), ["pixels": (N, H, W, 3)]} -> (N, A)`` commanded actions.
 
-        Env units (the model-space action divided by ``action_scale``). A new chunk is sampled,
+        Env units (the model-space action divided by ``action_scale``), or the model-space action itself
+        where ``command_units`` is ``model``. A new chunk is sampled,
         batched, only for the slots whose queue of ``n_act`` actions has run out, with noise from
         ``generator`` if given, else from each slot's episode generator (``seed_episode``), else from
         torch's global one.
@@ -402,4 +403,6 @@ class DiffusionPolicy(nn.Module):
         buf.queue_pos += 1
         buf.queue_left -= 1
         buf.push_action(action)
-        return (action / cfg.action_scale).cpu().numpy().astype(np.float32)
+        if cfg.command_units == "env":
+            action = action / cfg.action_scale
+        return action.cpu().numpy().astype(np.float32)
