@@ -160,6 +160,22 @@ def test_select_action_keeps_its_own_commands_and_predicts_only_empty_queues(mon
     assert policy.select_action({"state": np.zeros((5, 4), np.float32)}).shape == (5, 2)
 
 
+def test_command_units_model_sends_the_scaled_commands_undivided_and_keeps_the_same_history():
+    rng = np.random.default_rng(0)
+    obs = [{"state": rng.normal(size=(2, 4)).astype(np.float32)} for _ in range(3)]
+    runs = {}
+    for units in ("env", "model"):
+        policy, _ = tiny_policy(TINY.replace(action_scale=5.0))
+        policy.set_inference(command_units=units)
+        gen = torch.Generator().manual_seed(0)
+        runs[units] = [policy.select_action(o, gen) for o in obs]
+    # The same seeded chunks: the model's commands are 5x the env-unit ones, step for step.
+    for env, model in zip(runs["env"], runs["model"]):
+        np.testing.assert_allclose(model, 5.0 * env, rtol=1e-5)
+    with pytest.raises(ValueError, match="command_units"):
+        TINY.replace(command_units="metres")
+
+
 @pytest.mark.parametrize("config, starts, left_after_reset", [
     (TINY.replace(history=4, horizon=8, n_act=4, n_act_warmup=1), [0, 1, 2, 3, 4, 8], 0),
     (TINY.replace(history=4, horizon=8, n_act=4, n_act_warmup=3), [0, 3, 6, 10], 2),

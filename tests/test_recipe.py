@@ -172,6 +172,23 @@ def test_a_baseline_forgetting_reaches_the_explicit_estimator_and_nothing_else(t
         oracle.plan(TASKS[0], "smoke", tmp_path / "out")
 
 
+def test_a_baseline_may_send_its_sources_commands_undivided_and_names_the_runs_it_needs(tmp_path):
+    undivided = VALID.replace('adapter = "oracle"', 'adapter = "oracle"\n[[baselines]]\nname = "A-undivided"\n'
+                              'source = "A"\ncommand_units = "model"').replace('["A", "oracle"]',
+                                                                             '["A", "oracle", "A-undivided"]')
+    recipe = load_recipe(write(tmp_path, undivided))
+    plan = recipe.plan(TASKS[0], "smoke", tmp_path / "out")
+    assert [j.spec.policy.command_units for j in plan.evals] == [None, None, "model"]
+    assert recipe.runs_of(["A-undivided"]) == ("A",) and recipe.runs_of(["oracle", "A"]) == ("A", "nominal")
+    with pytest.raises(RecipeError, match=r"no policy or baseline \['B'\]"):
+        recipe.runs_of(["B"])
+    for bad, message in (('command_units = "metres"', "command_units: expected one of"),
+                         ('command_units = "model"\nadapter = "oracle"', "cannot be combined with adapter")):
+        text = undivided.replace('command_units = "model"', bad)
+        with pytest.raises(RecipeError, match=message):
+            load_recipe(write(tmp_path, text)).plan(TASKS[0], "smoke", tmp_path / "out")
+
+
 def test_values_are_checked_when_the_recipe_is_resolved(tmp_path):
     recipe = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\ntrain_dynamics = "additive:q:U(0,1)"')))
     with pytest.raises(RecipeError, match=r"\(profile 'smoke'\) policy 'A': dynamics spec 'additive:q:U\(0,1\)'"):

@@ -161,6 +161,20 @@ def test_a_recipe_edit_that_changes_no_config_or_adds_a_policy_resumes_a_copied_
     assert "eval additive/A2: 3 cells run" in log and log.count("3 cells run") == 1
 
 
+def test_only_runs_the_chosen_entries_and_the_trainings_they_evaluate(runs, tmp_path, capsys):
+    out = tmp_path / "only"
+    capsys.readouterr()
+    run_reproduce(smoke("fig6", out, only=("s5-undivided", "expert")))
+    log = capsys.readouterr().out
+    assert "1 policies to train, 2 sweeps to run" in log and "train s5: trained" in log
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["s5"]
+    assert sorted(p.name for p in (out / "sweeps/additive").iterdir() if p.is_dir()) == ["expert", "s5-undivided"]
+    manifest = json.loads((out / "reproduce.json").read_text())
+    assert "--only s5-undivided expert" in manifest["command"] and len(manifest["resolved"]["train"]) == 6
+    with pytest.raises(ValueError, match=r"no policy or baseline \['s7'\]"):
+        run_reproduce(smoke("fig6", out, only=("s7",)))
+
+
 def test_a_directory_of_another_reproduction_or_none_is_refused(runs, tmp_path):
     out = runs["fig3"][0]
     with pytest.raises(ValueError, match=r"describes another reproduction \(recipe 'fig3' there, 'fig4' now\)"):

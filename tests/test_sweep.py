@@ -224,3 +224,5 @@ def test_the_training_range_is_in_env_units_for_a_run_with_scaled_actions(tmp_pa
         write_run_config(run, {"train_dynamics": "additive:x:U(-0.5,0.5)"}, PolicyConfig(action_scale=scale),
                          {"action_dim": 4, "state_dim": 21, "image_shape": None})
         assert training_delta(PolicySpec(str(run))) == pytest.approx(delta)
+        # Commands sent undivided make the policy's units the env's: the range is the training dynamics' own.
+        assert training_delta(PolicySpec(str(run), command_units="model")) == pytest.approx(0.5)

@@ -239,6 +239,35 @@ def test_an_evaluation_may_sample_a_run_with_fewer_denoising_steps(run):
         PolicySpec(str(run), num_inference_steps=10_000).build(task=None)
 
 
+def test_an_evaluation_may_send_a_scaled_runs_commands_undivided_and_says_so(run):
+    from icadapt.evaluate import PolicySpec
+
+    spec = PolicySpec(str(run), command_units="model")
+    assert spec.build(task=None).config.command_units == "model"
+    assert spec.label == "run (command_units model)" and PolicySpec.from_dict(spec.to_dict()) == spec
+    assert "command_units" not in PolicySpec(str(run)).to_dict()
+    with pytest.raises(ValueError, match="command_units applies to a run"):
+        PolicySpec("expert", command_units="model")
+    with pytest.raises(ValueError, match="cannot be combined with adapter 'oracle'"):
+        PolicySpec(str(run), command_units="model", adapter="oracle")
+
+
+def test_keep_every_keeps_a_learning_curves_checkpoints_and_eval_reads_any_of_them(data, tmp_path):
+    from icadapt.evaluate import PolicySpec
+    from icadapt.pretrained import source_config
+
+    run = train(config(data, tmp_path / "run", steps=8, checkpoint_every=2, keep_every=4))
+    kept = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert kept == ["latest", "step_00000004", "step_00000006", "step_00000008"]  # the newest two, and every 4th
+    early = run / "checkpoints" / "step_00000004"
+    spec = PolicySpec(str(early))
+    assert spec.label == "run at step 4" and source_config(early)["train"] == source_config(run)["train"]
+    weights = {name: load_policy(p).state_dict() for name, p in (("early", early), ("last", run))}
+    assert any(not torch.equal(weights["early"][k], weights["last"][k]) for k in weights["last"])
+    assert all(torch.equal(x, y) for x, y in zip(spec.build(task=None).state_dict().values(),
+                                                 weights["early"].values(), strict=True))
+
+
 def test_truncated_weights_are_refused_naming_the_file(run):
     path = latest_checkpoint(run) / "model.safetensors"
     path.write_bytes(path.read_bytes()[:-100])
