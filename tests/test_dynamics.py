@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -260,6 +261,58 @@ def test_a_family_without_constant_fails_when_built() -> None:
 
     with pytest.raises(TypeError, match="Forgetful must declare `constant: ClassVar"):
         Forgetful(dims=(0,))
+
+
+def test_a_new_family_is_one_registered_class_and_parses_specs_and_grids_like_the_shipped_ones() -> None:
+    from icadapt import dynamics
+
+    @dynamics.register_dynamics
+    @dataclass(frozen=True)
+    class Gain(Dynamics):
+        """``gain:<dims>:k``: executed = k * commanded (a toy for this test)."""
+
+        family: ClassVar[str] = "gain"
+        example: ClassVar[str] = "gain:x:0.5"
+        constant: ClassVar[bool] = True
+        params_per_dim: ClassVar[int] = 1
+        k: float
+
+        @classmethod
+        def parse(cls, dims, params, fail):
+            (k,) = dynamics._numbers(params, ("k",), fail)
+            if k <= 0:
+                raise fail(f"k = {k} (expected k > 0)")
+            return cls(dims, k)
+
+        @property
+        def spec(self) -> str:
+            return f"gain:{dynamics._fmt_dims(self.dims)}:{dynamics._fmt(self.k)}"
+
+        def _draw(self, rng, shape):
+            return np.full(shape + (len(self.dims),), self.k)
+
+        def _eval(self, theta, t, xp):
+            return theta, xp.zeros_like(theta)
+
+    try:
+        assert "gain" in dynamics.families()
+        dyn = parse_dynamics("gain:x+z:0.5")
+        assert dyn == Gain((0, 2), 0.5) and parse_dynamics(dyn.spec) == dyn
+        theta = dyn.sample(np.random.default_rng(0))
+        executed = dyn.apply(np.ones(4), theta, 0)
+        np.testing.assert_allclose(executed, [0.5, 1.0, 0.5, 1.0])
+        np.testing.assert_allclose(dyn.command_for(executed, theta, 0), np.ones(4))
+        assert [v for v, _ in parse_grid("gain:x:0.5..1.5:3")] == [0.5, 1.0, 1.5]
+        with pytest.raises(ValueError, match=r"dynamics spec 'gain:x:-1': k = -1.0 \(expected k > 0\)"):
+            parse_dynamics("gain:x:-1")
+        with pytest.raises(ValueError, match=r"expected 'gain:<dims>:<parameters>', e.g. 'gain:x:0.5'"):
+            parse_dynamics("gain:x")
+        with pytest.raises(TypeError, match="'gain' is already Gain"):
+            dynamics.register_dynamics(type("Other", (Gain,), {}))
+    finally:
+        dynamics._REGISTRY.pop("gain")
+    with pytest.raises(ValueError, match="unknown family 'gain'"):
+        parse_dynamics("gain:x:0.5")
 
 
 def test_powerlaw_matches_the_formula() -> None:

@@ -31,7 +31,9 @@ Specs (dims are x, y, z, rx, ry, rz for 0..5, or integer indices, joined by ``+`
     step:x:0,0.3@50                        eps_t = before for t < t0, after from t0 on
 
 The time-varying families are additive (``k = 1, b = -eps_t``). A sweep writes one number of a
-spec as a grid ``lo..hi:n`` (``additive:x:-1.0..1.0:13``); see ``parse_sweep``.
+spec as a grid ``lo..hi:n`` (``additive:x:-1.0..1.0:13``); see ``parse_sweep``. Each family
+class parses its own parameters and writes its own spec, and `register_dynamics` makes its name
+known to `parse_dynamics` (docs/architecture.md, "Adding a dynamics family").
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ import sys
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -50,7 +52,6 @@ from icadapt.errors import InputError
 
 __all__ = [
     "DIM_NAMES",
-    "FAMILIES",
     "TABLE_LENGTH",
     "Additive",
     "AdditiveFixed",
@@ -62,7 +63,9 @@ __all__ = [
     "RandomWalk",
     "Sinusoid",
     "Step",
+    "families",
     "parse_dynamics",
+    "register_dynamics",
     "parse_grid",
     "parse_sweep",
     "with_grid_points",
@@ -72,17 +75,8 @@ TABLE_LENGTH = 1024
 """Steps pre-drawn into theta by the random per-step families; longer than any task's step limit."""
 
 DIM_NAMES = ("x", "y", "z", "rx", "ry", "rz")
-FAMILIES = ("none", "additive", "affine", "gaussian", "powerlaw", "sinusoid", "randomwalk", "step")
-_EXAMPLES = {
-    "additive": "additive:x:U(-0.5,0.5)",
-    "affine": "affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)",
-    "gaussian": "gaussian:x:0.3",
-    "powerlaw": "powerlaw:x:-0.2,0.25",
-    "sinusoid": "sinusoid:x:0.3,50",
-    "randomwalk": "randomwalk:x:0.05,0.5",
-    "step": "step:x:0,0.3@50",
-}
 
+Fail = Callable[[str], ValueError]  # makes the error for a problem found in a spec, naming the spec
 Array = Any  # np.ndarray or torch.Tensor; torch stays optional, so no static type for it here
 
 
@@ -167,6 +161,11 @@ class Dynamics(ABC):
 
     dims: tuple[int, ...]
 
+    # A registered family's spec starts with ``family``, then, where it takes them, its dims and parameters,
+    # which ``example`` shows in error messages.
+    family: ClassVar[str] = ""
+    takes_parameters: ClassVar[bool] = True
+    example: ClassVar[str] = ""
     # Each family declares what theta holds: P = shared_params + params_per_dim * len(dims).
     constant: ClassVar[bool]  # True when theta fixes k and b for the whole episode
     shared_params: ClassVar[int] = 0
@@ -181,6 +180,12 @@ class Dynamics(ABC):
 
     def __str__(self) -> str:
         return self.spec
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        """The family ``<family>:<dims>:<params>`` names; ``fail(problem)`` makes the error to raise. A
+        registered family defines it, and `spec` is its inverse."""
+        raise NotImplementedError(f"dynamics family {cls.__name__} does not parse specs")
 
     @property
     @abstractmethod
@@ -334,14 +339,36 @@ class Dynamics(ABC):
         return out
 
 
+_REGISTRY: dict[str, type[Dynamics]] = {}
+D = TypeVar("D", bound=type[Dynamics])
+
+
+def register_dynamics(cls: D) -> D:
+    """Class decorator: specs starting with ``cls.family`` parse with ``cls.parse`` (`parse_dynamics`)."""
+    if not re.fullmatch(r"[a-z][a-z0-9_]*", cls.family or ""):
+        raise TypeError(f"dynamics family {cls.__name__} needs a lower-case `family: ClassVar[str]` name")
+    if _REGISTRY.get(cls.family, cls) is not cls:
+        raise TypeError(f"dynamics family {cls.family!r} is already {_REGISTRY[cls.family].__name__}")
+    _REGISTRY[cls.family] = cls
+    return cls
+
+
+def families() -> tuple[str, ...]:
+    """The names a dynamics spec may start with, in registration order."""
+    return tuple(_REGISTRY)
+
+
 def _full(shape: tuple[int, ...], values: list[float]) -> np.ndarray:
     return np.broadcast_to(np.asarray(values, dtype=np.float64), shape + (len(values),)).copy()
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class NoDynamics(Dynamics):
     """The identity, spec ``none``: no randomization. theta is empty (P = 0)."""
 
+    family: ClassVar[str] = "none"
+    takes_parameters: ClassVar[bool] = False
     constant: ClassVar[bool] = True
 
     dims: tuple[int, ...] = ()
@@ -350,6 +377,10 @@ class NoDynamics(Dynamics):
         if tuple(self.dims):
             raise InputError(f"'none' acts on no dims, got dims {self.dims}")
         object.__setattr__(self, "dims", ())
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        return cls()
 
     @property
     def spec(self) -> str:
@@ -362,6 +393,7 @@ class NoDynamics(Dynamics):
         return theta + 1, theta  # theta is (..., 0): empty coefficients of the right type
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class Additive(Dynamics):
     """``additive:<dims>:U(low,high)``, the paper's: executed = commanded - eps, eps ~ U[low, high] per dim.
@@ -369,6 +401,8 @@ class Additive(Dynamics):
     theta = eps, one value per dim (P = len(dims)), constant for the episode.
     """
 
+    family: ClassVar[str] = "additive"
+    example: ClassVar[str] = "additive:x:U(-0.5,0.5)"
     constant: ClassVar[bool] = True
     params_per_dim: ClassVar[int] = 1
 
@@ -382,6 +416,19 @@ class Additive(Dynamics):
             raise InputError(f"U({_fmt(low)},{_fmt(high)}) needs lo < hi (write '=v' for a fixed eps)")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        if params.startswith("="):
+            values = params[1:].split(",")
+            if len(values) != len(dims):
+                raise fail(
+                    f"expected {len(dims)} values after '=' (one per dim in {_fmt_dims(dims)!r}), got {params[1:]!r}"
+                )
+            return AdditiveFixed(dims, tuple(_number(v, "eps", fail) for v in values))
+        if _UNIFORM.fullmatch(params) is None:
+            raise fail(f"expected 'U(lo,hi)' or '=v' (one value per dim) for additive, got {params!r}")
+        return cls(dims, *_range(params, "eps", fail))
 
     @property
     def spec(self) -> str:
@@ -426,6 +473,7 @@ class AdditiveFixed(Dynamics):
         return xp.ones_like(theta), -theta
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class Affine(Dynamics):
     """``affine:<dims>:k=<K>,b=<B>``, the paper's two-variable case: executed = k * commanded + b.
@@ -435,6 +483,8 @@ class Affine(Dynamics):
     never flips a direction. theta = (k_1..k_D, b_1..b_D), P = 2 * len(dims).
     """
 
+    family: ClassVar[str] = "affine"
+    example: ClassVar[str] = "affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)"
     constant: ClassVar[bool] = True
     params_per_dim: ClassVar[int] = 2
 
@@ -457,6 +507,13 @@ class Affine(Dynamics):
                 f"k = {_fmt_range(self.k_low, self.k_high)} admits k <= 0 (expected k > 0 throughout, "
                 "so that command_for = (executed - b) / k exists and keeps the direction)"
             )
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        match = _AFFINE.fullmatch(params)
+        if match is None:
+            raise fail(f"expected 'k=<number or U(lo,hi)>,b=<number or U(lo,hi)>', got {params!r}")
+        return cls(dims, *_range(match[1], "k", fail), *_range(match[2], "b", fail))
 
     @property
     def spec(self) -> str:
@@ -489,12 +546,16 @@ class _PerStepTable(Dynamics):
         return xp.ones_like(eps), -eps
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class Gaussian(_PerStepTable):
     """``gaussian:<dims>:sigma``, the paper's: executed = commanded - eps_t, eps_t ~ N(0, sigma^2).
 
     eps_t is independent per step and per dim; theta is its table (`_PerStepTable`).
     """
+
+    family: ClassVar[str] = "gaussian"
+    example: ClassVar[str] = "gaussian:x:0.3"
 
     sigma: float
 
@@ -505,6 +566,10 @@ class Gaussian(_PerStepTable):
             raise InputError(f"sigma = {_fmt(sigma)} (expected sigma > 0; use 'none' for no noise)")
         object.__setattr__(self, "sigma", sigma)
 
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        return cls(dims, *_numbers(params, ("sigma",), fail))
+
     @property
     def spec(self) -> str:
         return f"gaussian:{_fmt_dims(self.dims)}:{_fmt(self.sigma)}"
@@ -513,6 +578,7 @@ class Gaussian(_PerStepTable):
         return rng.normal(0.0, self.sigma, shape + (self.param_dim,))
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class PowerLaw(Dynamics):
     """``powerlaw:<dims>:c,p``, the paper's drift: executed = commanded - eps_t, eps_t = c * (t + 1)^(-p).
@@ -521,6 +587,8 @@ class PowerLaw(Dynamics):
     theta = (c, p), P = 2.
     """
 
+    family: ClassVar[str] = "powerlaw"
+    example: ClassVar[str] = "powerlaw:x:-0.2,0.25"
     constant: ClassVar[bool] = False
     shared_params: ClassVar[int] = 2
 
@@ -531,6 +599,10 @@ class PowerLaw(Dynamics):
         super().__post_init__()
         object.__setattr__(self, "c", _finite("c", self.c))
         object.__setattr__(self, "p", _finite("p", self.p))
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        return cls(dims, *_numbers(params, ("c", "p"), fail))
 
     @property
     def spec(self) -> str:
@@ -544,6 +616,7 @@ class PowerLaw(Dynamics):
         return xp.ones_like(eps), -eps
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class Sinusoid(Dynamics):
     """``sinusoid:<dims>:A,period[,phase]``: executed = commanded - A sin(2 pi t / period + phase).
@@ -552,6 +625,8 @@ class Sinusoid(Dynamics):
     theta = (A, period, phase_1..phase_D), P = 2 + len(dims).
     """
 
+    family: ClassVar[str] = "sinusoid"
+    example: ClassVar[str] = "sinusoid:x:0.3,50"
     constant: ClassVar[bool] = False
     shared_params: ClassVar[int] = 2
     params_per_dim: ClassVar[int] = 1
@@ -569,6 +644,13 @@ class Sinusoid(Dynamics):
         object.__setattr__(self, "period", period)
         if self.phase is not None:
             object.__setattr__(self, "phase", _finite("phase", self.phase))
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        if params.count(",") not in (1, 2):
+            raise fail(f"expected 'A,period' or 'A,period,phase' for sinusoid, got {params!r}")
+        names = ("A", "period", "phase") if params.count(",") == 2 else ("A", "period")
+        return cls(dims, *_numbers(params, names, fail))
 
     @property
     def spec(self) -> str:
@@ -589,6 +671,7 @@ class Sinusoid(Dynamics):
         return xp.ones_like(eps), -eps
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class RandomWalk(_PerStepTable):
     """``randomwalk:<dims>:sigma,bound``: executed = commanded - eps_t, a walk reflected into [-bound, bound].
@@ -597,6 +680,9 @@ class RandomWalk(_PerStepTable):
     folded into [-bound, bound]: folding reflects the walk at the walls, and since the steps are
     symmetric they keep their N(0, sigma^2) law; theta is that table (`_PerStepTable`).
     """
+
+    family: ClassVar[str] = "randomwalk"
+    example: ClassVar[str] = "randomwalk:x:0.05,0.5"
 
     sigma: float
     bound: float
@@ -608,6 +694,10 @@ class RandomWalk(_PerStepTable):
             raise InputError(f"sigma = {_fmt(sigma)}, bound = {_fmt(bound)} (expected both > 0)")
         object.__setattr__(self, "sigma", sigma)
         object.__setattr__(self, "bound", bound)
+
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        return cls(dims, *_numbers(params, ("sigma", "bound"), fail))
 
     @property
     def spec(self) -> str:
@@ -623,6 +713,7 @@ class RandomWalk(_PerStepTable):
         return folded.reshape(shape + (self.param_dim,))
 
 
+@register_dynamics
 @dataclass(frozen=True)
 class Step(Dynamics):
     """``step:<dims>:before,after@t0``: executed = commanded - eps_t, eps_t = before for t < t0, else after.
@@ -630,6 +721,8 @@ class Step(Dynamics):
     theta = (before, after, t0), P = 3.
     """
 
+    family: ClassVar[str] = "step"
+    example: ClassVar[str] = "step:x:0,0.3@50"
     constant: ClassVar[bool] = False
     shared_params: ClassVar[int] = 3
 
@@ -645,6 +738,15 @@ class Step(Dynamics):
             raise InputError(f"t0 = {self.t0!r} (expected an integer step >= 0)")
         object.__setattr__(self, "t0", int(self.t0))
 
+    @classmethod
+    def parse(cls, dims: tuple[int, ...], params: str, fail: Fail) -> Dynamics:
+        values, at, t0 = params.rpartition("@")
+        if not at:
+            raise fail(f"expected 'before,after@t0' for step, got {params!r}")
+        if re.fullmatch(r"[0-9]+", t0) is None:
+            raise fail(f"t0 {t0!r} is not an integer step >= 0")
+        return cls(dims, *_numbers(values, ("before", "after"), fail), int(t0))
+
     @property
     def spec(self) -> str:
         return f"step:{_fmt_dims(self.dims)}:{_fmt(self.before)},{_fmt(self.after)}@{self.t0}"
@@ -659,14 +761,13 @@ class Step(Dynamics):
 
 # ----------------------------------------------------------------------------- parsing
 
-_Fail = Callable[[str], ValueError]
 _UNIFORM = re.compile(r"U\(([^(),]*),([^(),]*)\)")
 _AFFINE = re.compile(r"k=(U\([^()]*\)|[^,()=]+),b=(U\([^()]*\)|[^,()=]+)")
 _NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 _GRID = re.compile(rf"(?P<lo>{_NUM})\.\.(?P<hi>{_NUM}):(?P<n>\d+)(?![\d.eE])")
 
 
-def _parse_dims(text: str, fail: _Fail) -> tuple[int, ...]:
+def _parse_dims(text: str, fail: Fail) -> tuple[int, ...]:
     if not text:
         raise fail("no action dimensions (expected names like x or x+y, or integer indices like 0+2)")
     dims = []
@@ -682,7 +783,7 @@ def _parse_dims(text: str, fail: _Fail) -> tuple[int, ...]:
     return tuple(dims)
 
 
-def _number(text: str, what: str, fail: _Fail) -> float:
+def _number(text: str, what: str, fail: Fail) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -692,14 +793,14 @@ def _number(text: str, what: str, fail: _Fail) -> float:
     return value
 
 
-def _numbers(text: str, names: tuple[str, ...], fail: _Fail) -> list[float]:
+def _numbers(text: str, names: tuple[str, ...], fail: Fail) -> list[float]:
     parts = text.split(",")
     if len(parts) != len(names):
         raise fail(f"expected {len(names)} numbers '{','.join(names)}', got {text!r}")
     return [_number(part, name, fail) for part, name in zip(parts, names, strict=True)]
 
 
-def _range(text: str, what: str, fail: _Fail) -> tuple[float, float]:
+def _range(text: str, what: str, fail: Fail) -> tuple[float, float]:
     """A number (a point) or U(lo,hi) with lo < hi."""
     match = _UNIFORM.fullmatch(text)
     if match is None:
@@ -709,43 +810,6 @@ def _range(text: str, what: str, fail: _Fail) -> tuple[float, float]:
     if not low < high:
         raise fail(f"{what} = {text!r} needs lo < hi (write a plain number for a fixed value)")
     return low, high
-
-
-def _build(family: str, dims: tuple[int, ...], params: str, fail: _Fail) -> Dynamics:
-    if family == "additive":
-        if params.startswith("="):
-            values = params[1:].split(",")
-            if len(values) != len(dims):
-                raise fail(
-                    f"expected {len(dims)} values after '=' (one per dim in {_fmt_dims(dims)!r}), got {params[1:]!r}"
-                )
-            return AdditiveFixed(dims, tuple(_number(v, "eps", fail) for v in values))
-        if _UNIFORM.fullmatch(params) is None:
-            raise fail(f"expected 'U(lo,hi)' or '=v' (one value per dim) for additive, got {params!r}")
-        low, high = _range(params, "eps", fail)
-        return Additive(dims, low, high)
-    if family == "affine":
-        match = _AFFINE.fullmatch(params)
-        if match is None:
-            raise fail(f"expected 'k=<number or U(lo,hi)>,b=<number or U(lo,hi)>', got {params!r}")
-        return Affine(dims, *_range(match[1], "k", fail), *_range(match[2], "b", fail))
-    if family == "gaussian":
-        return Gaussian(dims, *_numbers(params, ("sigma",), fail))
-    if family == "powerlaw":
-        return PowerLaw(dims, *_numbers(params, ("c", "p"), fail))
-    if family == "sinusoid":
-        if params.count(",") not in (1, 2):
-            raise fail(f"expected 'A,period' or 'A,period,phase' for sinusoid, got {params!r}")
-        names = ("A", "period", "phase") if params.count(",") == 2 else ("A", "period")
-        return Sinusoid(dims, *_numbers(params, names, fail))
-    if family == "randomwalk":
-        return RandomWalk(dims, *_numbers(params, ("sigma", "bound"), fail))
-    values, at, t0 = params.rpartition("@")
-    if not at:
-        raise fail(f"expected 'before,after@t0' for step, got {params!r}")
-    if re.fullmatch(r"[0-9]+", t0) is None:
-        raise fail(f"t0 {t0!r} is not an integer step >= 0")
-    return Step(dims, *_numbers(values, ("before", "after"), fail), int(t0))
 
 
 def parse_dynamics(spec: str) -> Dynamics:
@@ -758,18 +822,20 @@ def parse_dynamics(spec: str) -> Dynamics:
         raise InputError(f"dynamics spec must be a str, got {type(spec).__name__}")
     text = spec.strip()
     family, _, rest = text.partition(":")
-    if family not in FAMILIES:
-        raise fail(f"unknown family {family!r} (expected {', '.join(FAMILIES[:-1])} or {FAMILIES[-1]})")
-    if family == "none":
-        if rest or text != "none":
-            raise fail("'none' takes no dims or parameters (expected just 'none')")
-        return NoDynamics()
+    if family not in _REGISTRY:
+        *head, last = families()
+        raise fail(f"unknown family {family!r} (expected {', '.join(head)} or {last})")
+    cls = _REGISTRY[family]
+    if not cls.takes_parameters:
+        if rest or text != family:
+            raise fail(f"{family!r} takes no dims or parameters (expected just {family!r})")
+        return cls.parse((), "", fail)
     dims_text, _, params = rest.partition(":")
     if not params:
-        raise fail(f"expected '{family}:<dims>:<parameters>', e.g. {_EXAMPLES[family]!r}")
+        raise fail(f"expected '{family}:<dims>:<parameters>', e.g. {cls.example!r}")
     dims = _parse_dims(dims_text, fail)
     try:
-        return _build(family, dims, params, fail)
+        return cls.parse(dims, params, fail)
     except ValueError as err:
         if str(err).startswith("dynamics spec "):
             raise
