@@ -85,11 +85,6 @@ def pooled(cells: Iterable[CellCounts]) -> SuccessRate:
     return SuccessRate(sum(c.successes for c in cells), sum(c.episodes for c in cells))
 
 
-def _rate(s: SuccessRate) -> str:
-    lo, hi = s.interval
-    return f"{s.successes}/{s.episodes} ({100 * s.rate:.0f}%) [{100 * lo:.0f}, {100 * hi:.0f}]"
-
-
 def beats(a: SuccessRate, b: SuccessRate) -> str:
     """The outcome of the claim "a succeeds more often than b" (module docstring)."""
     (a_lo, a_hi), (b_lo, b_hi) = a.interval, b.interval
@@ -261,7 +256,7 @@ def _judge_beats(p: Beats, results: Results) -> Verdict:
         return Verdict(INCONCLUSIVE, f"sweep {p.sweep!r} has no cell with {where}")
     others = {name: rate(name) for name in p.worse}
     outcome = all_of(beats(best, other) for other in others.values())
-    evidence = f"on {where}: {p.policy} {_rate(best)}; " + "; ".join(f"{n} {_rate(r)}" for n, r in others.items())
+    evidence = f"on {where}: {p.policy} {best.text()}; " + "; ".join(f"{n} {r.text()}" for n, r in others.items())
     return Verdict(outcome, evidence)
 
 
@@ -298,9 +293,9 @@ def _judge_history(p: HistoryByDynamics, results: Results) -> Verdict:
 
     (s_short, s_long), (t_short, t_long) = rates(p.single), rates(p.two)
     outcome = all_of([does_not_beat(s_long, s_short), beats(t_long, t_short)])
-    evidence = (f"single-variable ({', '.join(p.single.sweeps)}): {p.single.long} {_rate(s_long)} vs "
-                f"{p.single.short} {_rate(s_short)}; two-variable ({', '.join(p.two.sweeps)}): "
-                f"{p.two.long} {_rate(t_long)} vs {p.two.short} {_rate(t_short)}")
+    evidence = (f"single-variable ({', '.join(p.single.sweeps)}): {p.single.long} {s_long.text()} vs "
+                f"{p.single.short} {s_short.text()}; two-variable ({', '.join(p.two.sweeps)}): "
+                f"{p.two.long} {t_long.text()} vs {p.two.short} {t_short.text()}")
     return Verdict(outcome, evidence)
 
 
@@ -434,4 +429,4 @@ class PaperNumber:
         if rate.episodes == 0:
             return "no such cell", "—"
         lo, hi = rate.interval
-        return _rate(rate), "yes" if lo <= self.value <= hi else "no"
+        return rate.text(), "yes" if lo <= self.value <= hi else "no"

@@ -135,6 +135,13 @@ class SuccessRate:
         lo, hi = self.interval
         return f"{100 * self.rate:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] ({self.successes}/{self.episodes})"
 
+    def text(self) -> str:
+        """``k/n (rate%) [lo, hi]`` in whole percent: how tables, reports and claims write a success rate."""
+        if self.episodes == 0:
+            return "0/0"
+        lo, hi = self.interval
+        return f"{self.successes}/{self.episodes} ({100 * self.rate:.0f}%) [{100 * lo:.0f}, {100 * hi:.0f}]"
+
 
 def _validated_curve(
     eps: Sequence[float], rate: Sequence[float], delta: float

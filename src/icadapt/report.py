@@ -37,11 +37,11 @@ from icadapt.metrics import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
     REDResult,
+    SuccessRate,
     format_interval,
     format_mean,
     format_side,
     red_from_counts,
-    wilson_interval,
 )
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
@@ -110,8 +110,7 @@ def _complete(s: _Sweep) -> bool:
 
 
 def _cell(row: dict[str, str]) -> str:
-    k, n = int(row["successes"]), int(row["episodes"])
-    return f"{k}/{n} ({100 * k / n:.0f}%) [{100 * float(row['ci_low']):.0f}, {100 * float(row['ci_high']):.0f}]"
+    return SuccessRate(int(row["successes"]), int(row["episodes"])).text()
 
 
 def _curve_plot(sweeps: Sequence[_Sweep], png: Path, title: str, root: Path,
@@ -138,11 +137,8 @@ def _red(s: _Sweep) -> REDResult | None:
 def _in_distribution(s: _Sweep) -> str:
     """Success pooled over the cells RED's in-distribution mean averages (equal episodes per cell: the same)."""
     inside = [x for x in s.rows if abs(float(x["value"])) <= s.delta + 1e-9]
-    k, n = sum(int(x["successes"]) for x in inside), sum(int(x["episodes"]) for x in inside)
-    if n == 0:
-        return "no cell"
-    lo, hi = wilson_interval(k, n)
-    return f"{k}/{n} ({100 * k / n:.0f}%) [{100 * lo:.0f}, {100 * hi:.0f}]"
+    pooled = SuccessRate(sum(int(x["successes"]) for x in inside), sum(int(x["episodes"]) for x in inside))
+    return pooled.text() if pooled.episodes else "no cell"
 
 
 def _red_table(reds: dict[str, REDResult | None], sweeps: Sequence[_Sweep], level: str) -> list[str]:
