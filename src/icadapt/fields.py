@@ -64,7 +64,7 @@ def typed(value: Any, annotation: Any, where: str, error: type[InputError] = Inp
 def read_fields(cls: type, table: Any, where: str, error: type[InputError] = InputError,
                 reserved: Mapping[str, str] = {}, complete: bool = False) -> dict[str, Any]:
     """A table of ``cls`` field values, each checked to be a field of ``cls`` of the right type; a key in
-    ``reserved`` is refused with where its value comes from instead. ``complete``: every field without a
+    ``reserved`` is refused with the caller's reason (e.g. "is set by icadapt reproduce (--task)"). ``complete``: every field without a
     default must be there (a table that is a whole ``cls``, not overrides of one)."""
     if not isinstance(table, Mapping):
         raise error(f"{where}: expected a table, got {type(table).__name__} {table!r}")
@@ -73,7 +73,7 @@ def read_fields(cls: type, table: Any, where: str, error: type[InputError] = Inp
     checked = {}
     for key, value in table.items():
         if key in reserved:
-            raise error(f"{where}: {key!r} is set by icadapt reproduce ({reserved[key]}), not by a recipe")
+            raise error(f"{where}: {key!r} {reserved[key]}")
         if key not in known:
             raise error(f"{where}: unknown {cls.__name__} field {key!r}; known fields: {known}")
         checked[key] = typed(value, hints[key], f"{where}.{key}", error)

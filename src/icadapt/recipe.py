@@ -317,7 +317,9 @@ def _keys(table: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> Non
 
 def _fields(cls: type, table: Any, where: str) -> dict[str, Any]:
     """A table of ``cls`` field overrides, each checked to be a field of ``cls`` of the right type."""
-    return read_fields(cls, table, where, RecipeError, _SET_BY_REPRODUCE.get(cls, {}))
+    reserved = {key: f"is set by icadapt reproduce ({source}), not by a recipe"
+                for key, source in _SET_BY_REPRODUCE.get(cls, {}).items()}
+    return read_fields(cls, table, where, RecipeError, reserved)
 
 
 def _model_fields(table: Any, where: str) -> dict[str, Any]:
