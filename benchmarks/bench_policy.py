@@ -5,7 +5,9 @@
 Training: state observations (Meta-World-like: 21-d state, 4-d actions, additive x dynamics),
 batch 64, the step training.py takes (window sampling, forward, backward, clipping, AdamW, EMA),
 in fp32 and with bf16 autocast. Sampling: ms per ``predict_chunk`` at batch 1 and 16 with full
-DDPM (100 steps) and the few-step DDIM (10 steps).
+DDPM (100 steps) and the few-step DDIM (10 steps). Pixels: the same for 64-px frames with each
+image encoder (the small conv net, ResNet-18 with GroupNorm), the cost of each set against the
+conv net's in rounds timed side by side.
 
 Against the field's reference (``reference_dpt.py``, a denoiser in the shape of Diffusion
 Policy's transformer, which the ``paper`` preset shares): fp32 training samples/s at batch 64
@@ -43,6 +45,7 @@ from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
+from icadapt.fileio import atomic_path
 from icadapt.policy import PRESETS, DiffusionPolicy, PolicyConfig
 from icadapt.provenance import record
 from icadapt.training import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config
@@ -88,22 +91,37 @@ ICADAPT_MODELS = {
         dataclasses.replace(TRAIN, preset="paper", obs_encoder="state"), has_pixels=False,
         proprio_dims=make_task("metaworld/pick-place-v3").proprio_dims),
 }
+# Pixels as `icadapt train` builds them on Meta-World's pixels mode (its 64-px upright frames): the cpu preset
+# with each image encoder, icadapt's default history, and the state beside the image, where the estimator
+# reads the robot's transitions (the recipes' `pixels_with_state`).
+IMAGE_SIZE = 64
+PIXEL_MODELS = {
+    encoder: resolve_policy_config(dataclasses.replace(TRAIN, obs_encoder=encoder), has_pixels=True,
+                                   base=PRESETS[TRAIN.preset].replace(pixels_with_state=True),
+                                   proprio_dims=make_task("metaworld/pick-place-v3").proprio_dims)
+    for encoder in ("conv", "resnet18")
+}
 # What icadapt's paper preset aims at, relative to the reference: (ratio, comparison, bound).
 TARGETS = (("train_throughput", ">=", 1.0), ("step_cost", "<=", 1.0), ("chunk_default_b1", "<=", 1 / 20))
 
 
-def synthetic_dataset(history: int, horizon: int) -> WindowDataset:
+def synthetic_dataset(history: int, horizon: int, pixels: bool = False) -> WindowDataset:
     rng = np.random.default_rng(0)
-    eps = [Episode(actions=rng.uniform(-1, 1, (60, ACTION_DIM)).astype(np.float32),
-                   obs={"state": rng.normal(size=(60, STATE_DIM)).astype(np.float32)},
-                   rewards=np.zeros(60, np.float32), dones=np.zeros(60, np.uint8)) for _ in range(20)]
-    return WindowDataset(eps, parse_dynamics(TRAIN.train_dynamics), history, horizon)
+    eps = []
+    for _ in range(20):
+        obs = {"state": rng.normal(size=(60, STATE_DIM)).astype(np.float32)}
+        if pixels:
+            obs["pixels"] = rng.integers(0, 256, (60, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+        eps.append(Episode(actions=rng.uniform(-1, 1, (60, ACTION_DIM)).astype(np.float32), obs=obs,
+                           rewards=np.zeros(60, np.float32), dones=np.zeros(60, np.uint8)))
+    return WindowDataset(eps, parse_dynamics(TRAIN.train_dynamics), history, horizon, tuple(eps[0].obs))
 
 
 def build(config: PolicyConfig, device: torch.device) -> tuple[DiffusionPolicy, WindowDataset]:
-    ds = synthetic_dataset(config.history, config.horizon)
+    ds = synthetic_dataset(config.history, config.horizon, pixels=config.uses_pixels)
     torch.manual_seed(0)
-    policy = DiffusionPolicy(config, fit_normalizer(ds, np.random.default_rng(0), 2000), ACTION_DIM, STATE_DIM)
+    image = (IMAGE_SIZE, IMAGE_SIZE, 3) if config.uses_pixels else None
+    policy = DiffusionPolicy(config, fit_normalizer(ds, np.random.default_rng(0), 2000), ACTION_DIM, STATE_DIM, image)
     return policy.to(device), ds
 
 
@@ -248,6 +266,33 @@ def preset_row(preset: str, budget: Budget, device: torch.device) -> dict[str, o
     return row
 
 
+def pixel_rows(budget: Budget, device: torch.device) -> list[dict[str, object]]:
+    """Training samples/s (fp32) and DDIM chunk latency at batch 1 of each `PIXEL_MODELS` encoder, the
+    encoders taking turns, and each one's cost as a ratio to the small conv net's."""
+    train = timed_rounds({name: icadapt_train_step(*build(config, device), budget.train_batch, False, device)
+                          for name, config in PIXEL_MODELS.items()}, budget.train_steps, budget, device)
+    chunks = timed_rounds({name: icadapt_chunk(*build(config, device), config.sampler, 1, device)
+                           for name, config in PIXEL_MODELS.items()}, budget.ddim_chunks, budget, device)
+    rows = []
+    for name, config in PIXEL_MODELS.items():
+        steps = f"{config.sampler}{config.num_inference_steps}"
+        rows.append({"encoder": name, "image_size": IMAGE_SIZE, "train_batch": budget.train_batch,
+                     "train_samples_per_s_fp32": budget.train_batch / median(train[name]),
+                     f"chunk_ms_{steps}_b1": 1000 * median(chunks[name]),
+                     "train_step_cost_vs_conv": paired_ratio(train[name], train["conv"]),
+                     "chunk_cost_vs_conv": paired_ratio(chunks[name], chunks["conv"])})
+    return rows
+
+
+def print_pixels(rows: list[dict[str, object]]) -> None:
+    keys = [k for k in rows[0] if k not in ("encoder", "image_size", "train_batch")]
+    print(f"\npixels ({rows[0]['image_size']} px, state beside them, batch {rows[0]['train_batch']}; "
+          "cost ratios to the conv net timed side by side)")
+    print(f"{'encoder':<10}" + "".join(f"{k:>26}" for k in keys))
+    for row in rows:
+        print(f"{row['encoder']:<10}" + "".join(f"{row[k]:>26.2f}" for k in keys))
+
+
 def against_reference(budget: Budget, device: torch.device) -> dict[str, object]:
     """Training throughput and batch-1 chunk latency of ``ICADAPT_MODELS`` beside the reference's, with ratios."""
     # Fresh models for each measurement (the same weights: `build` seeds them), so that none is left in
@@ -338,6 +383,8 @@ def main() -> None:
     started, load_before = time.perf_counter(), os.getloadavg()[0]
     rows = [preset_row(preset, budget, device) for preset in ("cpu", "paper")]
     print_presets(rows)
+    pixels = pixel_rows(budget, device)
+    print_pixels(pixels)
     comparison = against_reference(budget, device)
     print_comparison(comparison)
     provenance = record()
@@ -347,11 +394,12 @@ def main() -> None:
         "state_dim": STATE_DIM, "action_dim": ACTION_DIM, "budget": dataclasses.asdict(budget),
         "seconds": time.perf_counter() - started,
         # Other jobs on the same cores slow two-thread runs many-fold; a load above ~2 taints the numbers.
-        "load_average_before_after": [load_before, os.getloadavg()[0]], "rows": rows,
+        "load_average_before_after": [load_before, os.getloadavg()[0]], "rows": rows, "pixels": pixels,
         "against_reference": comparison, **provenance,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    with atomic_path(args.out) as tmp:
+        tmp.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out} ({result['seconds']:.0f} s, {result['threads']} threads, {result['device']})")
 
 
