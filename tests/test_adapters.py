@@ -8,7 +8,8 @@ from icadapt.data.collect import CollectConfig, collect
 from icadapt.data.episodes import Episode, read_episodes
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.evaluate import PolicySpec, evaluate
+from icadapt.evaluate import evaluate
+from icadapt.policies import PolicySpec
 
 TASK = "metaworld/pick-place-v3"
 
@@ -134,3 +135,35 @@ def test_policy_spec_carries_the_adapter():
         PolicySpec("expert", n_act=4)
     with pytest.raises(ValueError, match=r"forgetting must be in \(0, 1\]"):
         PolicySpec("runs/a", adapter="explicit", forgetting=0.0)
+
+
+class _Shift:
+    """A toy adapter: adds a known constant to the nominal policy's x command."""
+
+    def __init__(self, nominal, shift: float) -> None:
+        self.nominal, self.shift = nominal, shift
+
+    def reset(self, indices=None) -> None:
+        self.nominal.reset(indices)
+
+    def select_action(self, obs):
+        commands = np.array(self.nominal.select_action(obs), dtype=np.float32)
+        commands[:, 0] += self.shift
+        return commands
+
+
+def test_a_new_baseline_adapter_is_one_class_and_one_registry_entry(monkeypatch):
+    from icadapt import policies
+
+    monkeypatch.setitem(policies.ADAPTERS, "shift", lambda spec, nominal, task: _Shift(nominal, 0.5))
+    task = make_task(TASK)
+    shifted = evaluate(task, PolicySpec("expert", adapter="shift"), parse_dynamics("additive:x:=0.5"), 2,
+                       workers=0, slots=2)
+    nominal = evaluate(task, PolicySpec("expert"), parse_dynamics("additive:x:=0"), 2, workers=0, slots=2)
+    # It compensates the +0.5 bias exactly, so the expert plays its unperturbed episodes, step for step.
+    assert all(r.success for r in nominal)
+    assert [(r.success, r.steps) for r in shifted] == [(r.success, r.steps) for r in nominal]
+    assert PolicySpec("expert", adapter="shift").label == "expert + shift"
+    monkeypatch.delitem(policies.ADAPTERS, "shift")
+    with pytest.raises(ValueError, match="policy adapter must be one of"):
+        PolicySpec("expert", adapter="shift")

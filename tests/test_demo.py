@@ -9,7 +9,7 @@ import pytest
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.demo import DemoConfig, _train_and_sweep, run_demo
 from icadapt.envs import make_task
-from icadapt.evaluate import PolicySpec
+from icadapt.policies import PolicySpec
 from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
 

@@ -21,7 +21,7 @@ from icadapt.cli import main
 from icadapt.device import resolve_device
 from icadapt.envs import make_task
 from icadapt.errors import InputError
-from icadapt.evaluate import PolicySpec
+from icadapt.policies import PolicySpec
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy

@@ -12,9 +12,10 @@ import pytest
 import torch
 
 from icadapt.dynamics import parse_dynamics
-from icadapt.envs import make_task
+from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.metaworld import MetaWorldTask
-from icadapt.evaluate import EpisodeResult, PolicySpec, episode_jobs, evaluate, record_videos, rollout
+from icadapt.evaluate import EpisodeResult, episode_jobs, evaluate, record_videos, rollout
+from icadapt.policies import PolicySpec
 from icadapt.sweep import LocalExecutor, SweepSpec, run_sweep
 
 PICK = "metaworld/pick-place-v3"
@@ -243,3 +244,56 @@ def test_a_learned_policys_episode_does_not_depend_on_the_episodes_before_it(tmp
     after = rollout(task, policy, jobs, slots=1, workers=0, traces=True)[3:]
     for a, b in zip(alone, after):
         np.testing.assert_array_equal(a.trace.commanded, b.trace.commanded)
+
+
+# --- a new simulator -------------------------------------------------------------------------------
+
+
+class _PointEnv(gym.Env):
+    """A point on a plane that moves by a tenth of its action per step; success within 0.05 of (0.5, 0.5)."""
+
+    observation_space = gym.spaces.Dict({"state": gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)})
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-0.5, 0.0, 2)
+        return {"state": self.pos.copy()}, {}
+
+    def step(self, action):
+        self.pos = self.pos + 0.1 * np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        success = bool(np.linalg.norm(self.pos - 0.5) < 0.05)
+        return {"state": self.pos.copy()}, float(success), success, False, {"success": success}
+
+
+class _PointExpert(ScriptedExpert):
+    def clean_action(self, obs):
+        return np.clip(5.0 * (0.5 - obs["state"]), -1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class _PointTask(Task):
+    max_episode_steps: int = 60
+    action_dim = 2
+    motion_dims = (0, 1)
+    proprio_dims = (0, 1)
+    gripper_dims = ()
+
+    def make_env(self):
+        return _PointEnv()
+
+    def make_expert(self, noise=0.0, seed=0):
+        return _PointExpert(noise, seed)
+
+
+def test_a_new_simulator_is_one_task_class_and_one_registration(monkeypatch):
+    from icadapt import envs
+
+    monkeypatch.setitem(envs._FAMILIES, "point", _PointTask)
+    task = envs.make_task("point/reach")
+    assert "point" in envs.task_families() and task.settings() == {"obs_mode": "state", "max_episode_steps": 60}
+    spec = PolicySpec("expert")
+    # The engine, the dynamics wrapper and the expert: it reaches the goal unperturbed, and a bias of one
+    # action unit against x (executed = commanded - eps) keeps the reactive expert from ever arriving.
+    assert all(r.success for r in evaluate(task, spec, parse_dynamics("none"), 3, workers=0, slots=2))
+    assert not any(r.success for r in evaluate(task, spec, parse_dynamics("additive:x:=1"), 3, workers=0, slots=2))

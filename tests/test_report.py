@@ -5,7 +5,7 @@ import json
 import pytest
 
 from icadapt.envs import make_task
-from icadapt.evaluate import PolicySpec
+from icadapt.policies import PolicySpec
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import LocalExecutor, SweepSpec, run_sweep
 

@@ -213,7 +213,7 @@ def test_a_run_killed_before_its_first_checkpoint_starts_over_and_a_torn_log_lin
 
 
 def test_an_evaluation_may_override_how_a_run_replans_and_says_so(run):
-    from icadapt.evaluate import PolicySpec
+    from icadapt.policies import PolicySpec
 
     trained = load_policy(run).config.n_act_warmup
     spec = PolicySpec(str(run), n_act_warmup=trained + 1)
@@ -225,7 +225,7 @@ def test_an_evaluation_may_override_how_a_run_replans_and_says_so(run):
 
 
 def test_an_evaluation_may_sample_a_run_with_fewer_denoising_steps(run):
-    from icadapt.evaluate import PolicySpec
+    from icadapt.policies import PolicySpec
 
     trained = load_policy(run).config.num_inference_steps
     spec = PolicySpec(str(run), num_inference_steps=trained // 2)
@@ -240,7 +240,7 @@ def test_an_evaluation_may_sample_a_run_with_fewer_denoising_steps(run):
 
 
 def test_an_evaluation_may_send_a_scaled_runs_commands_undivided_and_says_so(run):
-    from icadapt.evaluate import PolicySpec
+    from icadapt.policies import PolicySpec
 
     spec = PolicySpec(str(run), command_units="model")
     assert spec.build(task=None).config.command_units == "model"
@@ -253,7 +253,7 @@ def test_an_evaluation_may_send_a_scaled_runs_commands_undivided_and_says_so(run
 
 
 def test_keep_every_keeps_a_learning_curves_checkpoints_and_eval_reads_any_of_them(data, tmp_path):
-    from icadapt.evaluate import PolicySpec
+    from icadapt.policies import PolicySpec
     from icadapt.pretrained import source_config
 
     run = train(config(data, tmp_path / "run", steps=8, checkpoint_every=2, keep_every=4))

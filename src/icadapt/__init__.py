@@ -31,7 +31,7 @@ _EXPORTS = {
     # sweeps over dynamics, and reading their results
     "EvalConfig": "icadapt.config",
     "run_eval": "icadapt.sweep",
-    "PolicySpec": "icadapt.evaluate",
+    "PolicySpec": "icadapt.policies",
     "SweepSpec": "icadapt.sweep",
     "LocalExecutor": "icadapt.sweep",
     "run_sweep": "icadapt.sweep",

@@ -31,7 +31,8 @@ import torch
 
 from icadapt.envs import Task
 from icadapt.errors import InputError, StateError
-from icadapt.evaluate import EpisodeJob, EpisodeResult, PolicySpec, exit_with_parent, one_thread_environ, rollout
+from icadapt.evaluate import EpisodeJob, EpisodeResult, exit_with_parent, one_thread_environ, rollout
+from icadapt.policies import PolicySpec
 
 _JOIN_TIMEOUT = 5.0
 

@@ -36,7 +36,7 @@ from icadapt.data.collect import CollectConfig
 from icadapt.dynamics import with_grid_points
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
-from icadapt.evaluate import ADAPTERS, EXPERT, PolicySpec
+from icadapt.policies import ADAPTERS, EXPERT, PolicySpec
 from icadapt.fields import read_fields, typed
 from icadapt.policy.config import COMMAND_UNITS, PRESETS, PolicyConfig
 from icadapt.sweep import SweepSpec

@@ -31,7 +31,7 @@ from typing import Any
 from icadapt.claims import INCONCLUSIVE, CellCounts, Evaluated, Results
 from icadapt.config import ReportConfig
 from icadapt.errors import InputError
-from icadapt.evaluate import PolicySpec
+from icadapt.policies import PolicySpec
 from icadapt.fileio import read_json, write_text_atomic
 from icadapt.metrics import (
     BOOTSTRAP_RESAMPLES,

@@ -1,0 +1,189 @@
+"""The policies a sweep can run, as picklable descriptions any process can rebuild: the scripted expert,
+a training run (or one of its checkpoints), a pretrained directory or hub id, and the adapters that wrap
+a nominal one (`icadapt.adapters`).
+
+Adding a baseline adapter is one class in `icadapt.adapters` and one entry in `ADAPTERS` here, which
+builds it around the nominal policy (docs/architecture.md, "Adding a baseline adapter").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
+
+from icadapt.envs import Policy, Task
+from icadapt.errors import InputError, StateError
+from icadapt.policy.config import COMMAND_UNITS
+
+if TYPE_CHECKING:
+    import torch
+
+    from icadapt.policy import PolicyConfig
+
+EXPERT = "expert"
+# The source of a policy object handed over in Python (`icadapt.anypolicy.sweep_policy`), before its label: a
+# sweep's description names it, but only the process that holds the object can run it.
+OBJECT = "python:"
+
+
+def _oracle(spec: PolicySpec, nominal: Policy, task: Task) -> Policy:
+    from icadapt.adapters import OracleAdapter
+
+    return OracleAdapter(nominal)
+
+
+def _explicit(spec: PolicySpec, nominal: Policy, task: Task) -> Policy:
+    from icadapt.adapters import ExplicitEstimator, InverseDynamics
+    from icadapt.data.episodes import read_episodes
+
+    data = spec.data
+    if not data:
+        from icadapt.pretrained import source_config
+
+        data = source_config(spec.source)["train"]["data"]
+    return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims,
+                             forgetting=spec.forgetting)
+
+
+# Each adapter by name: what builds it around the nominal policy, for `PolicySpec.build`.
+ADAPTERS: dict[str, Callable[[PolicySpec, Policy, Task], Policy] | None] = {
+    "none": None,
+    "oracle": _oracle,
+    "explicit": _explicit,
+}
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A picklable description of a policy, so that any process can rebuild it.
+
+    ``source`` is ``"expert"`` (the task's scripted expert), a training run
+    directory (loaded with `icadapt.checkpoint.load_policy`), a pretrained
+    directory or a Hugging Face Hub id (`icadapt.pretrained.load_source`). ``noise`` and
+    ``seed`` set the expert's Gaussian action noise; they do not apply to a run.
+    ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`):
+    ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
+    online least-squares estimate read through an inverse-dynamics model fitted
+    on ``data`` (by default the run's training demonstrations) and weighs a step
+    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
+    ``n_act_warmup``, ``num_inference_steps`` (DDIM's steps per chunk) and ``command_units`` (``model``
+    sends a run with ``action_scale`` s its commands undivided, s x the env's units) override the run's
+    (`PolicyConfig`); None keeps what it was trained with.
+    Where the policy runs is not part of the spec (the executor says, `build`'s ``device``): a
+    sweep's description holds the spec, and a sweep resumed on another device resumes.
+    """
+
+    source: str = EXPERT
+    noise: float = 0.0
+    seed: int = 0
+    adapter: str = "none"
+    data: str = ""
+    n_act: int | None = None
+    n_act_warmup: int | None = None
+    num_inference_steps: int | None = None
+    forgetting: float = 1.0
+    command_units: str | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.source, str) or not self.source:
+            raise InputError(f"policy source must be 'expert' or a run directory, got {self.source!r}")
+        if self.noise < 0:
+            raise InputError(f"policy noise must be >= 0, got {self.noise}")
+        if self.noise and not self.is_expert:
+            raise InputError(f"policy noise applies to the scripted expert only, not to run {self.source!r}")
+        if self.n_act_warmup is not None and (self.is_expert or self.n_act_warmup < 0):
+            raise InputError(f"policy n_act_warmup applies to a run and must be >= 0, got {self.n_act_warmup} "
+                             f"for {self.source!r}")
+        if self.n_act is not None and (self.is_expert or self.n_act < 1):
+            raise InputError(f"policy n_act applies to a run and must be >= 1, got {self.n_act} for {self.source!r}")
+        if self.num_inference_steps is not None and (self.is_expert or self.num_inference_steps < 1):
+            raise InputError(f"policy num_inference_steps applies to a run and must be >= 1, got "
+                             f"{self.num_inference_steps} for {self.source!r}")
+        if self.command_units is not None and (self.is_expert or self.command_units not in COMMAND_UNITS):
+            raise InputError(f"policy command_units applies to a run and must be one of {COMMAND_UNITS}, got "
+                             f"{self.command_units!r} for {self.source!r}")
+        if self.command_units == "model" and self.adapter != "none":
+            raise InputError(f"policy command_units 'model' cannot be combined with adapter {self.adapter!r}: an "
+                             "adapter turns env-unit actions into env-unit commands")
+        if self.adapter not in ADAPTERS:
+            raise InputError(f"policy adapter must be one of {tuple(ADAPTERS)}, got {self.adapter!r}")
+        if self.adapter == "explicit" and self.is_expert and not self.data:
+            raise InputError("the explicit estimator around the scripted expert needs demonstrations (data) "
+                             "to fit its inverse-dynamics model")
+        if not 0.0 < self.forgetting <= 1.0:
+            raise InputError(f"policy forgetting must be in (0, 1], got {self.forgetting}")
+        if self.forgetting != 1.0 and self.adapter != "explicit":
+            raise InputError(f"policy forgetting applies to the explicit adapter only, not to {self.adapter!r}")
+
+    @classmethod
+    def of_run(cls, run: str, policy: PolicyConfig) -> PolicySpec:
+        """Run ``run`` with the inference settings of ``policy`` (what it resolves to) spelled out: a sweep
+        records them, and its cells are not reused for the run once it is set to act otherwise
+        (`icadapt.training.train_or_reuse` updates a reused run's inference settings)."""
+        return cls(source=run, n_act=policy.n_act, n_act_warmup=policy.n_act_warmup)
+
+    @property
+    def is_expert(self) -> bool:
+        return self.source == EXPERT
+
+    @property
+    def is_object(self) -> bool:
+        return self.source.startswith(OBJECT)
+
+    @property
+    def inference(self) -> dict[str, int | str]:
+        """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
+        overrides = (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup),
+                     ("num_inference_steps", self.num_inference_steps), ("command_units", self.command_units))
+        return {k: v for k, v in overrides if v is not None}
+
+    @property
+    def label(self) -> str:
+        """A short name for tables and plot legends."""
+        if self.is_expert:
+            base = EXPERT if self.noise == 0 else f"expert (noise {self.noise:g})"
+        else:
+            from icadapt.checkpoint import run_of
+
+            run, checkpoint = run_of(self.source)
+            base = run.name if checkpoint is None else f"{run.name} at step {int(checkpoint.name[5:])}"
+            if self.inference:
+                base += f" ({', '.join(f'{k} {v}' for k, v in self.inference.items())})"
+        if self.adapter == "none":
+            return base
+        return f"{base} + {self.adapter}" + (f" (forgetting {self.forgetting:g})" if self.forgetting != 1.0 else "")
+
+    def build(self, task: Task, device: str | torch.device = "cpu") -> Policy:
+        """The policy, a run's on ``device`` (its observations come as numpy arrays from envs on the CPU,
+        and the policy moves them; the expert and the adapters' own arithmetic stay on the CPU)."""
+        if self.is_object:
+            raise StateError(f"policy {self.source!r} is a Python object that only the process holding it can run "
+                             "(icadapt.anypolicy.sweep_policy); it cannot be rebuilt from its description")
+        if self.is_expert:
+            nominal: Policy = task.make_expert(noise=self.noise, seed=self.seed)
+        else:
+            from icadapt.pretrained import load_source
+
+            nominal = load_source(self.source, device=device, **self.inference)
+        wrap = ADAPTERS[self.adapter]
+        return nominal if wrap is None else wrap(self, nominal, task)
+
+    def to_dict(self) -> dict[str, Any]:
+        spec = {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
+                "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup,
+                "forgetting": self.forgetting}
+        # Only where set: the sweeps written before it existed describe themselves as they did, and resume.
+        for key in ("num_inference_steps", "command_units"):
+            if getattr(self, key) is not None:
+                spec[key] = getattr(self, key)
+        return spec
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
+        return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
+                   adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
+                   n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
+                   num_inference_steps=data.get("num_inference_steps"), forgetting=float(data.get("forgetting", 1.0)),
+                   command_units=data.get("command_units"))
+
+
