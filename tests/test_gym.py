@@ -19,7 +19,8 @@ from icadapt.anypolicy import sweep_policy
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.errors import InputError, StateError
-from icadapt.evaluate import episode_jobs, rollout
+from icadapt.evaluate import rollout
+from icadapt.records import episode_jobs
 from icadapt.policies import PolicySpec
 from icadapt.report import ReportConfig, write_report
 from icadapt.sweep import CELLS_FILE, CURVE_FILE, RED_FILE, SWEEP_FILE, EvalConfig, run_eval

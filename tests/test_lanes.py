@@ -10,7 +10,8 @@ import pytest
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.errors import InputError, MissingError, StateError
-from icadapt.evaluate import episode_jobs, rollout
+from icadapt.evaluate import rollout
+from icadapt.records import episode_jobs
 from icadapt.policies import PolicySpec
 from icadapt.lanes import rollout_lanes
 from icadapt.sweep import LocalExecutor, SweepSpec, load_cells, run_sweep

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from icadapt.envs import make_task
-from icadapt.evaluate import EpisodeResult
+from icadapt.records import EpisodeResult
 from icadapt.policies import PolicySpec
 from icadapt.provenance import environment, git_commit
 from icadapt.sweep import (

@@ -25,7 +25,8 @@ import numpy as np
 
 from icadapt.envs import Policy, Task, make_task
 from icadapt.errors import InputError
-from icadapt.evaluate import EpisodeResult, rollout
+from icadapt.evaluate import rollout
+from icadapt.records import EpisodeResult
 from icadapt.policies import OBJECT, PolicySpec
 from icadapt.gym import NAMESPACE, task_name
 from icadapt.sweep import Cell, SweepResult, SweepSpec, run_sweep, sweep_jobs

@@ -26,7 +26,8 @@ from icadapt.config import PROFILES, DemoConfig, DemoProfile
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.evaluate import exit_with_parent, record_videos
+from icadapt.envpool import exit_with_parent
+from icadapt.evaluate import record_videos
 from icadapt.policies import PolicySpec
 from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report

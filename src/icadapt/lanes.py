@@ -31,7 +31,9 @@ import torch
 
 from icadapt.envs import Task
 from icadapt.errors import InputError, StateError
-from icadapt.evaluate import EpisodeJob, EpisodeResult, exit_with_parent, one_thread_environ, rollout
+from icadapt.envpool import exit_with_parent, one_thread_environ
+from icadapt.evaluate import rollout
+from icadapt.records import EpisodeJob, EpisodeResult
 from icadapt.policies import PolicySpec
 
 _JOIN_TIMEOUT = 5.0

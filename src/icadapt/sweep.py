@@ -44,7 +44,8 @@ from icadapt.device import resolve_device
 from icadapt.envs import Task, make_task
 from icadapt.errors import ExistsError, InputError, StateError
 from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_text_atomic
-from icadapt.evaluate import EpisodeJob, EpisodeResult, episode_jobs, record_videos, rollout
+from icadapt.evaluate import record_videos, rollout
+from icadapt.records import EpisodeJob, EpisodeResult, episode_jobs
 from icadapt.policies import PolicySpec
 from icadapt.lanes import rollout_lanes
 from icadapt.metrics import REDResult, SuccessRate, format_red, red_from_counts
