@@ -65,7 +65,7 @@ def test_every_recipe_writes_its_report_sweeps_and_manifest(runs):
         for policy in ("| expert |", "| oracle |", "| explicit |", "| nominal |"):
             assert policy in report
     assert "| A | " in (runs["fig3"][0] / "report.md").read_text()
-    claims = {"fig3": 1, "fig4": 2, "fig5": 1, "fig6": 1, "mt10": 0, "timevarying": 0}
+    claims = {"fig3": 1, "fig4": 2, "fig5": 1, "fig6": 2, "mt10": 0, "timevarying": 0}
     for name, count in claims.items():
         report = (runs[name][0] / "report.md").read_text()
         assert ("## The paper's claims" in report) == bool(count)
