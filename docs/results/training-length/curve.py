@@ -54,11 +54,16 @@ def main() -> None:
         low = [100 * (r.rate - r.interval[0]) for _, r in points]
         high = [100 * (r.interval[1] - r.rate) for _, r in points]
         ax.errorbar(steps, rates, yerr=[low, high], marker="o", capsize=3, label=name)
-    ax.set_xlabel("training steps")
-    ax.set_ylabel("success, |eps| <= 0.5 (%), Wilson 95%")
+    # The paper's Fig. 3 in-distribution success for its recipe, as docs/results/fig3-pick-place quotes it.
+    ax.axhline(40, color="gray", linestyle="--", label="paper, Fig. 3 (about 40%)")
+    ax.set_xlabel("training steps (one 30,000-step run's checkpoints)")
+    ax.set_ylabel("success on |eps| <= 0.5 (%), Wilson 95%")
     ax.set_ylim(0, 100)
     ax.set_xscale("log")
-    ax.set_title("metaworld/pick-place-v3: success in distribution vs training length")
+    steps = sorted({s for points in curves.values() for s, _ in points})
+    ax.set_xticks(steps, [f"{s // 1000}k" for s in steps])
+    ax.minorticks_off()
+    ax.set_title("pick-place, state: success in distribution vs training length")
     ax.legend()
     fig.tight_layout()
     with atomic_path(HERE / "learning_curve.png", durable=False) as tmp:
