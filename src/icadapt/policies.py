@@ -2,8 +2,8 @@
 a training run (or one of its checkpoints), a pretrained directory or hub id, and the adapters that wrap
 a nominal one (`icadapt.adapters`).
 
-Adding a baseline adapter is one class in `icadapt.adapters` and one entry in `ADAPTERS` here, which
-builds it around the nominal policy (docs/architecture.md, "Adding a baseline adapter").
+Adding a baseline adapter is one class in `icadapt.adapters` and, here, the function that builds it
+around the nominal policy, named in `ADAPTERS` (docs/architecture.md, "Adding a baseline adapter").
 """
 
 from __future__ import annotations
