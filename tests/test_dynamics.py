@@ -309,6 +309,10 @@ def test_a_new_family_is_one_registered_class_and_parses_specs_and_grids_like_th
             parse_dynamics("gain:x")
         with pytest.raises(TypeError, match="'gain' is already Gain"):
             dynamics.register_dynamics(type("Other", (Gain,), {}))
+        with pytest.raises(TypeError, match="Unparsed must define the classmethod `parse`"):
+            dynamics.register_dynamics(type("Unparsed", (Dynamics,), {"family": "unparsed", "example": "unparsed:x:1"}))
+        with pytest.raises(TypeError, match="Bare takes parameters, so it needs an `example` spec"):
+            dynamics.register_dynamics(type("Bare", (Gain,), {"family": "bare", "example": ""}))
     finally:
         dynamics._REGISTRY.pop("gain")
     with pytest.raises(ValueError, match="unknown family 'gain'"):

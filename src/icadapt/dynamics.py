@@ -347,6 +347,11 @@ def register_dynamics(cls: D) -> D:
     """Class decorator: specs starting with ``cls.family`` parse with ``cls.parse`` (`parse_dynamics`)."""
     if not re.fullmatch(r"[a-z][a-z0-9_]*", cls.family or ""):
         raise TypeError(f"dynamics family {cls.__name__} needs a lower-case `family: ClassVar[str]` name")
+    # As with `constant`, a family that forgets its parser or example fails here, not at a user's first spec.
+    if cls.parse.__func__ is Dynamics.parse.__func__:
+        raise TypeError(f"dynamics family {cls.__name__} must define the classmethod `parse`")
+    if cls.takes_parameters and not cls.example:
+        raise TypeError(f"dynamics family {cls.__name__} takes parameters, so it needs an `example` spec")
     if _REGISTRY.get(cls.family, cls) is not cls:
         raise TypeError(f"dynamics family {cls.family!r} is already {_REGISTRY[cls.family].__name__}")
     _REGISTRY[cls.family] = cls
