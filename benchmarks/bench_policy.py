@@ -84,12 +84,13 @@ BUDGETS = {
                     denoiser_calls=1, min_rounds=1, seconds=0.0),
 }
 
+# The robot's own state entries, which icadapt's estimator reads transitions of: Meta-World's.
+PROPRIO_DIMS = make_task("metaworld/pick-place-v3").proprio_dims
 # Against the reference: the paper preset with the paper's history, and with icadapt train's default one.
 ICADAPT_MODELS = {
     "paper": PRESETS["paper"].replace(obs_encoder="state"),
     "paper-estimator": resolve_policy_config(
-        dataclasses.replace(TRAIN, preset="paper", obs_encoder="state"), has_pixels=False,
-        proprio_dims=make_task("metaworld/pick-place-v3").proprio_dims),
+        dataclasses.replace(TRAIN, preset="paper", obs_encoder="state"), has_pixels=False, proprio_dims=PROPRIO_DIMS),
 }
 # Pixels as `icadapt train` builds them on Meta-World's pixels mode (its 64-px upright frames): the cpu preset
 # with each image encoder, icadapt's default history, and the state beside the image, where the estimator
@@ -98,7 +99,7 @@ IMAGE_SIZE = 64
 PIXEL_MODELS = {
     encoder: resolve_policy_config(dataclasses.replace(TRAIN, obs_encoder=encoder), has_pixels=True,
                                    base=PRESETS[TRAIN.preset].replace(pixels_with_state=True),
-                                   proprio_dims=make_task("metaworld/pick-place-v3").proprio_dims)
+                                   proprio_dims=PROPRIO_DIMS)
     for encoder in ("conv", "resnet18")
 }
 # What icadapt's paper preset aims at, relative to the reference: (ratio, comparison, bound).

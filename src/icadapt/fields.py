@@ -64,8 +64,9 @@ def typed(value: Any, annotation: Any, where: str, error: type[InputError] = Inp
 def read_fields(cls: type, table: Any, where: str, error: type[InputError] = InputError,
                 reserved: Mapping[str, str] = {}, complete: bool = False) -> dict[str, Any]:
     """A table of ``cls`` field values, each checked to be a field of ``cls`` of the right type; a key in
-    ``reserved`` is refused with the caller's reason (e.g. "is set by icadapt reproduce (--task)"). ``complete``: every field without a
-    default must be there (a table that is a whole ``cls``, not overrides of one)."""
+    ``reserved`` is refused with the caller's reason (e.g. "is set by icadapt reproduce (--task)").
+    ``complete``: every field without a default must be there (a table that is a whole ``cls``, not
+    overrides of one)."""
     if not isinstance(table, Mapping):
         raise error(f"{where}: expected a table, got {type(table).__name__} {table!r}")
     hints = typing.get_type_hints(cls)

@@ -252,16 +252,16 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
 def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> str:
     """Write ``cfg``'s inference settings into a finished run's config.json; says what changed ("" if nothing)."""
     train, policy = cfg.to_dict(), policy_cfg.to_dict()
-    # A setting newer than the run is left out while it keeps its default, which is what the run did.
+    # A setting the run's config lacks did not exist when it was written, so the run acted at its default;
+    # it is written only where it now differs.
     default = PolicyConfig()
-    changed = {k: policy[k] for k in INFERENCE_FIELDS
-               if saved["policy"].get(k, getattr(default, k)) != policy[k] or k in saved["policy"]}
+    was = {k: saved["policy"].get(k, getattr(default, k)) for k in INFERENCE_FIELDS}
+    kept = {k: policy[k] for k in INFERENCE_FIELDS if k in saved["policy"] or was[k] != policy[k]}
     updated = {**saved, "train": {**saved["train"], **{k: train[k] for k in INFERENCE_TRAIN_FIELDS}},
-               "policy": {**saved["policy"], **changed}}
+               "policy": {**saved["policy"], **kept}}
     if updated != saved:
         write_json_atomic(run / CONFIG_FILE, updated)
-    return ", ".join(f"{k} {saved['policy'].get(k, getattr(default, k))} -> {policy[k]}" for k in INFERENCE_FIELDS
-                     if saved["policy"].get(k, getattr(default, k)) != policy[k])
+    return ", ".join(f"{k} {was[k]} -> {policy[k]}" for k in INFERENCE_FIELDS if was[k] != policy[k])
 
 
 def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> dict[str, Any]:
