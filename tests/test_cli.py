@@ -34,7 +34,7 @@ def test_building_every_commands_parser_imports_no_heavy_package():
     loaded = json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
     assert [m for m in loaded if not m.startswith("icadapt.")] == []
     # The commands' own modules stay unimported too: only the configs and what they check with.
-    assert set(loaded) <= {"icadapt.cli", "icadapt.config", "icadapt.device", "icadapt.dynamics", "icadapt.errors",
+    assert set(loaded) <= {"icadapt.cli", "icadapt.config", "icadapt.device", "icadapt.dynamics", "icadapt.errors", "icadapt.fields",
                            "icadapt.policy", "icadapt.policy.config"}, loaded
 
 
@@ -62,3 +62,31 @@ def test_an_error_icadapt_raises_on_purpose_is_one_line_and_a_bug_is_a_traceback
     assert main(["report", "results"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" in err and "KeyError: 'missing'" in err and "this is a bug in icadapt" in err
+
+
+def test_model_flags_set_the_presets_shape_fields_and_only_those():
+    from icadapt.cli import build_parser, config_from_args
+    from icadapt.config import MODEL_HELP, TrainConfig
+
+    parser = build_parser(_commands())
+    args = parser.parse_args(["train", "--data", "d.hdf5", "--model.width", "256", "--model.num-inference-steps", "4",
+                              "--no-model.causal"])
+    assert config_from_args(TrainConfig, args).model == {"width": 256, "num_inference_steps": 4, "causal": False}
+    assert config_from_args(TrainConfig, parser.parse_args(["train", "--data", "d.hdf5"])).model == {}
+    flags = {a.option_strings[0] for a in parser._subparsers._group_actions[0].choices["train"]._actions
+             if a.option_strings and a.option_strings[0].startswith("--model.")}
+    assert flags == {"--model." + k.replace("_", "-") for k in MODEL_HELP}
+
+
+def test_a_bad_model_value_names_its_flag():
+    from icadapt.cli import _user_message
+    from icadapt.config import TrainConfig
+    from icadapt.errors import InputError
+    from icadapt.training import resolve_policy_config
+
+    with pytest.raises(InputError) as err:
+        resolve_policy_config(TrainConfig(data="d.hdf5", model={"sampler": "euler"}), has_pixels=False)
+    assert _user_message(err.value, TrainConfig).startswith("--model over the 'cpu' preset: PolicyConfig.sampler must be")
+    with pytest.raises(InputError) as err:
+        TrainConfig(data="d.hdf5", model={"width": "wide"})
+    assert _user_message(err.value, TrainConfig) == "--model.width: expected int, got str 'wide'"

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 import icadapt
-from icadapt.checkpoint import load_policy
+from icadapt.checkpoint import load_policy, read_run_config
 from icadapt.cli import main
 from icadapt.data.collect import collect
 from icadapt.policy.config import PolicyConfig
@@ -143,24 +143,31 @@ def test_a_policy_like_another_starts_from_its_fields(tmp_path):
     assert (job.config.history, job.config.train_dynamics, job.policy.layers) == (2, "none", 2)
 
 
-def test_a_recipes_n_act_reaches_the_trained_policy_and_a_replaced_model_field_is_refused(tmp_path):
-    """A is icadapt's design (it reads transitions), where TrainConfig's n_act sets the policy's: written on the
-    policy it reaches the weights' config; written in its model table, where training would replace it, it is
-    refused rather than dropped."""
-    four = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nn_act = 4\nn_act_warmup = 3', 1)))
+def test_a_recipes_n_act_and_model_reach_the_trained_policy_and_a_field_owned_elsewhere_is_refused(tmp_path):
+    """Each PolicyConfig field has one owner: n_act is the policy's TrainConfig field, for a policy that reads
+    transitions (A) as for one that does not (nominal), and reaches the weights' config; the model table
+    holds the shape and is refused a field owned elsewhere, rather than dropping it."""
+    four = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nn_act = 4\nn_act_warmup = 3\n'
+                                                     'model = { layers = 2 }', 1)))
     plan = four.plan(TASKS[0], "smoke", tmp_path / "out")
     collect(dataclasses.replace(plan.collect, episodes=2, progress=False))
     job = plan.trains[0]
+    assert job.config.model == {"layers": 2}
     config = dataclasses.replace(job.config, steps=2, batch_size=4, normalizer_windows=64, progress=False)
-    assert train_or_reuse(config, job.policy, job.base) == "trained"
-    assert (load_policy(job.config.out).config.n_act, load_policy(job.config.out).config.n_act_warmup) == (4, 3)
+    assert train_or_reuse(config, job.policy) == "trained"
+    trained = load_policy(job.config.out).config
+    assert (trained.n_act, trained.n_act_warmup, trained.layers) == (4, 3, 2)
     assert (plan.evals[0].spec.policy.n_act, plan.evals[0].spec.policy.n_act_warmup) == (4, 3)
-    hidden = load_recipe(write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nmodel = { n_act = 4, layers = 2 }', 1)))
-    with pytest.raises(RecipeError, match=r"policy 'A' model: \['n_act'\] are replaced by the TrainConfig fields"):
-        hidden.plan(TASKS[0], "smoke", tmp_path / "out2")
-    reactive = VALID.replace('name = "nominal"\nhistory = 0', 'name = "nominal"\nhistory = 0\nmodel = { n_act = 4 }')
+    assert read_run_config(Path(job.config.out))["train"]["model"] == {"layers": 2}
+    hidden = write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nmodel = { n_act = 4, layers = 2 }', 1))
+    with pytest.raises(RecipeError, match=r"\('A'\).model: 'n_act' is set by the TrainConfig field of the same name"):
+        load_recipe(hidden)
+    shared = write(tmp_path, VALID.replace("[collect]", "[train]\nmodel = { layers = 2 }\n[collect]", 1))
+    with pytest.raises(RecipeError, match=r"'model' is a policy's own table"):
+        load_recipe(shared)
+    reactive = VALID.replace('name = "nominal"\nhistory = 0', 'name = "nominal"\nhistory = 0\nn_act = 4')
     plan = load_recipe(write(tmp_path, reactive)).plan(TASKS[0], "smoke", tmp_path / "out3")
-    assert plan.trains[1].policy.n_act == 4  # no transitions to read: the model table owns it
+    assert plan.trains[1].policy.n_act == 4  # no transitions to read, and still the TrainConfig field owns it
 
 
 def test_a_baseline_forgetting_reaches_the_explicit_estimator_and_nothing_else(tmp_path):

@@ -31,6 +31,7 @@ from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.errors import InputError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
+from icadapt.policy.config import PRESETS
 from icadapt.policy.normalizer import Normalizer
 from icadapt.provenance import environment, git_commit
 from icadapt.training import (
@@ -339,6 +340,29 @@ def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
         TrainConfig(data="x", n_act=0)
 
 
+def test_each_policy_field_has_one_owner_model_sets_the_shape_and_n_act_applies_to_any_history():
+    from icadapt.config import MODEL_HELP, MODEL_RESERVED
+
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    policy_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    assert set(MODEL_HELP) | set(MODEL_RESERVED) == policy_fields and not set(MODEL_HELP) & set(MODEL_RESERVED)
+    assert {k for k, why in MODEL_RESERVED.items() if "TrainConfig field" in why} <= train_fields
+    assert not set(MODEL_HELP) & train_fields  # no field is spelled in both
+    wide = resolve_policy_config(TrainConfig(data="x", history=0, n_act=4, model={"width": 64, "sampler": "ddpm"}),
+                                 has_pixels=False)
+    assert (wide.width, wide.sampler, wide.n_act, wide.layers) == (64, "ddpm", 4, PRESETS["cpu"].layers)
+    assert resolve_policy_config(TrainConfig(data="x", history=0), has_pixels=False).n_act == PRESETS["cpu"].n_act
+    with pytest.raises(ValueError, match=r"TrainConfig.model: 'n_act' is set by the TrainConfig field of the same name"):
+        TrainConfig(data="x", model={"n_act": 4})
+    with pytest.raises(ValueError, match=r"TrainConfig.model: 'command_units' is an evaluation setting"):
+        TrainConfig(data="x", model={"command_units": "model"})
+    with pytest.raises(ValueError, match=r"TrainConfig.model.width: expected int, got str 'wide'"):
+        TrainConfig(data="x", model={"width": "wide"})
+    with pytest.raises(ValueError, match=r"TrainConfig.model over the 'cpu' preset: PolicyConfig.width must be a "
+                                         r"positive multiple of heads=3"):
+        resolve_policy_config(TrainConfig(data="x", model={"heads": 3}), has_pixels=False)
+
+
 def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_path):
     from icadapt.training import config_differences
 
@@ -347,6 +371,11 @@ def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_
     saved = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
     del saved["train"]["estimator_lr_scale"]
     assert config_differences(saved, cfg, policy_cfg) == []
+    # Before train.model, a recipe's shape came from a base config, and n_act was saved as 2 for any history:
+    # the resolved policy is what is compared.
+    del saved["train"]["model"]
+    saved["train"]["n_act"] = 2
+    assert config_differences(saved, dataclasses.replace(cfg, model={"width": policy_cfg.width}), policy_cfg) == []
     assert config_differences(saved, dataclasses.replace(cfg, estimator_lr_scale=3.0), policy_cfg) == [
         "train.estimator_lr_scale: saved 1.0, now 3.0"]
     # Inference settings do not change what is trained.

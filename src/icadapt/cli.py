@@ -2,7 +2,9 @@
 
 Every field of a command's frozen config dataclass becomes a flag
 (``--field-name``; booleans get ``--x/--no-x``; ``metadata={"positional": True}``
-makes a positional argument) with the field's ``metadata["help"]``.
+makes a positional argument) with the field's ``metadata["help"]``; a mapping field with
+``metadata={"nested": (cls, helps, default)}`` becomes one ``--field.key`` flag per key of ``helps``,
+typed by ``cls``'s field of that name (``icadapt train --model.width 256``).
 
 One error boundary: an `icadapt.errors.IcadaptError`, or an OS error met on a user's file, is printed
 as one line naming the flag, file or key and exits with status 2; any other exception is a bug in
@@ -45,6 +47,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls: type) -> N
         if has_default and kind is not bool:
             help_text += f" (default: {default})"
         help_text = help_text.replace("%", "%%")  # argparse %-formats help: "95%" must not read as a placeholder
+        if "nested" in f.metadata:
+            _add_nested_arguments(parser, f.name, *f.metadata["nested"])
+            continue
         if f.metadata.get("positional"):
             parser.add_argument(f.name, type=kind, help=help_text, metavar=f.name.upper())
             continue
@@ -58,8 +63,28 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls: type) -> N
             parser.add_argument(flag, dest=f.name, type=kind, default=default, required=not has_default, help=help_text)
 
 
+def _add_nested_arguments(parser: argparse.ArgumentParser, name: str, cls: type, helps: dict[str, str],
+                          default: str) -> None:
+    """``--name.key`` for each field ``key`` of ``cls`` in ``helps``, unset (``default`` says what then
+    applies): the field is a mapping of the values given, as lerobot's ``--policy.n_obs_steps``."""
+    hints = typing.get_type_hints(cls)
+    for key, text in helps.items():
+        kind, flag, dest = _base_type(hints[key]), f"--{name}.{key.replace('_', '-')}", f"{name}.{key}"
+        text = f"{text} (default: {default})".replace("%", "%%")
+        if kind is bool:
+            parser.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            parser.add_argument(flag, dest=dest, type=kind, default=None, help=text, metavar=key.upper())
+
+
+def _nested_values(args: argparse.Namespace, name: str) -> dict[str, Any]:
+    prefix = f"{name}."
+    return {k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix) and v is not None}
+
+
 def config_from_args(config_cls: type, args: argparse.Namespace) -> Any:
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(config_cls)}
+    values = {f.name: _nested_values(args, f.name) if "nested" in f.metadata else getattr(args, f.name)
+              for f in dataclasses.fields(config_cls)}
     for f in dataclasses.fields(config_cls):
         if isinstance(values[f.name], list):
             values[f.name] = tuple(values[f.name])

@@ -18,7 +18,8 @@ from typing import Any
 from icadapt.device import AUTO, DEVICE_HELP, resolve_device
 from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_sweep
 from icadapt.errors import InputError
-from icadapt.policy.config import ESTIMATORS, OBS_ENCODERS, PRESETS
+from icadapt.fields import read_fields
+from icadapt.policy.config import ESTIMATORS, OBS_ENCODERS, PRESETS, PolicyConfig
 
 LANES_HELP = ("processes that each run their own copy of the policy over their share of the episodes (on a CPU, "
               "inference is most of a learned policy's time: 2 lanes use 2 cores)")
@@ -79,15 +80,46 @@ class ExportConfig:
             raise InputError(f"--fps must be > 0, or 0 for the simulator's control rate; got {self.fps}")
 
 
+# Actions per chunk where transitions are read: replanning every 2 steps lets the inverse compensation follow
+# the freshest estimate of the dynamics (docs/self-delusion.md).
+TRANSITIONS_N_ACT = 2
+
 # --- train ----------------------------------------------------------------------------------------
 
 def _help(default: Any, text: str) -> Any:
     return field(default=default, metadata={"help": text})
 
 
+# The PolicyConfig fields `TrainConfig.model` sets over the preset, each with its flag's help: the shape and
+# the sampler. Every other PolicyConfig field has one owner elsewhere: the TrainConfig field of the same
+# name, ``transition_state`` (``transition_dims``), or the evaluation (``command_units``).
+MODEL_HELP = {
+    "horizon": "H: actions per predicted chunk",
+    "width": "the transformer's width (a multiple of heads)",
+    "layers": "the denoiser's transformer decoder layers",
+    "heads": "attention heads per layer",
+    "dropout": "dropout in the transformer",
+    "cond_layers": "self-attention layers over the context before the chunk reads it (0: Diffusion Policy's MLP)",
+    "pixels_with_state": "image policies also see the state vector",
+    "crop_ratio": "random-crop side as a fraction of the image (1 = no crop)",
+    "causal": "causal attention within the chunk, as Diffusion Policy's transformer",
+    "num_train_timesteps": "diffusion steps in training (DDPM's chain length)",
+    "num_inference_steps": "DDIM steps per chunk",
+    "sampler": "ddim or ddpm",
+    "ddim_eta": "DDIM's noise (1 adds DDPM's posterior noise, 0 is deterministic)",
+}
+_OWNERS = {"transition_dims": "is set by transition_state",
+           "command_units": "is an evaluation setting (icadapt eval --command-units)"}
+# Why each other PolicyConfig field is not set through TrainConfig.model.
+MODEL_RESERVED = {f.name: _OWNERS.get(f.name, "is set by the TrainConfig field of the same name")
+                  for f in dataclasses.fields(PolicyConfig) if f.name not in MODEL_HELP}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run. Flat fields, one per command-line flag.
+    """One training run: a field per command-line flag, and ``model``, the preset's shape and sampler
+    fields this run changes (a ``--model.FIELD`` flag each). Each PolicyConfig field has one owner:
+    ``model``, or the TrainConfig field of its name (`MODEL_RESERVED`).
 
     The defaults are icadapt's design against self-delusion (docs/self-delusion.md): an in-context
     estimator over K = 8 transitions, each a command with the two changes of the robot's own state
@@ -100,6 +132,9 @@ class TrainConfig:
                       "(icadapt export-lerobot)")
     out: str = _help("runs/policy", "run directory: config.json, log.jsonl, checkpoints/")
     preset: str = _help("cpu", f"policy shape preset, one of {sorted(PRESETS)}")
+    model: dict[str, Any] = field(default_factory=dict, metadata={
+        "help": "the preset's fields this run changes, a flag each (--model.width 256)",
+        "nested": (PolicyConfig, MODEL_HELP, "the preset's")})
     history: int = _help(8, "K: the context holds K+1 observations and K commanded actions (0 = reactive)")
     train_dynamics: str = _help("additive:x:U(-0.5,0.5)", "dynamics family theta is drawn from, once per window")
     obs_encoder: str = _help("auto", f"observation encoder, one of {OBS_ENCODERS} or auto "
@@ -119,10 +154,11 @@ class TrainConfig:
                            "least-squares (a learned read-out of each executed action, fitted to the commands in closed form)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
-    n_act: int = _help(2, "actions executed per chunk before replanning, where transitions are read (others keep "
-                       "the preset's, Diffusion Policy's 8): the compensation follows the freshest estimate")
-    n_act_warmup: int = _help(2, "actions executed per chunk while the history is still short (0 = n_act); "
-                              "applies where transitions are read")
+    n_act: int | None = _help(None, f"actions executed per chunk before replanning (unset: {TRANSITIONS_N_ACT} where "
+                              "transitions are read, so that the compensation follows the freshest estimate; "
+                              "else the preset's, Diffusion Policy's 8)")
+    n_act_warmup: int | None = _help(None, "actions executed per chunk while the history is still short (0 = n_act; "
+                                     f"unset: {TRANSITIONS_N_ACT} where transitions are read, else the preset's 0)")
     compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
                               "estimator only) or learned (the denoiser outputs compensated commands, the paper)")
     steps: int = _help(5000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
@@ -175,9 +211,11 @@ class TrainConfig:
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
         need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
         need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
-        need(self.n_act >= 1, "n_act", ">= 1")
-        need(self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
+        need(self.n_act is None or self.n_act >= 1, "n_act", ">= 1")
+        need(self.n_act_warmup is None or self.n_act_warmup >= 0, "n_act_warmup", ">= 0 (0 = n_act throughout)")
         parse_dynamics(self.train_dynamics)
+        object.__setattr__(self, "model", read_fields(PolicyConfig, self.model, "TrainConfig.model", InputError,
+                                                      MODEL_RESERVED))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

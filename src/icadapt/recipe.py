@@ -2,9 +2,9 @@
 (see docs/reproduce.md).
 
 A recipe says what to collect (``[collect]``, CollectConfig fields), which policies to train
-(``[[policies]]``: a name, TrainConfig fields over the shared ``[train]`` table, and PolicyConfig
-fields over the preset under ``model``; ``like = "NAME"`` starts from an earlier policy's fields),
-which baselines to evaluate beside them
+(``[[policies]]``: a name, TrainConfig fields over the shared ``[train]`` table, and the preset's shape
+and sampler fields under ``model``, TrainConfig.model; ``like = "NAME"`` starts from an earlier
+policy's fields), which baselines to evaluate beside them
 (``[[baselines]]``: the scripted expert, or an adapter around one of the policies), the sweeps
 (``[[sweeps]]``: a grid or named schedules, and the policies each one evaluates), the paper's
 numbers and claims to compare with (``[[paper]]``, ``[claims.<id>]``, see `icadapt.claims`), and
@@ -32,13 +32,14 @@ from pathlib import Path
 from typing import Any
 
 from icadapt.claims import ClaimBinding, PaperNumber
+from icadapt.config import MODEL_RESERVED
 from icadapt.data.collect import CollectConfig
 from icadapt.dynamics import with_grid_points
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
-from icadapt.policies import ADAPTERS, EXPERT, PolicySpec
 from icadapt.fields import read_fields, typed
-from icadapt.policy.config import COMMAND_UNITS, PRESETS, PolicyConfig
+from icadapt.policies import ADAPTERS, EXPERT, PolicySpec
+from icadapt.policy.config import COMMAND_UNITS, PolicyConfig
 from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
 
@@ -59,9 +60,6 @@ _SET_BY_REPRODUCE: dict[type, dict[str, str]] = {
                     "progress": "--progress"},
     TrainConfig: {"data": f"DIR/{DEMOS_FILE}", "out": f"DIR/{RUNS_DIR}/NAME", "resume": "reruns resume by themselves"},
 }
-# PolicyConfig fields that TrainConfig fields of the same name set (train.resolve_policy_config).
-_SET_BY_TRAIN = ("history", "obs_encoder", "drop_past_actions", "drop_past_obs", "action_scale", "history_encoding",
-                 "theta_loss_weight", "history_dropout", "compensation")
 
 
 class RecipeError(InputError):
@@ -118,8 +116,7 @@ class SweepEntry:
 class TrainJob:
     name: str
     config: TrainConfig
-    base: PolicyConfig | None  # the preset with the recipe's model overrides; None trains the preset itself
-    policy: PolicyConfig  # what train() will build: the base with the run's history, ablations and encoder
+    policy: PolicyConfig  # what train() will build: the preset with config.model, the history, ablations and encoder
 
 
 @dataclass(frozen=True)
@@ -204,12 +201,10 @@ class Recipe:
         trains = []
         for p in self.policies:
             at = f"{where} policy {p.name!r}"
-            cfg = _build(at, TrainConfig, data=str(data), out=str(out / RUNS_DIR / p.name),
+            cfg = _build(at, TrainConfig, data=str(data), out=str(out / RUNS_DIR / p.name), model=dict(p.model),
                          **{**merged["train"], **p.train})
-            base = _build(f"{at} model", PRESETS[cfg.preset].replace, **p.model) if p.model else None
-            resolved = _build(at, resolve_policy_config, cfg, collect.obs_mode == "pixels", base, task_obj.proprio_dims)
-            _check_model_kept(f"{at} model", p.model, resolved)
-            trains.append(TrainJob(p.name, cfg, base, resolved))
+            resolved = _build(at, resolve_policy_config, cfg, collect.obs_mode == "pixels", None, task_obj.proprio_dims)
+            trains.append(TrainJob(p.name, cfg, resolved))
         settings = _build(f"{where} [eval]", EvalSettings, **merged["eval"])
         runs = {j.name: j for j in trains}
         evals = []
@@ -233,16 +228,6 @@ class Recipe:
         data = str(demos) if baseline.adapter == "explicit" else ""
         return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
                       data=data, forgetting=baseline.forgetting, command_units=baseline.command_units)
-
-
-def _check_model_kept(where: str, model: Mapping[str, Any], resolved: PolicyConfig) -> None:
-    """Refuse a ``model`` field that training replaces: where transitions are read, the TrainConfig fields
-    ``n_act``, ``n_act_warmup``, ``estimator`` and ``transition_steps`` set the policy's own (a value
-    written on the policy's shape would otherwise be dropped without a word)."""
-    replaced = sorted(k for k, v in model.items() if getattr(resolved, k) != v)
-    if replaced:
-        raise RecipeError(f"{where}: {replaced} are replaced by the TrainConfig fields of the same name for a policy "
-                          "that reads transitions; set them on the policy itself")
 
 
 def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
@@ -319,16 +304,13 @@ def _fields(cls: type, table: Any, where: str) -> dict[str, Any]:
     """A table of ``cls`` field overrides, each checked to be a field of ``cls`` of the right type."""
     reserved = {key: f"is set by icadapt reproduce ({source}), not by a recipe"
                 for key, source in _SET_BY_REPRODUCE.get(cls, {}).items()}
+    if cls is TrainConfig:
+        reserved["model"] = "is a policy's own table ([[policies]] model = { ... })"
     return read_fields(cls, table, where, RecipeError, reserved)
 
 
 def _model_fields(table: Any, where: str) -> dict[str, Any]:
-    checked = _fields(PolicyConfig, table, where)
-    owned = sorted(set(checked) & set(_SET_BY_TRAIN))
-    if owned:
-        raise RecipeError(f"{where}: {owned} are set by the TrainConfig fields of the same name; "
-                          "set them on the policy")
-    return checked
+    return read_fields(PolicyConfig, table, where, RecipeError, MODEL_RESERVED)
 
 
 def _task_fields(table: Any, where: str) -> dict[str, Any]:

@@ -238,7 +238,7 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan, run
             _say(f"collect: {collect(replace(plan.collect, progress=cfg.progress))}")
     for job in trains:
         with manifest.stage(f"train/{job.name}"):
-            _say(f"train {job.name}: {train_or_reuse(replace(job.config, progress=cfg.progress), job.policy, job.base)} ({job.config.steps} steps) -> {job.config.out}")
+            _say(f"train {job.name}: {train_or_reuse(replace(job.config, progress=cfg.progress), job.policy)} ({job.config.steps} steps) -> {job.config.out}")
     executor = LocalExecutor(workers=cfg.workers, slots=plan.eval.slots, device=str(resolve_device(cfg.device)),
                              lanes=cfg.lanes)
     for job in evals:

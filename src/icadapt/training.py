@@ -42,7 +42,7 @@ from icadapt.checkpoint import (
     verify_checkpoint,
     write_run_config,
 )
-from icadapt.config import TrainConfig
+from icadapt.config import TRANSITIONS_N_ACT, TrainConfig
 from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
@@ -78,21 +78,30 @@ def reads_transitions(cfg: TrainConfig) -> bool:
 
 def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig | None = None,
                           proprio_dims: tuple[int, ...] = ()) -> PolicyConfig:
-    """The preset (or ``base``) with the run's history, ablations, action scale and observation encoder;
-    ``proprio_dims`` are the data's task's (`Task.proprio_dims`), for ``transition_state="proprio"``.
-    Without transitions to read (`reads_transitions`) the history is the paper's: action tokens."""
-    preset = PRESETS[cfg.preset] if base is None else base
+    """The preset (or ``base``) with ``cfg.model`` over it, then the run's history, ablations, action scale,
+    observation encoder and chunking; ``proprio_dims`` are the data's task's (`Task.proprio_dims`), for
+    ``transition_state="proprio"``. Without transitions to read (`reads_transitions`) the history is the
+    paper's: action tokens."""
+    try:
+        preset = (PRESETS[cfg.preset] if base is None else base).replace(**cfg.model)
+    except InputError as err:
+        over = f"the {cfg.preset!r} preset" if base is None else "the base config"
+        raise InputError(f"TrainConfig.model over {over}: {err}") from None
     encoder = cfg.obs_encoder
     if encoder == "auto":
         encoder = preset.obs_encoder if has_pixels else "state"
     history = dict(history_encoding="actions", compensation="learned")
+    chunking = dict(n_act=preset.n_act, n_act_warmup=preset.n_act_warmup)
     if reads_transitions(cfg):
         history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation, estimator=cfg.estimator,
-                       transition_steps=cfg.transition_steps, n_act=cfg.n_act, n_act_warmup=cfg.n_act_warmup,
+                       transition_steps=cfg.transition_steps,
                        transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
+        chunking = dict(n_act=TRANSITIONS_N_ACT, n_act_warmup=TRANSITIONS_N_ACT)
+    chunking = {k: v if getattr(cfg, k) is None else getattr(cfg, k) for k, v in chunking.items()}
     return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
                           drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
-                          theta_loss_weight=cfg.theta_loss_weight, history_dropout=cfg.history_dropout, **history)
+                          theta_loss_weight=cfg.theta_loss_weight, history_dropout=cfg.history_dropout,
+                          **history, **chunking)
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:
@@ -241,9 +250,12 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
     """
     # Through JSON, as config.json holds them (a tuple reads back as a list).
     now = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
-    defaults = json.loads(json.dumps({part: {f.name: f.default for f in dataclasses.fields(kind)}
+    defaults = json.loads(json.dumps({part: {f.name: f.default_factory() if f.default is dataclasses.MISSING
+                                             else f.default for f in dataclasses.fields(kind)}
                                       for part, kind in (("train", TrainConfig), ("policy", PolicyConfig))}))
-    pairs = [("train", RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS), ("policy", INFERENCE_FIELDS)]
+    # ``model`` is compared as the policy it resolves to: a run written before it existed took the same
+    # shape from a base config.
+    pairs = [("train", RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS + ("model",)), ("policy", INFERENCE_FIELDS)]
     return [f"{part}.{k}: saved {saved[part].get(k, defaults[part].get(k))!r}, now {now[part].get(k)!r}"
             for part, free in pairs for k in sorted(set(saved[part]) | set(now[part]))
             if k not in free and saved[part].get(k, defaults[part].get(k)) != now[part].get(k)]
@@ -257,7 +269,10 @@ def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfi
     default = PolicyConfig()
     was = {k: saved["policy"].get(k, getattr(default, k)) for k in INFERENCE_FIELDS}
     kept = {k: policy[k] for k in INFERENCE_FIELDS if k in saved["policy"] or was[k] != policy[k]}
-    updated = {**saved, "train": {**saved["train"], **{k: train[k] for k in INFERENCE_TRAIN_FIELDS}},
+    # The train part follows only where how the run acts changes (an unset n_act that resolves to the
+    # saved value leaves the file as it is).
+    updated = {**saved, "train": {**saved["train"], **{k: train[k] for k in INFERENCE_TRAIN_FIELDS
+                                                       if was[k] != policy[k]}},
                "policy": {**saved["policy"], **kept}}
     if updated != saved:
         write_json_atomic(run / CONFIG_FILE, updated)
