@@ -533,7 +533,7 @@ def test_unknown_dimension_message() -> None:
         parse_dynamics("additive:q:U(0,1)")
     assert str(err.value) == (
         "dynamics spec 'additive:q:U(0,1)': unknown action dimension 'q' "
-        "(expected x, y, z, rx, ry, rz or an integer index)"
+        "(expected x, y, z, rx, ry, rz, gripper or an integer index)"
     )
 
 
@@ -591,7 +591,7 @@ def test_direct_construction_is_validated() -> None:
 
 def test_bad_calls_are_explained() -> None:
     dyn = parse_dynamics("additive:rz:=0.1")
-    with pytest.raises(ValueError, match="acts on action dim 5 but the actions have 4 dims"):
+    with pytest.raises(ValueError, match=r"acts on action dims \(5,\) but the actions have 4 dims"):
         dyn.apply(np.zeros(4), np.array([0.1]), 0)
     with pytest.raises(ValueError, match=r"theta has shape \(2,\) \(expected \(1,\) or \(batch, 1\)\)"):
         dyn.apply(np.zeros(6), np.zeros(2), 0)
@@ -613,3 +613,22 @@ def test_bad_calls_are_explained() -> None:
     with pytest.raises(ValueError, match="size"):
         affine.sample(np.random.default_rng(0), -1)
     assert math.isfinite(affine.command_for(np.ones(4), np.array([2.0, 0.0]), 0)[0])
+
+
+def test_the_gripper_is_the_last_action_dimension_on_any_simulator() -> None:
+    dyn = parse_dynamics("affine:gripper:k=0.5,b=0.25")
+    assert dyn.dims == (-1,) and dyn.spec == "affine:gripper:k=0.5,b=0.25"
+    assert parse_dynamics("additive:x+gripper:U(-0.5,0.5)").spec == "additive:x+gripper:U(-0.5,0.5)"
+    theta = dyn.sample(np.random.default_rng(0))
+    for action_dim in (4, 7):  # Meta-World's x, y, z, gripper; LIBERO's x, y, z, rx, ry, rz, gripper
+        commanded = np.linspace(-1, 1, action_dim)
+        executed = dyn.apply(commanded, theta, 0)
+        np.testing.assert_allclose(executed[:-1], commanded[:-1])
+        np.testing.assert_allclose(executed[-1], 0.5 * commanded[-1] + 0.25)
+        np.testing.assert_allclose(dyn.command_for(executed, theta, 0), commanded)
+    torch_executed = dyn.apply(torch.zeros(2, 4), torch.as_tensor(theta), 0)
+    assert torch_executed[:, -1].tolist() == [0.25, 0.25] and torch_executed[:, :-1].abs().sum() == 0
+    with pytest.raises(ValueError, match="or the gripper is one of the others"):
+        parse_dynamics("additive:3+gripper:=0.1,0.2").apply(np.zeros(4), np.array([0.1, 0.2]), 0)
+    assert parse_dynamics("additive:3+gripper:=0.1,0.2").apply(np.zeros(7), np.array([0.1, 0.2]), 0)[[3, 6]].tolist() \
+        == [-0.1, -0.2]

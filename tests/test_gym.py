@@ -157,7 +157,7 @@ def test_the_module_can_be_named_in_the_id():
 @pytest.mark.parametrize("kwargs, message", [
     ({"dynamics": "additive:x:0.3"}, "additive"),
     ({"dynamics": 0.3}, "dynamics must be a spec"),
-    ({"dynamics": "additive:rz:=0.3"}, r"action dims \[5\]"),
+    ({"dynamics": "additive:rz:=0.3"}, r"action dims \(5,\)"),
     ({"render_mode": "human"}, "render_mode must be one of"),
     ({"obs_mode": "depth"}, "obs_mode must be one of"),
     ({"colour": "red"}, r"unknown settings \['colour'\]"),

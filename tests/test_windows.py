@@ -166,7 +166,19 @@ def test_bad_input_is_refused_with_a_clear_message():
     eps = make_episodes()
     with pytest.raises(KeyError, match="no observation 'pixels'"):
         WindowDataset(eps, parse_dynamics("none"), 1, 2, obs_keys=("pixels",))
-    with pytest.raises(ValueError, match=r"acts on dims \[4\]"):
+    with pytest.raises(ValueError, match=r"acts on dims \(4,\)"):
         WindowDataset(eps, parse_dynamics("additive:4:U(-1,1)"), 1, 2)
+    with pytest.raises(ValueError, match=r"acts on dims \(2, -1\)"):
+        WindowDataset(eps, parse_dynamics(f"additive:{A - 1}+gripper:U(-1,1)"), 1, 2)
     with pytest.raises(ValueError, match="no episodes"):
         WindowDataset([], parse_dynamics("none"), 1, 2)
+
+
+def test_a_gripper_dynamics_is_read_on_the_last_action_dimension():
+    ds = WindowDataset(make_episodes(), parse_dynamics("affine:gripper:k=U(0.5,1.5),b=U(-0.5,0.5)"), 1, 2)
+    theta = ds.dynamics.sample(np.random.default_rng(0), 2)
+    coefficients = ds.coefficients(theta, np.zeros(2, dtype=np.int64))
+    k, b = coefficients[:, :A], coefficients[:, A:]
+    np.testing.assert_allclose(k[:, :-1], 1.0) and np.testing.assert_allclose(b[:, :-1], 0.0)
+    np.testing.assert_allclose(k[:, -1], theta[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(b[:, -1], theta[:, 1], rtol=1e-6)

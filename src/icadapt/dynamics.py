@@ -18,7 +18,8 @@ families. Random per-step families (gaussian, randomwalk) pre-draw ``TABLE_LENGT
 theta, so that ``apply`` and ``command_for`` are pure functions of ``(theta, t)``, vectorised
 over ``t`` and exactly invertible; ``t >= TABLE_LENGTH`` is an error for them.
 
-Specs (dims are x, y, z, rx, ry, rz for 0..5, or integer indices, joined by ``+``)::
+Specs (dims are x, y, z, rx, ry, rz for 0..5, integer indices, or ``gripper``, the last action
+dimension on every simulator (Meta-World's 3, LIBERO's 6), joined by ``+``)::
 
     none                                   identity
     additive:x:U(-0.5,0.5)                 eps ~ U[lo, hi] per dim, constant per episode
@@ -52,6 +53,7 @@ from icadapt.errors import InputError
 
 __all__ = [
     "DIM_NAMES",
+    "GRIPPER",
     "TABLE_LENGTH",
     "Additive",
     "AdditiveFixed",
@@ -66,6 +68,7 @@ __all__ = [
     "families",
     "parse_dynamics",
     "register_dynamics",
+    "fits_actions",
     "parse_grid",
     "parse_sweep",
     "with_grid_points",
@@ -75,6 +78,9 @@ TABLE_LENGTH = 1024
 """Steps pre-drawn into theta by the random per-step families; longer than any task's step limit."""
 
 DIM_NAMES = ("x", "y", "z", "rx", "ry", "rz")
+GRIPPER = -1
+"""The dim ``gripper`` names: the last action dimension, whatever the simulator's action size (an index
+from the end, as numpy and torch read it)."""
 
 Fail = Callable[[str], ValueError]  # makes the error for a problem found in a spec, naming the spec
 Array = Any  # np.ndarray or torch.Tensor; torch stays optional, so no static type for it here
@@ -126,7 +132,7 @@ def _fmt(value: float) -> str:
 
 
 def _fmt_dims(dims: tuple[int, ...]) -> str:
-    return "+".join(DIM_NAMES[d] if d < len(DIM_NAMES) else str(d) for d in dims)
+    return "+".join("gripper" if d == GRIPPER else DIM_NAMES[d] if d < len(DIM_NAMES) else str(d) for d in dims)
 
 
 def _fmt_range(low: float, high: float) -> str:
@@ -145,11 +151,18 @@ def _check_dims(dims: tuple[int, ...]) -> tuple[int, ...]:
     if not dims:
         raise InputError("dims is empty (expected at least one action dimension)")
     for d in dims:
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
-            raise InputError(f"dims {dims} holds {d!r} (expected non-negative integer indices)")
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < GRIPPER:
+            raise InputError(f"dims {dims} holds {d!r} (expected non-negative integer indices, or {GRIPPER} for "
+                             "the gripper)")
     if len(set(dims)) != len(dims):
         raise InputError(f"dims {dims} repeat a dimension (expected each at most once)")
     return tuple(int(d) for d in dims)
+
+
+def fits_actions(dims: tuple[int, ...], action_dim: int) -> bool:
+    """Whether ``dims`` are distinct dimensions of actions with ``action_dim`` entries (the gripper the
+    last): ``3+gripper`` names one dimension twice on Meta-World's four."""
+    return all(d < action_dim for d in dims) and len({d % action_dim for d in dims}) == len(dims)
 
 
 # ----------------------------------------------------------------------------- the families
@@ -306,10 +319,10 @@ class Dynamics(ABC):
             out = x.astype(x.dtype if np.issubdtype(x.dtype, np.floating) else np.float64, copy=True)
         if out.ndim < 1:
             raise InputError(f"dynamics {self.spec!r}: actions have shape {tuple(out.shape)} (expected (..., A))")
-        if self.dims and max(self.dims) >= out.shape[-1]:
+        if self.dims and not fits_actions(self.dims, out.shape[-1]):
             raise InputError(
-                f"dynamics {self.spec!r} acts on action dim {max(self.dims)} but the actions have "
-                f"{out.shape[-1]} dims (shape {tuple(out.shape)})"
+                f"dynamics {self.spec!r} acts on action dims {self.dims} but the actions have "
+                f"{out.shape[-1]} dims (shape {tuple(out.shape)}), or the gripper is one of the others"
             )
         theta_, t_, xp, lead = self._prepare(theta, t, out.ndim - 1, out if _is_tensor(out) else None)
         actions_lead = tuple(out.shape[:-1])
@@ -779,10 +792,12 @@ def _parse_dims(text: str, fail: Fail) -> tuple[int, ...]:
     for name in text.split("+"):
         if name in DIM_NAMES:
             dims.append(DIM_NAMES.index(name))
+        elif name == "gripper":
+            dims.append(GRIPPER)
         elif re.fullmatch(r"[0-9]+", name):
             dims.append(int(name))
         else:
-            raise fail(f"unknown action dimension {name!r} (expected x, y, z, rx, ry, rz or an integer index)")
+            raise fail(f"unknown action dimension {name!r} (expected x, y, z, rx, ry, rz, gripper or an integer index)")
     if len(set(dims)) != len(dims):
         raise fail(f"action dimensions {text!r} repeat a dimension (expected each at most once)")
     return tuple(dims)

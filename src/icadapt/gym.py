@@ -18,7 +18,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from icadapt.dynamics import Dynamics, parse_dynamics
+from icadapt.dynamics import Dynamics, fits_actions, parse_dynamics
 from icadapt.envs import make_task
 from icadapt.envs.libero import LiberoTask
 from icadapt.envs.metaworld import MetaWorldTask
@@ -87,10 +87,9 @@ def make_env(task: str, dynamics: str | Dynamics = "none", obs_mode: str = "stat
         raise InputError(f"{env_id(task)}: render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
     family = _as_dynamics(dynamics)
     built = make_task(task, obs_mode=obs_mode, **settings)
-    outside = [d for d in family.dims if d >= built.action_dim]
-    if outside:
-        raise InputError(f"{env_id(task)}: dynamics {family.spec!r} acts on action dims {outside}, but the task's "
-                         f"actions have {built.action_dim} (0..{built.action_dim - 1})")
+    if not fits_actions(family.dims, built.action_dim):
+        raise InputError(f"{env_id(task)}: dynamics {family.spec!r} acts on action dims {family.dims}, but the task's "
+                         f"actions have {built.action_dim} (0..{built.action_dim - 1}, the gripper the last)")
     raw = built.make_env()
     # The envs render on request in any mode; gymnasium reads the mode it was made with from the attribute.
     raw.render_mode = render_mode

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from icadapt.data.episodes import Episode, EpisodeFile
-from icadapt.dynamics import Dynamics
+from icadapt.dynamics import Dynamics, fits_actions
 from icadapt.errors import InputError, MissingKeyError
 
 
@@ -73,9 +73,9 @@ class WindowDataset:
         self.action_tokens = 0 if drop_past_actions else history
         self.action_scale = float(action_scale)
         self.action_dim = int(eps[0].actions.shape[1])
-        bad_dims = [d for d in dynamics.dims if not 0 <= d < self.action_dim]
-        if bad_dims:
-            raise InputError(f"dynamics {dynamics.spec!r} acts on dims {bad_dims}; actions have {self.action_dim} dims")
+        if not fits_actions(dynamics.dims, self.action_dim):
+            raise InputError(f"dynamics {dynamics.spec!r} acts on dims {dynamics.dims}; actions have {self.action_dim} "
+                             "dims (the gripper is the last)")
         for i, ep in enumerate(eps):
             if ep.actions.ndim != 2 or ep.actions.shape[1] != self.action_dim:
                 raise InputError(
