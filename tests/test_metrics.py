@@ -42,6 +42,8 @@ def test_wilson_known_values(successes, episodes, expected):
 def test_wilson_bounds_exact_at_extremes_and_symmetric():
     assert wilson_interval(0, 7)[0] == 0.0
     assert wilson_interval(7, 7)[1] == 1.0
+    # where round-off would land just inside: 100/100 computes 0.9999999999999999
+    assert all(wilson_interval(n, n)[1] == 1.0 and wilson_interval(0, n)[0] == 0.0 for n in range(1, 1001))
     lo, hi = wilson_interval(3, 11)
     lo2, hi2 = wilson_interval(8, 11)
     assert lo == pytest.approx(1 - hi2)

@@ -109,7 +109,7 @@ def test_output_files_keep_umask_permissions(tmp_path):
 
 def test_schedule_bars_write_png_and_matching_csv(tmp_path):
     labels = ["gaussian 0.3", "power-law drift"]
-    groups = {"ours": [(14, 30), (16, 29)], "reactive": [(3, 30), (0, 30)]}
+    groups = {"ours": [(14, 30), (100, 100)], "reactive": [(3, 30), (0, 30)]}  # 100/100: a bar at the top
     out = plot_schedule_bars(labels, groups, tmp_path / "bars.png", title="time-varying")
     _check_png(out)
     rows = _read_csv(tmp_path / "bars.csv")

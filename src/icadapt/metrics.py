@@ -106,8 +106,11 @@ def wilson_interval(successes: int, episodes: int, z: float = 1.96) -> tuple[flo
     denom = 1.0 + z2 / n
     center = (p + z2 / (2 * n)) / denom
     half = (z / denom) * math.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n))
-    # Analytically the bounds are exactly 0 / 1 at s = 0 / n; clip the round-off.
-    return (max(0.0, center - half), min(1.0, center + half))
+    # Analytically the bounds are exactly 0 / 1 at s = 0 / n, where round-off can land on either side
+    # (100/100 gives 0.9999999999999999): an error bar drawn from the rate must not go negative.
+    low = 0.0 if s == 0 else max(0.0, center - half)
+    high = 1.0 if s == n else min(1.0, center + half)
+    return (low, high)
 
 
 @dataclass(frozen=True)
