@@ -162,9 +162,16 @@ def test_a_recipes_n_act_and_model_reach_the_trained_policy_and_a_field_owned_el
     hidden = write(tmp_path, VALID.replace('name = "A"', 'name = "A"\nmodel = { n_act = 4, layers = 2 }', 1))
     with pytest.raises(RecipeError, match=r"\('A'\).model: 'n_act' is set by the TrainConfig field of the same name"):
         load_recipe(hidden)
-    shared = write(tmp_path, VALID.replace("[collect]", "[train]\nmodel = { layers = 2 }\n[collect]", 1))
-    with pytest.raises(RecipeError, match=r"'model' is a policy's own table"):
-        load_recipe(shared)
+    # A shared or a profile's model table shapes every policy; a policy's own is over the shared one, and a
+    # profile may not set what a policy sets itself (a profile sets budgets).
+    shared = VALID.replace("[collect]", "[train]\nmodel = { layers = 2 }\n[collect]", 1)
+    shared = shared.replace('name = "A"', 'name = "A"\nmodel = { layers = 3 }', 1)
+    shared = shared.replace("train = { steps = 10 }", "train = { steps = 10, model = { width = 64 } }")
+    plan = load_recipe(write(tmp_path, shared)).plan(TASKS[0], "smoke", tmp_path / "out4")
+    assert [(j.policy.layers, j.policy.width) for j in plan.trains] == [(3, 64), (2, 64)]
+    assert plan.trains[1].config.model == {"layers": 2, "width": 64}
+    with pytest.raises(RecipeError, match=r"sets \['model.layers'\], which policies \['A'\] set themselves"):
+        load_recipe(write(tmp_path, shared.replace("model = { width = 64 }", "model = { layers = 1 }")))
     reactive = VALID.replace('name = "nominal"\nhistory = 0', 'name = "nominal"\nhistory = 0\nn_act = 4')
     plan = load_recipe(write(tmp_path, reactive)).plan(TASKS[0], "smoke", tmp_path / "out3")
     assert plan.trains[1].policy.n_act == 4  # no transitions to read, and still the TrainConfig field owns it

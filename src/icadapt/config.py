@@ -372,17 +372,18 @@ class DemoProfile:
     grid: str
     eval_episodes: int
     video_eps: float | None
+    model: dict[str, Any] = field(default_factory=dict)  # TrainConfig.model: the preset's fields changed
 
 
 PROFILES = {
-    # The estimator at 10x the learning rate: at 3000 steps at batch 64 on pick-place (20 episodes per cell, n_act 2)
-    # 18/19/19/19/16 at eps -0.5..+0.5, where 6000 steps score 19-20/20 everywhere (docs/results/self-delusion/).
-    # 6000 steps at batch 32 cost what 3000 at 64 do.
+    # The estimator at 10x the learning rate, and 6000 steps at batch 32, which cost what 3000 at 64 do: the
+    # measurements that chose them are in docs/results/self-delusion/.
     "default": DemoProfile(episodes=60, steps=6000, batch_size=32, estimator_lr_scale=10.0,
                            grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
-    # CI: the same code path on a budget of seconds; its numbers mean nothing.
+    # CI: the same code path on a budget of seconds, with a one-layer, width-32 model sampled in 2 DDIM steps;
+    # its numbers mean nothing.
     "smoke": DemoProfile(episodes=4, steps=20, batch_size=8, estimator_lr_scale=10.0, grid="additive:x:-0.5..0.5:3",
-                         eval_episodes=1, video_eps=None),
+                         eval_episodes=1, video_eps=None, model={"layers": 1, "width": 32, "num_inference_steps": 2}),
 }
 
 

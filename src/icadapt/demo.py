@@ -43,8 +43,8 @@ SLOTS = 4  # envs per sweep process, stepped in it: the policy's inference is ba
 def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainConfig]:
     """The two runs by name, which also names their run and sweep directories and the report's rows."""
     steps = profile.steps
-    common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", train_dynamics=TRAIN_DYNAMICS,
-                         steps=steps, batch_size=profile.batch_size, obs_encoder="state",
+    common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", model=dict(profile.model),
+                         train_dynamics=TRAIN_DYNAMICS, steps=steps, batch_size=profile.batch_size, obs_encoder="state",
                          estimator_lr_scale=profile.estimator_lr_scale, checkpoint_every=max(steps // 4, 1),
                          log_every=max(steps // 50, 1), progress=False)
     return {

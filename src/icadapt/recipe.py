@@ -193,6 +193,8 @@ class Recipe:
         where = f"{self.source} (profile {profile!r})"
         over = self.profiles[profile]
         merged = {s: {**self.sections.get(s, {}), **over.get(s, {})} for s in SECTIONS}
+        shared_model = {**self.sections.get("train", {}).get("model", {}), **over.get("train", {}).get("model", {})}
+        merged["train"].pop("model", None)
         out = Path(out)
         data = out / DEMOS_FILE
         collect = _build(f"{where} [collect]", CollectConfig, task=task, out=data, **merged["collect"])
@@ -201,8 +203,8 @@ class Recipe:
         trains = []
         for p in self.policies:
             at = f"{where} policy {p.name!r}"
-            cfg = _build(at, TrainConfig, data=str(data), out=str(out / RUNS_DIR / p.name), model=dict(p.model),
-                         **{**merged["train"], **p.train})
+            cfg = _build(at, TrainConfig, data=str(data), out=str(out / RUNS_DIR / p.name),
+                         model={**shared_model, **p.model}, **{**merged["train"], **p.train})
             resolved = _build(at, resolve_policy_config, cfg, collect.obs_mode == "pixels", None, task_obj.proprio_dims)
             trains.append(TrainJob(p.name, cfg, resolved))
         settings = _build(f"{where} [eval]", EvalSettings, **merged["eval"])
@@ -304,9 +306,16 @@ def _fields(cls: type, table: Any, where: str) -> dict[str, Any]:
     """A table of ``cls`` field overrides, each checked to be a field of ``cls`` of the right type."""
     reserved = {key: f"is set by icadapt reproduce ({source}), not by a recipe"
                 for key, source in _SET_BY_REPRODUCE.get(cls, {}).items()}
-    if cls is TrainConfig:
-        reserved["model"] = "is a policy's own table ([[policies]] model = { ... })"
     return read_fields(cls, table, where, RecipeError, reserved)
+
+
+def _train_fields(table: Any, where: str) -> dict[str, Any]:
+    """TrainConfig overrides; ``model``, a table of the preset's shape and sampler fields, checked as those."""
+    table = _table(table, where)
+    checked = _fields(TrainConfig, {k: v for k, v in table.items() if k != "model"}, where)
+    if "model" in table:
+        checked["model"] = _model_fields(table["model"], f"{where}.model")
+    return checked
 
 
 def _model_fields(table: Any, where: str) -> dict[str, Any]:
@@ -325,7 +334,7 @@ def _task_fields(table: Any, where: str) -> dict[str, Any]:
 
 _SECTION_PARSERS: dict[str, Callable[[Any, str], dict[str, Any]]] = {
     "collect": lambda t, w: _fields(CollectConfig, t, w),
-    "train": lambda t, w: _fields(TrainConfig, t, w),
+    "train": _train_fields,
     "eval": lambda t, w: _fields(EvalSettings, t, w),
     "task": _task_fields,
 }
@@ -450,7 +459,9 @@ def _parse(data: Mapping[str, Any], name: str, source: str) -> Recipe:
         table = _table(table, where)
         _keys(table, SECTIONS, where)
         profiles[pname] = _sections(table, where)
-        clash = [(p.name, k) for p in policies for k in p.train if k in profiles[pname].get("train", {})]
+        over = profiles[pname].get("train", {})
+        clash = [(p.name, k) for p in policies for k in p.train if k in over]
+        clash += [(p.name, f"model.{k}") for p in policies for k in p.model if k in over.get("model", {})]
         if clash:
             raise RecipeError(f"{where}.train sets {sorted({k for _, k in clash})}, which policies "
                               f"{sorted({n for n, _ in clash})} set themselves; "
