@@ -17,11 +17,11 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def run_benchmark(script: str, out: Path, timeout: float = 300) -> dict:
+def run_benchmark(script: str, out: Path, timeout: float = 300, *args: str) -> dict:
     # One thread, as the suite runs (conftest.py); the benchmark itself reads OMP_NUM_THREADS.
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, str(BENCHMARKS / script), "--smoke", "--out", str(out)], check=True, env=env,
-                   timeout=timeout)
+    subprocess.run([sys.executable, str(BENCHMARKS / script), "--smoke", "--out", str(out), *args], check=True,
+                   env=env, timeout=timeout)
     return json.loads(out.read_text())
 
 
@@ -69,8 +69,11 @@ def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
 
 @pytest.mark.slow
 def test_demo_benchmark_runs_the_baseline_and_this_checkout_and_reads_their_result_bars(tmp_path):
-    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", timeout=900)
-    assert result["profile"] == "smoke" and len(result["baseline"]) == 40 and result["speedup"] > 0
+    # The baseline at HEAD: the same worktree path as the default commit's, at this code's smoke cost.
+    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", 900, "--baseline", "HEAD")
+    head = subprocess.run(["git", "-C", str(BENCHMARKS.parent), "rev-parse", "HEAD"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    assert result["profile"] == "smoke" and result["baseline"] == head and result["speedup"] > 0
     assert set(result["sides"]) == {"baseline", "this checkout"}
     for side in result["sides"].values():
         assert side["seconds"] > 0 and isinstance(side["bar"]["met"], bool)

@@ -44,7 +44,8 @@ def three_cells(grid: str) -> str:
 # README's value.
 TINY: dict[str, dict[str, str | Callable[[str], str]]] = {
     "collect": {"--episodes": "1"},
-    "train": {"--steps": "4"},
+    # A one-layer, width-32 model sampled in 2 DDIM steps, so that every later eval of the run is cheap too.
+    "train": {"--steps": "4", "--model.layers": "1", "--model.width": "32", "--model.num-inference-steps": "2"},
     # Workers 0 steps the envs in this process: spawning two adds more time than the three episodes take.
     "eval": {"--episodes": "1", "--workers": "0", "--sweep": three_cells},
     "probe": {"--episodes": "1", "--grid": "additive:x:-0.5..0.5:2", "--windows": "4", "--steps": "3"},

@@ -18,7 +18,7 @@ steps are a short run, `make demo` trains 6000. ``tiny`` only checks that the ex
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import icadapt
@@ -35,11 +35,13 @@ class Budget:
     batch_size: int
     grid: str
     episodes: int
+    model: dict = field(default_factory=dict)  # the cpu preset's fields changed (TrainConfig.model)
 
 
 BUDGETS = {
     "small": Budget(demos=30, steps=3000, batch_size=32, grid="additive:x:-1.0..1.0:5", episodes=10),
-    "tiny": Budget(demos=4, steps=10, batch_size=8, grid="additive:x:-0.5..0.5:2", episodes=1),
+    "tiny": Budget(demos=4, steps=10, batch_size=8, grid="additive:x:-0.5..0.5:2", episodes=1,
+                   model={"layers": 1, "width": 32, "num_inference_steps": 2}),
 }
 
 
@@ -64,7 +66,7 @@ def main() -> None:
                                           drop_noops=False, progress=False))
     # A short run: the estimator learns at 10x the learning rate, as `make demo` trains it.
     run = icadapt.train(icadapt.TrainConfig(data=str(out / "demos.hdf5"), out=str(out / "run"), obs_encoder="state",
-                                            train_dynamics=TRAIN_DYNAMICS, steps=budget.steps,
+                                            model=budget.model, train_dynamics=TRAIN_DYNAMICS, steps=budget.steps,
                                             batch_size=budget.batch_size, estimator_lr_scale=10.0,
                                             checkpoint_every=budget.steps, progress=False))
     curves = [sweep(str(run), out / "sweeps" / "policy", budget), sweep("expert", out / "sweeps" / "expert", budget)]
