@@ -279,14 +279,14 @@ def test_a_new_family_is_one_registered_class_and_parses_specs_and_grids_like_th
 
         @classmethod
         def parse(cls, dims, params, fail):
-            (k,) = dynamics._numbers(params, ("k",), fail)
+            (k,) = dynamics.parse_numbers(params, ("k",), fail)
             if k <= 0:
                 raise fail(f"k = {k} (expected k > 0)")
             return cls(dims, k)
 
         @property
         def spec(self) -> str:
-            return f"gain:{dynamics._fmt_dims(self.dims)}:{dynamics._fmt(self.k)}"
+            return f"gain:{dynamics.format_dims(self.dims)}:{dynamics.format_number(self.k)}"
 
         def _draw(self, rng, shape):
             return np.full(shape + (len(self.dims),), self.k)
@@ -314,7 +314,7 @@ def test_a_new_family_is_one_registered_class_and_parses_specs_and_grids_like_th
         with pytest.raises(TypeError, match="Bare takes parameters, so it needs an `example` spec"):
             dynamics.register_dynamics(type("Bare", (Gain,), {"family": "bare", "example": ""}))
     finally:
-        dynamics._REGISTRY.pop("gain")
+        dynamics.base._REGISTRY.pop("gain")
     with pytest.raises(ValueError, match="unknown family 'gain'"):
         parse_dynamics("gain:x:0.5")
 
