@@ -48,8 +48,7 @@ def red_text(sweep: Path) -> str:
 
 
 def main() -> None:
-    tasks = sorted(p.parent.parent.parent for p in HERE.glob("*/sweeps/additive/*/sweep.json"))
-    tasks = sorted(set(tasks))
+    tasks = sorted({p.parents[3] for p in HERE.glob("*/sweeps/additive/*/sweep.json")})
     found = [(task, task / "sweeps" / "additive" / name) for task in tasks for name in POLICIES
              if (task / "sweeps" / "additive" / name / "sweep.json").exists()]
     found = [(task, sweep) for task, sweep in found if complete(sweep)]
