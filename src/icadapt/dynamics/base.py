@@ -74,10 +74,12 @@ def format_number(value: float) -> str:
 
 
 def format_dims(dims: tuple[int, ...]) -> str:
+    """``x+z``: dims as a spec writes them (names for 0..5 and the gripper, indices beyond)."""
     return "+".join("gripper" if d == GRIPPER else DIM_NAMES[d] if d < len(DIM_NAMES) else str(d) for d in dims)
 
 
 def format_range(low: float, high: float) -> str:
+    """A point as a number, a range as ``U(lo,hi)``: what `parse_range` reads back."""
     return format_number(low) if low == high else f"U({format_number(low)},{format_number(high)})"
 
 

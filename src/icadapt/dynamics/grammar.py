@@ -37,6 +37,7 @@ def _parse_dims(text: str, fail: Fail) -> tuple[int, ...]:
 
 
 def parse_number(text: str, what: str, fail: Fail) -> float:
+    """One finite number of a spec; ``what`` names it in ``fail``'s error."""
     try:
         value = float(text)
     except ValueError:
@@ -47,6 +48,7 @@ def parse_number(text: str, what: str, fail: Fail) -> float:
 
 
 def parse_numbers(text: str, names: tuple[str, ...], fail: Fail) -> list[float]:
+    """Exactly ``len(names)`` comma-separated numbers (``0.3,50`` for ``("amplitude", "period")``)."""
     parts = text.split(",")
     if len(parts) != len(names):
         raise fail(f"expected {len(names)} numbers '{','.join(names)}', got {text!r}")
