@@ -371,7 +371,7 @@ def test_sigkill_mid_write_leaves_no_final_file(tmp_path: Path) -> None:
                     print("writing", flush=True)
         """
     )
-    src = Path(episodes_module.__file__).resolve().parents[2]
+    src = Path(episodes_module.__file__).resolve().parents[3]
     pythonpath = os.pathsep.join([str(src), os.environ.get("PYTHONPATH", "")])
     env = {**os.environ, "PYTHONPATH": pythonpath, "OMP_NUM_THREADS": "1"}
     process = subprocess.Popen(

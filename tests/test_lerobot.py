@@ -19,6 +19,7 @@ from icadapt.cli import main  # noqa: E402
 from icadapt.data import lerobot  # noqa: E402
 from icadapt.data.episodes import Episode, EpisodeFile, EpisodeFileError, EpisodeWriter, read_episodes  # noqa: E402
 from icadapt.data.lerobot import export_lerobot, read_lerobot  # noqa: E402
+from icadapt.data.lerobot.stats import _histogram_quantiles  # noqa: E402
 from icadapt.data.windows import WindowDataset  # noqa: E402
 from icadapt.dynamics import parse_dynamics  # noqa: E402
 from icadapt.errors import ExistsError, InputError  # noqa: E402
@@ -359,7 +360,7 @@ def test_histogram_quantiles_are_numpys() -> None:
     rng = np.random.default_rng(2)
     for values in (rng.integers(0, 256, 1000), rng.integers(3, 9, 7), np.array([200]), np.array([0, 255])):
         counts = np.bincount(values, minlength=256)
-        np.testing.assert_allclose(lerobot._histogram_quantiles(counts), np.quantile(values, lerobot.QUANTILES))
+        np.testing.assert_allclose(_histogram_quantiles(counts), np.quantile(values, lerobot.QUANTILES))
 
 
 def test_a_dataset_lerobot_wrote_reads_by_its_column_names(demos: Path, tmp_path: Path) -> None:
@@ -419,7 +420,7 @@ def test_a_failed_export_leaves_nothing(demos: Path, tmp_path: Path, monkeypatch
     def fail(*args: Any) -> None:
         raise OSError("disk full")
 
-    monkeypatch.setattr(lerobot, "_write_tasks", fail)
+    monkeypatch.setattr("icadapt.data.lerobot.write._write_tasks", fail)
     with pytest.raises(OSError, match="disk full"):
         export_lerobot(demos, tmp_path / "lerobot")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.hdf5"]
