@@ -239,7 +239,7 @@ def test_import_replays_official_demos_without_noops(state_env, tmp_path):
 def test_loading_libero_prints_no_robosuite_macro_advice():
     """robosuite's "No private macro file found!" (three lines on every import) is not for icadapt's users;
     its defaults stay in force."""
-    code = ("from icadapt.envs.libero import _libero_modules; _libero_modules(); import robosuite.macros as m; "
+    code = ("from icadapt.envs.libero.runtime import _libero_modules; _libero_modules(); import robosuite.macros as m; "
             "print(m.SIMULATION_TIMESTEP)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     assert "macro" not in done.stderr and "macro" not in done.stdout
