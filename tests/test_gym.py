@@ -23,7 +23,8 @@ from icadapt.evaluate import rollout
 from icadapt.records import episode_jobs
 from icadapt.policies import PolicySpec
 from icadapt.report import ReportConfig, write_report
-from icadapt.sweep import CELLS_FILE, CURVE_FILE, RED_FILE, SWEEP_FILE, EvalConfig, run_eval
+from icadapt.results import CELLS_FILE, RED_FILE, SWEEP_FILE
+from icadapt.sweep import CURVE_FILE, EvalConfig, run_eval
 
 PICK_PLACE = "icadapt/metaworld-pick-place-v3"
 GRID = "additive:x:-0.3..0.3:3"

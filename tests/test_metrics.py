@@ -439,7 +439,7 @@ def test_published_red_json_loads_and_matches_its_cells(path):
 
 def test_a_sweeps_red_json_carries_the_brackets_and_the_bootstrap(tmp_path):
     from icadapt.plots import Curve
-    from icadapt.sweep import RED_FILE, _write_red
+    from icadapt.results import RED_FILE, _write_red
 
     eps, rate = _policy_a_curve()
     k, n = _counts(rate, 20)

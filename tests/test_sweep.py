@@ -17,22 +17,9 @@ from icadapt.envs import make_task
 from icadapt.records import EpisodeResult
 from icadapt.policies import PolicySpec
 from icadapt.provenance import environment, git_commit
-from icadapt.sweep import (
-    CELLS_FILE,
-    CSV_FILE,
-    CURVE_FILE,
-    SWEEP_FILE,
-    CellResult,
-    LocalExecutor,
-    RayExecutor,
-    SweepSpec,
-    format_table,
-    grid_cells,
-    load_cells,
-    run_sweep,
-    schedule_cells,
-    training_delta,
-)
+from icadapt.executors import LocalExecutor, RayExecutor
+from icadapt.results import CELLS_FILE, CSV_FILE, SWEEP_FILE, CellResult, format_table, load_cells
+from icadapt.sweep import CURVE_FILE, SweepSpec, grid_cells, run_sweep, schedule_cells, training_delta
 
 GRID = "additive:x:-0.2..0.2:3"
 LOCAL = LocalExecutor(workers=0, slots=2)

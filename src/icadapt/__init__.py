@@ -33,9 +33,9 @@ _EXPORTS = {
     "run_eval": "icadapt.sweep",
     "PolicySpec": "icadapt.policies",
     "SweepSpec": "icadapt.sweep",
-    "LocalExecutor": "icadapt.sweep",
+    "LocalExecutor": "icadapt.executors",
     "run_sweep": "icadapt.sweep",
-    "load_cells": "icadapt.sweep",
+    "load_cells": "icadapt.results",
     "sweep_policy": "icadapt.anypolicy",  # any object with reset() and select_action(obs)
     "SuccessRate": "icadapt.metrics",
     "wilson_interval": "icadapt.metrics",

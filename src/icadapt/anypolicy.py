@@ -29,7 +29,9 @@ from icadapt.evaluate import rollout
 from icadapt.records import EpisodeResult
 from icadapt.policies import OBJECT, PolicySpec
 from icadapt.gym import NAMESPACE, task_name
-from icadapt.sweep import Cell, SweepResult, SweepSpec, run_sweep, sweep_jobs
+from icadapt.executors import sweep_jobs
+from icadapt.results import SweepResult
+from icadapt.sweep import Cell, SweepSpec, run_sweep
 
 
 class SingleEnvPolicy:

@@ -31,7 +31,9 @@ from icadapt.evaluate import record_videos
 from icadapt.policies import PolicySpec
 from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report
-from icadapt.sweep import LocalExecutor, SweepResult, SweepSpec, run_sweep
+from icadapt.executors import LocalExecutor
+from icadapt.results import SweepResult
+from icadapt.sweep import SweepSpec, run_sweep
 from icadapt.policy import PolicyConfig
 from icadapt.training import LOG_FILE, TrainConfig, resolve_policy_config, train_or_reuse
 

@@ -47,7 +47,8 @@ from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
 from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
-from icadapt.sweep import RED_FILE, sweep_cells, training_delta
+from icadapt.results import RED_FILE
+from icadapt.sweep import sweep_cells, training_delta
 
 
 @dataclass(frozen=True)

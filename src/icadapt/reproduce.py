@@ -40,7 +40,9 @@ from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
 from icadapt.report import ReportConfig, write_report
-from icadapt.sweep import SWEEP_FILE, LocalExecutor, run_sweep
+from icadapt.executors import LocalExecutor
+from icadapt.results import SWEEP_FILE
+from icadapt.sweep import run_sweep
 from icadapt.training import train_or_reuse
 
 

@@ -10,11 +10,8 @@ Output directory::
                     grid brackets and bootstrap interval (`icadapt.metrics.red_from_counts`)
     videos/         mp4 rollouts of chosen cells
 
-``cells.jsonl`` is rewritten whole after each cell, to a temporary file that is
-fsynced and renamed over the old one. Appending a line would be cheaper, but a
-crash or a kill during the write could leave a torn last line that the next
-resume must guess about; a rename is atomic, so a reader sees either the old
-complete file or the new one. The files stay small (a few MB even with traces).
+The files of the cells, the sweep and RED are `icadapt.results`'s; the executors that run the
+episodes, here or on a Ray cluster, are `icadapt.executors`'s.
 
 Resume: rerunning the same sweep into the same directory skips the cells already
 in ``cells.jsonl``; a ``sweep.json`` that describes another sweep is refused.
@@ -26,43 +23,39 @@ and a resumed sweep's cells are those an uninterrupted run would have given.
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Sequence
 
-import numpy as np
-
-from icadapt import __version__
 from icadapt.config import MAX_EPISODES, EvalConfig
 from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_grid
 from icadapt.device import resolve_device
 from icadapt.envs import Task, make_task
-from icadapt.errors import ExistsError, InputError, StateError
-from icadapt.fileio import DirectoryLock, read_json, remove_temporaries, write_text_atomic
-from icadapt.evaluate import record_videos, rollout
-from icadapt.records import EpisodeJob, EpisodeResult, episode_jobs
+from icadapt.errors import InputError, StateError
+from icadapt.executors import Executor, LocalExecutor, RayExecutor
+from icadapt.fileio import DirectoryLock, remove_temporaries
+from icadapt.evaluate import record_videos
+from icadapt.records import EpisodeResult
 from icadapt.policies import PolicySpec
-from icadapt.lanes import rollout_lanes
-from icadapt.metrics import REDResult, SuccessRate, format_red, red_from_counts
+from icadapt.metrics import format_red
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.progress import progress_bar
-from icadapt.provenance import environment, kernel_differences, record
+from icadapt.results import (
+    CELLS_FILE,
+    SWEEP_FILE,
+    CellResult,
+    SweepResult,
+    _check_sweep_file,
+    _write_cells,
+    _write_red,
+    load_cells,
+    print_table,
+)
 
-SWEEP_FILE = "sweep.json"
-CELLS_FILE = "cells.jsonl"
-CSV_FILE = "cells.csv"
 CURVE_FILE = "success_curve.png"
 BARS_FILE = "schedules.png"
-RED_FILE = "red.json"
 VIDEO_DIR = "videos"
-_CSV_HEADER = (
-    "cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "errors", "wall_time",
-)
 
 
 @dataclass(frozen=True)
@@ -144,285 +137,6 @@ class SweepSpec:
             traces=bool(data["traces"]),
         )
 
-
-@dataclass(frozen=True)
-class CellResult:
-    """A finished cell: its episode records, in episode order."""
-
-    cell: str
-    value: float | None
-    records: tuple[EpisodeResult, ...]
-
-    @property
-    def success(self) -> SuccessRate:
-        return SuccessRate(sum(r.success for r in self.records), len(self.records))
-
-    @property
-    def mean_steps(self) -> float:
-        return float(np.mean([r.steps for r in self.records]))
-
-    @property
-    def errors(self) -> int:
-        return sum(r.error is not None for r in self.records)
-
-    @property
-    def wall_time(self) -> float:
-        """Seconds from the cell's first reset to its last episode's end."""
-        return max(r.started + r.wall_time for r in self.records) - min(r.started for r in self.records)
-
-    def summary(self) -> dict[str, Any]:
-        s = self.success
-        lo, hi = s.interval
-        return {
-            "cell": self.cell,
-            "value": self.value,
-            "successes": s.successes,
-            "episodes": s.episodes,
-            "rate": s.rate,
-            "ci_low": lo,
-            "ci_high": hi,
-            "mean_steps": self.mean_steps,
-            "errors": self.errors,
-            "wall_time": self.wall_time,
-        }
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**self.summary(), "records": [r.to_dict() for r in self.records]}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], cell_index: int) -> CellResult:
-        records = tuple(EpisodeResult.from_dict(r, cell=cell_index) for r in data["records"])
-        value = data["value"]
-        return cls(cell=str(data["cell"]), value=None if value is None else float(value), records=records)
-
-
-@dataclass(frozen=True)
-class SweepResult:
-    spec: SweepSpec
-    out_dir: Path
-    cells: tuple[CellResult, ...]
-    plot: Path
-    red: REDResult | None
-    wall_time: float
-    skipped: int = 0
-
-    def table(self) -> str:
-        return format_table(self.cells)
-
-
-class Executor(Protocol):
-    """Runs the episodes of some cells and reports each finished episode (with ``cell`` = the cell's index)."""
-
-    def run(
-        self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
-    ) -> None: ...
-
-
-def sweep_jobs(spec: SweepSpec, cells: Sequence[tuple[int, Cell]]) -> list[EpisodeJob]:
-    """The episodes of ``cells`` (index in the sweep, cell), in order: episode k of each gets env seed ``seed + k``."""
-    return [job for i, cell in cells for job in episode_jobs(cell.dynamics, spec.episodes, spec.seed, cell=i)]
-
-
-@dataclass(frozen=True)
-class LocalExecutor:
-    """The process-based engine: ``slots`` envs over ``workers`` spawned processes, per lane.
-
-    With one lane the policy runs here; with ``lanes`` > 1 each lane is a process with its own copy of
-    the policy (`icadapt.lanes`), so that inference, most of a learned policy's time, uses as many cores.
-    All pending cells' episodes form one queue (per lane), so slots do not idle at cell boundaries. The
-    policy runs on ``device`` (a torch device or its name, `icadapt.device.resolve_device`), the envs on
-    the CPU; the device is not part of the sweep's description, so a sweep resumes on another one.
-    """
-
-    workers: int = 2
-    slots: int = 4
-    device: str = "cpu"
-    lanes: int = 1
-
-    def __post_init__(self) -> None:
-        if self.workers < 0 or self.slots <= 0 or self.lanes <= 0:
-            raise InputError(f"local executor needs workers >= 0, slots > 0 and lanes > 0, got {self.workers}, "
-                             f"{self.slots}, {self.lanes}")
-        resolve_device(str(self.device), "the local executor's device")
-
-    def run(
-        self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
-    ) -> None:
-        device = resolve_device(str(self.device), "the local executor's device")
-        jobs = sweep_jobs(spec, cells)
-        if self.lanes > 1:
-            rollout_lanes(spec.task, spec.policy, jobs, lanes=self.lanes, slots=self.slots, workers=self.workers,
-                          traces=spec.traces, device=str(device), on_result=on_result)
-            return
-        rollout(spec.task, spec.policy.build(spec.task, device), jobs, slots=self.slots, workers=self.workers,
-                traces=spec.traces, on_result=on_result)
-
-
-def _ray_batch(task: Task, policy: PolicySpec, jobs: list[EpisodeJob], slots: int, traces: bool) -> list[EpisodeResult]:
-    """One Ray task: a batch of episodes, stepped in the Ray worker's own process."""
-    return rollout(task, policy.build(task), jobs, slots=slots, workers=0, traces=traces)
-
-
-@dataclass(frozen=True)
-class RayExecutor:
-    """Spreads batches of ``batch`` episodes over a Ray cluster, one CPU each.
-
-    ``address`` is passed to ``ray.init`` (``"auto"`` joins a running cluster;
-    None starts a local one) unless Ray is already initialised. Each batch runs
-    with ``slots`` envs in its Ray worker. The cluster's workers must be able to
-    import icadapt.
-    """
-
-    address: str | None = None
-    batch: int = 10
-    slots: int = 1
-    num_cpus: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.batch <= 0 or self.slots <= 0 or self.num_cpus <= 0:
-            raise InputError(f"ray executor needs batch, slots and num_cpus > 0, got {self.batch}, {self.slots}, {self.num_cpus}")
-
-    def run(
-        self, spec: SweepSpec, cells: Sequence[tuple[int, Cell]], on_result: Callable[[EpisodeResult], None]
-    ) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise StateError("the ray executor needs Ray: pip install 'icadapt[ray]'") from None
-        owns = not ray.is_initialized()
-        if owns:
-            ray.init(address=self.address)
-        remote = ray.remote(num_cpus=self.num_cpus)(_ray_batch)
-        jobs = sweep_jobs(spec, cells)
-        pending = [
-            remote.remote(spec.task, spec.policy, jobs[i : i + self.batch], self.slots, spec.traces)
-            for i in range(0, len(jobs), self.batch)
-        ]
-        try:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                for result in ray.get(done[0]):
-                    on_result(result)
-        finally:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            if owns:
-                ray.shutdown()
-
-
-# --- files ---------------------------------------------------------------------------------
-
-
-def _check_sweep_file(out: Path, spec: SweepSpec) -> bool:
-    """Write ``sweep.json``, or check that the one there describes ``spec``; returns whether it was written."""
-    path = out / SWEEP_FILE
-    want = spec.describe()
-    if not path.exists():
-        if (out / CELLS_FILE).exists():
-            raise ExistsError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
-        write_text_atomic(path, json.dumps({**want, **record(), "icadapt": __version__,
-                                            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
-        return True
-    have = read_json(path, f"the description of the sweep in {out}")
-    if isinstance(have.get("policy"), dict):
-        # Written before PolicySpec grew a field: compare it with that field at its default.
-        try:
-            have["policy"] = PolicySpec.from_dict(have["policy"]).to_dict()
-        except (TypeError, ValueError) as err:
-            raise InputError(f"{path}: 'policy' is not a policy description ({err})") from None
-    differ = [key for key in want if have.get(key) != want[key]]
-    if differ:
-        details = "; ".join(f"{k}: {have.get(k)!r} there, {want[k]!r} now" for k in differ)
-        raise InputError(
-            f"{path} describes a different sweep ({details}); resume only the same sweep, "
-            "or write to another output directory"
-        )
-    if moved := kernel_differences(have.get("environment"), environment()):
-        warnings.warn(f"{path}: its first cells ran elsewhere ({'; '.join(moved)}); the cells run now may differ "
-                      "from what that machine would have given (icadapt.provenance)", stacklevel=3)
-    return False
-
-
-def load_cells(out_dir: str | Path, spec: SweepSpec) -> dict[str, CellResult]:
-    """The finished cells in ``out_dir/cells.jsonl``, checked against ``spec``."""
-    path = Path(out_dir) / CELLS_FILE
-    if not path.exists():
-        return {}
-    index = {c.label: i for i, c in enumerate(spec.cells)}
-    done: dict[str, CellResult] = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            data = json.loads(line)
-            label = data["cell"]
-            if label not in index:
-                raise InputError(f"cell {label!r} is not in this sweep")
-            result = CellResult.from_dict(data, index[label])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-            raise InputError(f"{path}, line {number}: not a finished cell of this sweep ({err})") from None
-        if len(result.records) != spec.episodes:
-            raise InputError(f"{path}, line {number}: cell {label!r} has {len(result.records)} episodes, "
-                             f"the sweep has {spec.episodes}")
-        done[label] = result
-    return done
-
-
-def _write_cells(out: Path, spec: SweepSpec, done: dict[str, CellResult]) -> None:
-    ordered = [done[c.label] for c in spec.cells if c.label in done]
-    write_text_atomic(out / CELLS_FILE, "".join(json.dumps(r.to_dict()) + "\n" for r in ordered))
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(_CSV_HEADER)
-    for r in ordered:
-        s = r.summary()
-        writer.writerow(["" if s[k] is None else s[k] for k in _CSV_HEADER])
-    write_text_atomic(out / CSV_FILE, buf.getvalue())
-
-
-# --- tables --------------------------------------------------------------------------------
-
-
-def _rows(cells: Sequence[CellResult]) -> list[tuple[str, str, str, str, str]]:
-    rows = []
-    for r in cells:
-        s = r.success
-        lo, hi = s.interval
-        rows.append((
-            r.cell, f"{100 * s.rate:.1f}% ({s.successes}/{s.episodes})",
-            f"[{100 * lo:.1f}, {100 * hi:.1f}]", f"{r.mean_steps:.1f}", str(r.errors),
-        ))
-    return rows
-
-
-_TABLE_HEADER = ("cell", "success", "95% CI", "mean steps", "errors")
-
-
-def format_table(cells: Sequence[CellResult]) -> str:
-    """A plain-text table of cell, success and 95 % Wilson CI."""
-    rows = [_TABLE_HEADER, *_rows(cells)]
-    widths = [max(len(row[i]) for row in rows) for i in range(len(_TABLE_HEADER))]
-    lines = ["  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in rows]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
-
-
-def print_table(cells: Sequence[CellResult], title: str = "") -> None:
-    """Print the table with rich when it is installed, else as plain text."""
-    try:
-        from rich.console import Console
-        from rich.table import Table
-        from rich.text import Text
-    except ImportError:
-        print(f"{title}\n{format_table(cells)}" if title else format_table(cells))
-        return
-    # Text, not str: specs like "additive:x:=0" would otherwise render ":x:" as an emoji.
-    table = Table(title=Text(title) if title else None)
-    for name in _TABLE_HEADER:
-        table.add_column(name, justify="left" if name == "cell" else "right")
-    for row in _rows(cells):
-        table.add_row(*(Text(v) for v in row))
-    Console().print(table)
 
 
 # --- the sweep -----------------------------------------------------------------------------
@@ -573,16 +287,6 @@ def run_sweep(
             if red is not None:
                 print(f"RED (delta {delta:g}; mean [bootstrap 95% over episodes], grid bracket): {format_red(red)}")
         return SweepResult(spec, out, cells, plot, red, time.perf_counter() - start, skipped)
-
-
-def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
-    try:
-        red = red_from_counts(curve.eps, curve.successes, curve.episodes, delta)
-    except ValueError as err:
-        write_text_atomic(out / RED_FILE, json.dumps({"delta": delta, "error": str(err)}, indent=2) + "\n")
-        return None
-    write_text_atomic(out / RED_FILE, json.dumps(red.to_dict(), indent=2) + "\n")
-    return red
 
 
 def run_eval(cfg: EvalConfig) -> SweepResult:
