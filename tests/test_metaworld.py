@@ -1,5 +1,8 @@
 """Meta-World tasks, the dynamics wrapper and the scripted expert, on the real simulator."""
 
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -108,6 +111,16 @@ def test_pixels_mode_renders_an_upright_frame_plus_proprio():
     assert wood[32:].mean() > 0.2 > wood[:32].mean()
     assert arm[:32].mean() > 2 * arm[32:].mean()
     env.close()
+
+
+def test_a_process_that_renders_can_then_import_the_training_stack():
+    """Mesa's LLVM, loaded by the first GL context, crashed a later ``import triton`` (diffusers imports it):
+    collecting pixel demonstrations and then training in one process died with SIGSEGV."""
+    code = ("from icadapt.envs import make_task; env = make_task('metaworld/pick-place-v3', obs_mode='pixels')"
+            ".make_env(); env.reset(seed=0); env.close(); import diffusers; print('imported')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0 and done.stdout.strip().endswith("imported"), done.stderr[-2000:]
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ its own simulator: MuJoCo GL contexts do not survive a fork.
 
 from __future__ import annotations
 
+import importlib.util
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, Sequence, runtime_checkable
@@ -20,6 +21,19 @@ if TYPE_CHECKING:
     from icadapt.dynamics import Dynamics
 
 OBS_MODES = ("state", "pixels")
+
+
+def before_gl_context() -> None:
+    """Load triton, where it is installed, before the process's first MuJoCo GL context.
+
+    Headless MuJoCo renders through Mesa (EGL or OSMesa), whose llvmpipe puts its LLVM in the global
+    symbol table. triton, which torch installs and diffusers imports, exports its own LLVM, and loaded
+    after Mesa's it binds to that copy and crashes the interpreter (SIGSEGV): a process that renders
+    frames and then trains on them died on ``import diffusers``. Loaded first, both work. Every
+    renderer icadapt builds calls this first.
+    """
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
 
 
 class Policy(Protocol):

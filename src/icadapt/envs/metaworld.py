@@ -16,7 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from icadapt.envs.base import ScriptedExpert, Task
+from icadapt.envs.base import ScriptedExpert, Task, before_gl_context
 from icadapt.errors import InputError
 
 STATE_SLICES = (slice(0, 18), slice(36, 39))
@@ -105,6 +105,7 @@ class MetaWorldEnv(gym.Env):
         import mujoco
 
         if self._renderer is None:
+            before_gl_context()
             model = self.sim.model
             model.vis.quality.offsamples = 0  # no multisampling: ~6 ms a frame on CPU instead of ~40
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.image_size)

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import numpy as np
 
+from icadapt.envs.base import before_gl_context
 from icadapt.envs.libero.expert import EXPERT_RECIPES
 from icadapt.envs.libero.runtime import _libero_modules
 from icadapt.errors import InputError
@@ -128,6 +129,7 @@ class LiberoEnv(gym.Env):
         self._cameras: list[str] = []
         if task.obs_mode == "pixels":
             self._cameras = [AGENTVIEW] + ([EYE_IN_HAND] if task.wrist_camera else [])
+            before_gl_context()
             self._env = OffScreenRenderEnv(
                 camera_names=self._cameras, camera_heights=task.image_size, camera_widths=task.image_size, **common
             )
@@ -256,6 +258,7 @@ class LiberoEnv(gym.Env):
         if self._sim._render_context_offscreen is None:
             from robosuite.utils.binding_utils import MjRenderContextOffscreen
 
+            before_gl_context()
             context = MjRenderContextOffscreen(self._sim, device_id=-1)
             context.vopt.geomgroup[0] = 0  # collision geoms hidden, as robosuite does
             _track_renderer(self)
