@@ -19,7 +19,8 @@ from icadapt.claims import (
     judge_target,
     red_range,
 )
-from icadapt.metrics import SuccessRate, red_from_counts
+from icadapt.metrics import SuccessRate
+from icadapt.red import red_from_counts
 
 GRID = [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]
 
@@ -108,7 +109,7 @@ def test_red_range_is_the_bootstrap_interval_around_the_point_estimate():
     point, low, high = red_range(curve(A_RATES, n=200))
     assert low <= point <= high
     boot = red_from_counts(GRID, [round(r * 200) for r in A_RATES], [200] * len(GRID), 0.5).bootstrap
-    assert (low, high) == (boot.mean.low, boot.mean.high)  # one computation, in icadapt.metrics
+    assert (low, high) == (boot.mean.low, boot.mean.high)  # one computation, in icadapt.red
     assert point == pytest.approx(0.75)  # crosses 20% halfway between 0.75 and 1.0 on both sides
     assert red_range(flat(0.0)) is None  # no in-distribution success: RED is undefined
     assert red_range(flat(0.5, delta=None)) is None

@@ -37,7 +37,8 @@ from pathlib import Path
 
 import pytest
 
-from icadapt.metrics import relative_extrapolation_distance, wilson_interval
+from icadapt.metrics import wilson_interval
+from icadapt.red import relative_extrapolation_distance
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs" / "results").glob("**/README.md"))]

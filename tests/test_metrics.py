@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from icadapt.metrics import (
+from icadapt.metrics import SuccessRate, wilson_interval
+from icadapt.red import (
     REDResult,
     SideRED,
-    SuccessRate,
     format_mean,
     format_red,
     format_side,
@@ -16,7 +16,6 @@ from icadapt.metrics import (
     red_bootstrap,
     red_from_counts,
     relative_extrapolation_distance,
-    wilson_interval,
 )
 
 

@@ -5,7 +5,8 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from icadapt.metrics import format_mean, red_from_counts, wilson_interval
+from icadapt.metrics import wilson_interval
+from icadapt.red import format_mean, red_from_counts
 from icadapt.plots import Curve, _red_text, plot_schedule_bars, plot_success_curves, shared_delta
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -83,7 +83,8 @@ def published_sweep(root, name, counts, delta=0.5, episodes=20):
     """A grid sweep as a published directory holds it: its cells, and the red.json its sweep wrote, but not its run."""
     import csv
 
-    from icadapt.metrics import red_from_counts, wilson_interval
+    from icadapt.metrics import wilson_interval
+    from icadapt.red import red_from_counts
 
     grid = [-1.0, -0.5, 0.0, 0.5, 1.0]
     out = root / name
@@ -103,7 +104,7 @@ def published_sweep(root, name, counts, delta=0.5, episodes=20):
 
 
 def test_report_gives_red_with_its_bootstrap_interval_and_grid_bracket(tmp_path):
-    from icadapt.metrics import format_interval, format_mean, format_side
+    from icadapt.red import format_interval, format_mean, format_side
 
     red = published_sweep(tmp_path, "adapts", [4, 16, 18, 17, 10])
     published_sweep(tmp_path, "fails", [0, 0, 0, 0, 0])

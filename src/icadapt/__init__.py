@@ -39,8 +39,8 @@ _EXPORTS = {
     "sweep_policy": "icadapt.anypolicy",  # any object with reset() and select_action(obs)
     "SuccessRate": "icadapt.metrics",
     "wilson_interval": "icadapt.metrics",
-    "red_from_counts": "icadapt.metrics",
-    "format_red": "icadapt.metrics",
+    "red_from_counts": "icadapt.red",
+    "format_red": "icadapt.red",
     "Curve": "icadapt.plots",
     "plot_success_curves": "icadapt.plots",
     "IcadaptError": "icadapt.errors",

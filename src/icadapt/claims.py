@@ -16,7 +16,7 @@ Every judgement compares 95% Wilson intervals of success pooled over the cells a
 A claim that something does *not* help swaps the first two outcomes. A claim made of several
 comparisons is reproduced when all of them are, not reproduced when any of them is not.
 
-RED's interval is the bootstrap interval over episodes that `icadapt.metrics.red_from_counts`
+RED's interval is the bootstrap interval over episodes that `icadapt.red.red_from_counts`
 computes (each cell's episodes resampled, seeded: the same interval on every run); `red_range`
 returns it. Two REDs are told apart when their intervals separate, as success rates are, and a
 target on RED (``RED >= 55%``) is met only when the interval's lower bound reaches it
@@ -33,7 +33,8 @@ from typing import Any
 from icadapt.dynamics import parse_dynamics
 from icadapt.errors import InputError
 from icadapt.fields import build, read_fields, typed
-from icadapt.metrics import SuccessRate, red_from_counts
+from icadapt.metrics import SuccessRate
+from icadapt.red import red_from_counts
 
 MIN_EFFECT = 0.10
 """The smallest success-rate difference a claim counts as a difference (10 points)."""
@@ -115,7 +116,7 @@ def red_range(result: Evaluated) -> tuple[float, float, float] | None:
     """RED (mean of both sides) and its bootstrap 95% interval over episodes; None when RED is undefined.
 
     The upper end is ``inf`` when the grid ends before the resampled curves fall to the threshold often
-    enough to bound it (`icadapt.metrics.Interval.open_high`): RED is then only known from below.
+    enough to bound it (`icadapt.red.Interval.open_high`): RED is then only known from below.
     """
     if result.delta is None:
         return None

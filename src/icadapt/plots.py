@@ -3,10 +3,10 @@
 ``plot_success_curves`` draws success rate against a constant perturbation eps (the
 paper's Fig. 3, and Fig. 4 when several curves overlay): 95 % Wilson bands, solid lines
 inside each curve's training range and bold dashed lines outside it, the training range
-shaded, and each curve's relative extrapolation distance (see ``icadapt.metrics``)
+shaded, and each curve's relative extrapolation distance (see ``icadapt.red``)
 written on the axes with its 50 %-of-in-distribution level dotted, each crossing's
 bootstrap 95 % interval drawn along that level, and the legend giving RED with its
-interval and grid bracket (`icadapt.metrics.red_from_counts`, the numbers the report has).
+interval and grid bracket (`icadapt.red.red_from_counts`, the numbers the report has).
 ``plot_schedule_bars`` draws success under time-varying dynamics schedules as grouped
 bars with Wilson error bars.
 
@@ -35,10 +35,11 @@ from matplotlib.patches import Patch
 
 from icadapt.errors import InputError
 from icadapt.fileio import atomic_path
-from icadapt.metrics import REDResult, format_interval, format_mean, in_distribution_mean, red_from_counts, wilson_interval
+from icadapt.metrics import wilson_interval
+from icadapt.red import REDResult, format_interval, format_mean, in_distribution_mean, red_from_counts
 
 _DPI = 120
-# Same tolerance as metrics' in-distribution test, so the solid part of a curve is
+# Same tolerance as red's in-distribution test, so the solid part of a curve is
 # exactly the cells that S_in averages.
 _IN_DIST_TOL = 1e-9
 _CURVE_CSV_HEADER = ("label", "eps", "successes", "episodes", "rate", "ci_low", "ci_high")

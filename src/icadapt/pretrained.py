@@ -235,7 +235,7 @@ def _results_section(sweep: _Sweep, config: dict[str, Any], card_dir: Path) -> l
               + (f"; {missing} of the sweep's cells are not finished." if missing else ".")]
     red = sweep.red
     if red and isinstance(red.get("negative"), dict) and isinstance(red.get("positive"), dict):
-        from icadapt.metrics import format_interval
+        from icadapt.red import format_interval
 
         def text(value: float, side: dict[str, Any]) -> str:  # ≥: success is above half as far as the grid goes
             return format_interval(value, bool(side.get("lower_bound")), None)

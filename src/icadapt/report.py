@@ -6,7 +6,7 @@ self-delusion read-out. The report has the overlaid success curves, one table
 with every cell's success, episode count and Wilson 95% interval, RED where a
 training range is known (a table per grid: each side's interpolated value, its
 bootstrap 95% interval over episodes and the grid bracket it lies in, and the
-in-distribution success it is relative to; `icadapt.metrics.red_from_counts`),
+in-distribution success it is relative to; `icadapt.red.red_from_counts`),
 the probe's R² values, and each sweep's commit.
 
 A sweep's training range is read from its run; where the run is not on this machine
@@ -33,20 +33,20 @@ from icadapt.config import ReportConfig
 from icadapt.errors import InputError
 from icadapt.policies import PolicySpec
 from icadapt.fileio import read_json, write_text_atomic
-from icadapt.metrics import (
+from icadapt.metrics import SuccessRate
+from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
+from icadapt.probe import Readout
+from icadapt.provenance import machine
+from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
+from icadapt.red import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
     REDResult,
-    SuccessRate,
     format_interval,
     format_mean,
     format_side,
     red_from_counts,
 )
-from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
-from icadapt.probe import Readout
-from icadapt.provenance import machine
-from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
 from icadapt.results import RED_FILE
 from icadapt.sweep import sweep_cells, training_delta
 
@@ -149,7 +149,7 @@ def _red_table(reds: dict[str, REDResult | None], sweeps: Sequence[_Sweep], leve
            f"resampled {BOOTSTRAP_RESAMPLES} times, seed {BOOTSTRAP_SEED}], then its grid bracket: the RED at the "
            "two grid cells the crossing lies between. ≥ marks a lower bound: the curve stays above half its "
            "in-distribution success to the grid's edge. A target on RED is met when the interval's lower "
-           "bound reaches it (`icadapt.metrics`).")
+           "bound reaches it (`icadapt.red`).")
     lines = [f"{level}# RED (relative extrapolation distance)", "", how, "",
              "| policy | in distribution | negative side | positive side | mean of both sides |",
              "| --- | --- | --- | --- | --- |"]

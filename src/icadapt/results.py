@@ -29,8 +29,9 @@ from icadapt.errors import ExistsError, InputError
 from icadapt.fileio import read_json, write_text_atomic
 from icadapt.records import EpisodeResult
 from icadapt.policies import PolicySpec
-from icadapt.metrics import REDResult, SuccessRate, red_from_counts
+from icadapt.metrics import SuccessRate
 from icadapt.provenance import environment, kernel_differences, record
+from icadapt.red import REDResult, red_from_counts
 
 if TYPE_CHECKING:  # types only: icadapt.sweep imports this module, and plots imports matplotlib
     from icadapt.plots import Curve

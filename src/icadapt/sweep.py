@@ -7,7 +7,7 @@ Output directory::
     cells.csv       the same without the episode records, for a spreadsheet
     success_curve.png/.csv  (grid sweeps)   or   schedules.png/.csv  (schedule sweeps)
     red.json        relative extrapolation distance, when the training delta is known, with its
-                    grid brackets and bootstrap interval (`icadapt.metrics.red_from_counts`)
+                    grid brackets and bootstrap interval (`icadapt.red.red_from_counts`)
     videos/         mp4 rollouts of chosen cells
 
 The files of the cells, the sweep and RED are `icadapt.results`'s; the executors that run the
@@ -38,7 +38,7 @@ from icadapt.fileio import DirectoryLock, remove_temporaries
 from icadapt.evaluate import record_videos
 from icadapt.records import EpisodeResult
 from icadapt.policies import PolicySpec
-from icadapt.metrics import format_red
+from icadapt.red import format_red
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.progress import progress_bar
 from icadapt.results import (
