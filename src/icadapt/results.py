@@ -1,8 +1,8 @@
 """A sweep's results: its finished cells, their file store and their tables.
 
-This is the start of the project's one results module: the cells' results (`CellResult`, `SweepResult`),
-the file store of a sweep directory (``cells.jsonl`` + ``cells.csv``, ``sweep.json``, ``red.json``) and
-the tables that print them. The sweep that produces them is `icadapt.sweep`'s.
+The cells' results (`CellResult`, `SweepResult`), the file store of a sweep directory (``cells.jsonl`` +
+``cells.csv``, ``sweep.json``, ``red.json``) and the tables that print them. The sweep that produces them
+is `icadapt.sweep`'s.
 
 ``cells.jsonl`` is rewritten whole after each cell, to a temporary file that is
 fsynced and renamed over the old one. Appending a line would be cheaper, but a
