@@ -8,6 +8,10 @@ policy's cells on eps = -1, -0.75, ..., +1 (20 episodes each). Prints the README
 success pooled over |eps| <= 0.5 with its Wilson 95% interval, and RED from the sweep's ``red.json``)
 with the comment that lets tests/test_doc_numbers.py check it, and writes ``mt10.png``: one panel per
 task, each policy's success curve with its intervals. A sweep still running is left out.
+
+Then the learning curves: ``learning-curve/<task>/sweeps/step_<N>/`` is ``icadapt eval`` of checkpoint N
+of one 6,000-step run of icadapt's design (``learning-curve/<task>/run/``) on eps = -0.5 .. +0.5; prints
+their table and writes ``learning_curve.png``.
 """
 
 from __future__ import annotations
@@ -41,8 +45,8 @@ def complete(sweep: Path) -> bool:
 
 def red_text(sweep: Path) -> str:
     red = json.loads((sweep / "red.json").read_text()) if (sweep / "red.json").exists() else {}
-    if "negative" not in red:
-        return ""
+    if "negative" not in red:  # the adapters wrap a nominal policy, trained under no range to extrapolate from
+        return "—"
     return " / ".join(("≥" if side["lower_bound"] else "") + f"{100 * side['red']:.0f}%"
                       for side in (red["negative"], red["positive"]))
 
@@ -90,6 +94,47 @@ def main() -> None:
     axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     with atomic_path(HERE / "mt10.png", durable=False) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    learning_curves()
+
+
+def learning_curves() -> None:
+    sweeps = sorted(HERE.glob("learning-curve/*/sweeps/step_*/cells.csv"))
+    runs = sorted({p.parents[2] for p in sweeps})
+    if not runs:
+        return
+    values = [float(r["value"]) for r in cells(sweeps[0].parent)]
+    print("\n<!-- numbers from learning-curve")
+    for p in sweeps:
+        key = f"{p.parents[2].name}/{p.parent.name}"
+        print(f"rows: {key} -> {p.parents[2].name}/sweeps/{p.parent.name}")
+    print("-->")
+    print("| task/checkpoint | " + " | ".join(f"{v:+g}" if v else "0" for v in values) + " | \\|eps\\| <= 0.5 |")
+    print("| --- " * (len(values) + 2) + "|")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for run in runs:
+        points = []
+        for sweep in sorted((run / "sweeps").glob("step_*"), key=lambda p: int(p.name.removeprefix("step_"))):
+            if not complete(sweep):
+                continue
+            rows = cells(sweep)
+            if [float(r["value"]) for r in rows] != values:
+                raise SystemExit(f"{sweep}: cells {[r['value'] for r in rows]}, the others {values}")
+            pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
+            points.append((int(sweep.name.removeprefix("step_")), pooled))
+            texts = [f"{r['successes']}/{r['episodes']}" for r in rows]
+            print(f"| {run.name}/{sweep.name} | " + " | ".join(texts) + f" | {pooled.text()} |")
+        ax.errorbar([s for s, _ in points], [100 * r.rate for _, r in points], marker="o", capsize=3, label=run.name,
+                    yerr=[[100 * (r.rate - r.interval[0]) for _, r in points],
+                          [100 * (r.interval[1] - r.rate) for _, r in points]])
+    ax.set_xlabel("training steps (checkpoints of one 6,000-step run)")
+    ax.set_ylabel("success on |eps| <= 0.5 (%), Wilson 95%")
+    ax.set_ylim(-3, 103)
+    ax.set_title("icadapt's design: success in distribution vs training length")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(HERE / "learning_curve.png", durable=False) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
