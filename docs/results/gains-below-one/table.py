@@ -1,0 +1,48 @@
+"""The gains-below-one study's table, from the sweeps here and fig5-pick-place's.
+
+    python docs/results/gains-below-one/table.py
+
+Prints, per gain k, the in-distribution cells (b = -0.5 .. +0.5, 20 episodes each) of icadapt's design
+with the least-squares estimator over 32 transitions (``sweeps/``) beside fig5's policies on the same
+cells and seeds, with the comment that lets tests/test_doc_numbers.py check it.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from icadapt.metrics import SuccessRate
+
+HERE = Path(__file__).resolve().parent
+FIG5 = Path("..") / "fig5-pick-place" / "sweeps"
+POLICIES = (("icadapt-ls-K32-affine", Path("sweeps")), ("icadapt-ls-K8-affine", FIG5),
+            ("icadapt-K8-affine", FIG5), ("explicit", FIG5), ("nominal", FIG5))
+VALUES = (-0.5, -0.25, 0.0, 0.25, 0.5)
+
+
+def inside(sweep: Path) -> list[dict[str, str]]:
+    with (HERE / sweep / "cells.csv").open() as f:
+        rows = {float(r["value"]): r for r in csv.DictReader(f)}
+    return [rows[v] for v in VALUES]
+
+
+def main() -> None:
+    for k in ("0.5", "1", "1.5"):
+        found = [(name, root / f"affine-k{k}" / name) for name, root in POLICIES]
+        found = [(name, sweep) for name, sweep in found if (HERE / sweep / "cells.csv").exists()]
+        print(f"\nk = {k}:\n\n<!-- numbers from .")
+        for name, sweep in found:
+            print(f"rows: {name} -> {sweep.as_posix()}")
+        print("-->")
+        print("| policy | " + " | ".join(f"{v:+g}" if v else "0" for v in VALUES) + " | \\|b\\| <= 0.5 |")
+        print("| --- " * (len(VALUES) + 2) + "|")
+        for name, sweep in found:
+            rows = inside(sweep)
+            pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
+            print(f"| {name} | " + " | ".join(f"{r['successes']}/{r['episodes']}" for r in rows)
+                  + f" | {pooled.text()} |")
+
+
+if __name__ == "__main__":
+    main()
