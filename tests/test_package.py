@@ -9,8 +9,9 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# Imported only inside try/except ImportError, with a fallback: used where installed, never required.
-OPTIONAL = {"rich", "scipy"}
+# Imported only where installed (inside try/except ImportError, or after a find_spec check), never required.
+# triton comes with torch where torch has it; icadapt only loads it early (icadapt.envs.base.before_gl_context).
+OPTIONAL = {"rich", "scipy", "triton"}
 # Declared but never imported: what the code needs at run time all the same.
 RUNTIME_ONLY = {"imageio-ffmpeg"}  # imageio's ffmpeg plugin, which writes the rollout videos
 
