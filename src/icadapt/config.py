@@ -161,8 +161,8 @@ class TrainConfig:
                                      f"unset: {TRANSITIONS_N_ACT} where transitions are read, else the preset's 0)")
     compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
                               "estimator only) or learned (the denoiser outputs compensated commands, the paper)")
-    # 6000 at batch 64 is the budget every published icadapt-design result trained at (MT10's reach, push,
-    # drawer-open and pick-place under an x bias, pick-place under three-axis and gripper faults).
+    # 6000 at batch 64: past the learning curve's knee on the tasks measured, and the budget of every
+    # published icadapt-design result (docs/results/mt10/README.md#how-success-grows-with-training-push-and-reach).
     steps: int = _help(6000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
     batch_size: int = _help(64, "windows per optimizer step and process")
     lr: float = _help(3e-4, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
