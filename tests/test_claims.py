@@ -19,6 +19,7 @@ from icadapt.claims import (
     judge_target,
     red_range,
 )
+from icadapt.errors import InputError
 from icadapt.metrics import SuccessRate
 from icadapt.red import red_from_counts
 
@@ -26,7 +27,13 @@ GRID = [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]
 
 
 def curve(rates: list[float], n: int = 100, delta: float | None = 0.5, grid: list[float] = GRID) -> Evaluated:
-    return Evaluated(tuple(CellCounts(f"additive:x:={v:g}", v, round(r * n), n) for v, r in zip(grid, rates)), delta)
+    """A finished sweep, with the RED its sweep would have recorded (`icadapt.results.write_red`)."""
+    cells = tuple(CellCounts(f"additive:x:={v:g}", v, round(r * n), n) for v, r in zip(grid, rates))
+    try:
+        red = None if delta is None else red_from_counts(grid, [c.successes for c in cells], [n] * len(grid), delta)
+    except ValueError:  # undefined: no in-distribution success
+        red = None
+    return Evaluated(cells, delta, red=red)
 
 
 def flat(rate: float, n: int = 100, delta: float | None = 0.5) -> Evaluated:
@@ -120,6 +127,18 @@ def test_red_range_is_the_bootstrap_interval_around_the_point_estimate():
     sparse = curve([0, 0, 0, 0, 0, 4 / 20, 6 / 20, 1 / 20, 0, 0, 0, 0, 0], n=20, grid=grid)
     point, low, high = red_range(sparse)
     assert low <= point <= high and low == 0.0
+
+
+def test_red_is_what_the_finished_sweep_recorded_and_a_running_one_has_none():
+    a = curve(A_RATES, n=200)
+    with pytest.raises(InputError, match="with 4 cells missing"):
+        Evaluated(a.cells[:5], a.delta, tuple((c.label, c.value) for c in a.cells[5:]), a.red)
+    with pytest.raises(InputError, match="against its delta 1.0; got one against 0.5"):
+        Evaluated(a.cells, 1.0, red=a.red)
+    running = partial(a, lambda v: v <= 0.5)
+    results = {"additive": {"A": running, "B": curve(B_RATES, n=200, delta=1.0, grid=B_GRID)}}
+    verdict = range_claim().judge(results)
+    assert verdict.outcome == INCONCLUSIVE and "not evaluated (yet): A on additive (2 cells)" in verdict.evidence
 
 
 def test_range_claim_reproduced_when_the_wide_policy_extrapolates_less_relative_to_its_range():

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from icadapt.errors import InputError
 from icadapt.metrics import SuccessRate, wilson_interval
 from icadapt.red import (
     REDResult,
@@ -438,12 +439,35 @@ def test_published_red_json_loads_and_matches_its_cells(path):
 
 def test_a_sweeps_red_json_carries_the_brackets_and_the_bootstrap(tmp_path):
     from icadapt.plots import Curve
-    from icadapt.results import RED_FILE, _write_red
+    from icadapt.results import RED_FILE, load_red, write_red
 
     eps, rate = _policy_a_curve()
     k, n = _counts(rate, 20)
-    red = _write_red(tmp_path, Curve("a", tuple(eps), tuple(k), tuple(n), delta=0.5), 0.5)
+    red = write_red(tmp_path, Curve("a", tuple(eps), tuple(k), tuple(n), delta=0.5))
     data = json.loads((tmp_path / RED_FILE).read_text())
     assert data["negative"]["red_bracket"] == pytest.approx([0.4, 0.6])
     assert data["bootstrap"]["resamples"] == 2000 and set(data["bootstrap"]["mean"]) == {"low", "high", "open_high"}
     assert REDResult.from_dict(data) == red == red_from_counts(eps, k, n, 0.5)
+    # Read back exactly: the report, the claims and the plots use what the sweep recorded.
+    assert load_red(tmp_path, eps, k, n).red == red
+
+
+def test_load_red_reads_what_a_sweep_recorded_and_fills_in_an_old_files_interval(tmp_path):
+    from icadapt.plots import Curve
+    from icadapt.results import RED_FILE, load_red, write_red
+
+    eps, rate = _policy_a_curve()
+    k, n = _counts(rate, 20)
+    assert load_red(tmp_path, eps, k, n) is None  # no red.json: no RED recorded
+    red = write_red(tmp_path, Curve("a", tuple(eps), tuple(k), tuple(n), delta=0.5))
+    data = json.loads((tmp_path / RED_FILE).read_text())
+    del data["bootstrap"]  # as written before icadapt recorded the interval
+    (tmp_path / RED_FILE).write_text(json.dumps(data))
+    assert load_red(tmp_path, eps, k, n).red == red
+    # RED undefined (no in-distribution success): the file says so, and the range is kept.
+    write_red(tmp_path, Curve("dead", tuple(eps), (0,) * len(eps), tuple(n), delta=0.5))
+    recorded = load_red(tmp_path, eps, (0,) * len(eps), n)
+    assert recorded.delta == 0.5 and recorded.red is None
+    (tmp_path / RED_FILE).write_text(json.dumps({"s_in": 0.5}))
+    with pytest.raises(InputError, match=r"red\.json: not a RED written by icadapt eval"):
+        load_red(tmp_path, eps, k, n)

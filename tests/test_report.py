@@ -84,7 +84,9 @@ def published_sweep(root, name, counts, delta=0.5, episodes=20):
     import csv
 
     from icadapt.metrics import wilson_interval
+    from icadapt.plots import Curve
     from icadapt.red import red_from_counts
+    from icadapt.results import write_red
 
     grid = [-1.0, -0.5, 0.0, 0.5, 1.0]
     out = root / name
@@ -99,8 +101,9 @@ def published_sweep(root, name, counts, delta=0.5, episodes=20):
                          "errors", "wall_time"])
         for cell, v, k in zip(cells, grid, counts):
             writer.writerow([cell, v, k, episodes, k / episodes, *wilson_interval(k, episodes), 10.0, 0, 1.0])
-    (out / "red.json").write_text(json.dumps({"delta": delta}))  # all the report reads of it
-    return red_from_counts(grid, counts, [episodes] * len(grid), delta) if any(counts[1:4]) else None
+    red = write_red(out, Curve(name, grid, counts, [episodes] * len(grid), delta))
+    assert red == (red_from_counts(grid, counts, [episodes] * len(grid), delta) if any(counts[1:4]) else None)
+    return red
 
 
 def test_report_gives_red_with_its_bootstrap_interval_and_grid_bracket(tmp_path):
@@ -109,7 +112,7 @@ def test_report_gives_red_with_its_bootstrap_interval_and_grid_bracket(tmp_path)
     red = published_sweep(tmp_path, "adapts", [4, 16, 18, 17, 10])
     published_sweep(tmp_path, "fails", [0, 0, 0, 0, 0])
     text = write_report(ReportConfig(dir=tmp_path)).read_text()
-    # The training range comes from the sweep's red.json when its run is not on this machine.
+    # RED and its training range come from the sweep's red.json: its run is not on this machine.
     row = next(line for line in text.splitlines() if line.startswith("| adapts | 4/20"))
     assert row.endswith(f"| {format_interval(red.mean, red.lower_bound, red.bootstrap.mean)} |")
     assert next(line for line in text.splitlines() if line.startswith("| fails | 0/20")).endswith("| n/a |")
@@ -122,3 +125,27 @@ def test_report_gives_red_with_its_bootstrap_interval_and_grid_bracket(tmp_path)
     assert "resampled 2000 times, seed 0" in text
     # Generated, not typed: a second run writes the same report.
     assert write_report(ReportConfig(dir=tmp_path)).read_text() == text
+
+
+def test_report_shows_the_red_the_sweep_recorded_and_says_when_it_recorded_none(tmp_path):
+    from icadapt.checkpoint import write_run_config
+    from icadapt.plots import Curve
+    from icadapt.policy.config import PolicyConfig
+    from icadapt.red import format_interval
+    from icadapt.results import write_red
+
+    published_sweep(tmp_path, "adapts", [4, 16, 18, 17, 10])
+    # The recorded RED is what the report shows: here one measured on other counts than its cells.csv holds.
+    other = write_red(tmp_path / "adapts", Curve("other", [-1.0, -0.5, 0.0, 0.5, 1.0], [0, 20, 20, 20, 0], [20] * 5, 0.5))
+    published_sweep(tmp_path, "old", [4, 16, 18, 17, 10])
+    (tmp_path / "old" / "red.json").unlink()  # written before icadapt recorded RED
+    run = tmp_path / "gone" / "old"  # its run is on this machine, so its training range is known
+    run.mkdir(parents=True)
+    write_run_config(run, {"train_dynamics": "additive:x:U(-0.5,0.5)"}, PolicyConfig(),
+                     {"action_dim": 4, "state_dim": 21, "image_shape": None})
+    text = write_report(ReportConfig(dir=tmp_path)).read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| adapts | 4/20"))
+    assert row.endswith(f"| {format_interval(other.mean, other.lower_bound, other.bootstrap.mean)} |")
+    assert next(line for line in text.splitlines() if line.startswith("| old | 4/20")).endswith(
+        "| not recorded (no red.json) |")
+    assert "| old |" not in text.split("# RED (relative extrapolation distance)")[1].split("## Provenance")[0]

@@ -16,9 +16,9 @@ Every judgement compares 95% Wilson intervals of success pooled over the cells a
 A claim that something does *not* help swaps the first two outcomes. A claim made of several
 comparisons is reproduced when all of them are, not reproduced when any of them is not.
 
-RED's interval is the bootstrap interval over episodes that `icadapt.red.red_from_counts`
-computes (each cell's episodes resampled, seeded: the same interval on every run); `red_range`
-returns it. Two REDs are told apart when their intervals separate, as success rates are, and a
+RED's interval is the bootstrap interval over episodes that the sweep recorded with RED
+(`icadapt.results.write_red`: each cell's episodes resampled, seeded, so the same interval on
+every run); `red_range` returns it. Two REDs are told apart when their intervals separate, as success rates are, and a
 target on RED (``RED >= 55%``) is met only when the interval's lower bound reaches it
 (`judge_target`), not when the interpolated value does.
 """
@@ -34,7 +34,7 @@ from icadapt.dynamics import parse_dynamics
 from icadapt.errors import InputError
 from icadapt.fields import build, read_fields, typed
 from icadapt.metrics import SuccessRate
-from icadapt.red import red_from_counts
+from icadapt.red import REDResult
 
 MIN_EFFECT = 0.10
 """The smallest success-rate difference a claim counts as a difference (10 points)."""
@@ -59,12 +59,21 @@ class Evaluated:
     """One policy's cells in one sweep, and the half-width of its additive training range, if it has one.
 
     ``missing`` names the sweep's cells not run yet, as (label, grid value): a judgement that needs
-    one of them abstains, one whose cells are all present is made on a partial sweep too.
+    one of them abstains, one whose cells are all present is made on a partial sweep too. ``red`` is
+    the RED the finished sweep recorded against ``delta`` (`icadapt.results.load_red`), None where it
+    recorded none or RED is undefined.
     """
 
     cells: tuple[CellCounts, ...]
     delta: float | None = None
     missing: tuple[tuple[str, float | None], ...] = ()
+    red: REDResult | None = None
+
+    def __post_init__(self) -> None:
+        if self.red is not None and (self.red.delta != self.delta or self.missing or self.red.bootstrap is None):
+            raise InputError(f"Evaluated.red must be the finished sweep's RED, with its bootstrap interval, against "
+                             f"its delta {self.delta!r}; got one against {self.red.delta!r}"
+                             + (f" with {len(self.missing)} cells missing" if self.missing else ""))
 
     @property
     def complete(self) -> bool:
@@ -113,24 +122,17 @@ def _in_distribution(value: float | None, delta: float) -> bool:
 
 
 def red_range(result: Evaluated) -> tuple[float, float, float] | None:
-    """RED (mean of both sides) and its bootstrap 95% interval over episodes; None when RED is undefined.
+    """RED (mean of both sides) and its bootstrap 95% interval over episodes; None when the sweep recorded
+    none (RED undefined: no in-distribution success, or no training range, or the sweep is not finished).
 
     The upper end is ``inf`` when the grid ends before the resampled curves fall to the threshold often
     enough to bound it (`icadapt.red.Interval.open_high`): RED is then only known from below.
     """
-    if result.delta is None:
+    if result.red is None:
         return None
-    eps = [c.value for c in result.cells]
-    if not eps or any(e is None for e in eps):
-        return None
-    try:
-        r = red_from_counts(eps, [c.successes for c in result.cells], [c.episodes for c in result.cells],
-                            result.delta)
-    except ValueError:  # no in-distribution success (or no cell in the training range)
-        return None
-    assert r.bootstrap is not None
-    mean = r.bootstrap.mean
-    return r.mean, mean.low, math.inf if mean.open_high else mean.high
+    assert result.red.bootstrap is not None
+    mean = result.red.bootstrap.mean
+    return result.red.mean, mean.low, math.inf if mean.open_high else mean.high
 
 
 def judge_target(low: float, high: float, target: float) -> str:
@@ -271,7 +273,8 @@ def _judge_range(p: NarrowVsWide, results: Results) -> Verdict:
             return Verdict(INCONCLUSIVE, f"{name} has no additive training range U(-delta, delta), so no RED")
         ranges[name] = red_range(result)
         if ranges[name] is None:
-            return Verdict(INCONCLUSIVE, f"RED of {name} is undefined: no in-distribution success")
+            return Verdict(INCONCLUSIVE, f"RED of {name} is undefined (no in-distribution success) or was not "
+                                         "recorded (no red.json)")
     (_, n_lo, n_hi), (_, w_lo, w_hi) = ranges[p.narrow], ranges[p.wide]
     if w_hi < n_lo:
         outcome = REPRODUCED

@@ -63,7 +63,8 @@ class Curve:
 
     ``delta`` is the half-width of the policy's training range ``U[-delta, delta]``;
     ``None`` for a policy without one (e.g. a scripted expert), which is then drawn solid
-    throughout and gets no RED.
+    throughout and gets no RED. ``red`` is the RED its sweep recorded (`icadapt.results.load_red`), drawn
+    as it is; without it, a curve with a ``delta`` gets RED computed from its counts.
     """
 
     label: str
@@ -71,6 +72,7 @@ class Curve:
     successes: tuple[int, ...]
     episodes: tuple[int, ...]
     delta: float | None = None
+    red: REDResult | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.label, str) or not self.label:
@@ -96,6 +98,10 @@ class Curve:
             if not (math.isfinite(delta) and delta > 0):
                 raise InputError(f"{where}: delta must be a positive finite number or None, got {self.delta!r}")
             object.__setattr__(self, "delta", delta)
+        if self.red is not None and self.red.delta != self.delta:
+            raise InputError(f"{where}: red was measured against delta {self.red.delta!r}, the curve has {self.delta!r}")
+        if self.red is not None and self.red.bootstrap is None:
+            raise InputError(f"{where}: red has no bootstrap interval to draw (`icadapt.red.red_from_counts` gives it)")
         # Accept any sequences (lists, numpy arrays) but store hashable, immutable tuples.
         object.__setattr__(self, "eps", eps)
         object.__setattr__(self, "successes", successes)
@@ -165,7 +171,8 @@ def _annotate_red(ax: Axes, curve: Curve, e: np.ndarray, rate: np.ndarray, colou
     if s_in == 0.0:
         # A policy that fails everywhere in distribution is a legitimate result to plot.
         return "RED n/a (0% in distribution)"
-    res = red_from_counts(curve.eps, curve.successes, curve.episodes, curve.delta)
+    res = curve.red if curve.red is not None else red_from_counts(curve.eps, curve.successes, curve.episodes,
+                                                                  curve.delta)
     assert res.bootstrap is not None
     y = 100 * res.threshold
     ax.axhline(y, color=colour, linestyle=":", linewidth=1.0)

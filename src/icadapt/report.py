@@ -6,12 +6,13 @@ self-delusion read-out. The report has the overlaid success curves, one table
 with every cell's success, episode count and Wilson 95% interval, RED where a
 training range is known (a table per grid: each side's interpolated value, its
 bootstrap 95% interval over episodes and the grid bracket it lies in, and the
-in-distribution success it is relative to; `icadapt.red.red_from_counts`),
+in-distribution success it is relative to),
 the probe's R² values, and each sweep's commit.
 
-A sweep's training range is read from its run; where the run is not on this machine
-(a published directory keeps no checkpoints), from the ``red.json`` the sweep wrote
-with it.
+RED and the training range it is measured against are what the sweep recorded in its
+``red.json`` (`icadapt.results.load_red`), whether or not the run is on this machine (a
+published directory keeps no checkpoints); a sweep without one gets its range from its
+run, for the in-distribution column, and no RED.
 
 A reproduction directory (``icadapt reproduce``: DIR holds a ``reproduce.json``)
 gets the recipe's report instead: its description, command and wall time, one
@@ -38,16 +39,8 @@ from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
 from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
-from icadapt.red import (
-    BOOTSTRAP_RESAMPLES,
-    BOOTSTRAP_SEED,
-    REDResult,
-    format_interval,
-    format_mean,
-    format_side,
-    red_from_counts,
-)
-from icadapt.results import RED_FILE
+from icadapt.red import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, REDResult, format_interval, format_mean, format_side
+from icadapt.results import load_red
 from icadapt.sweep import sweep_cells, training_delta
 
 
@@ -58,6 +51,8 @@ class _Sweep:
     rows: list[dict[str, str]]
     probe: dict[str, Any] | None
     delta: float | None
+    red: REDResult | None  # as recorded in red.json: None there means undefined
+    has_red: bool
 
 
 # What the tables read of each cells.csv row: a file without them was not written by `icadapt eval`.
@@ -92,13 +87,14 @@ def _load(sub: Path) -> _Sweep:
         policy = PolicySpec.from_dict(description["policy"])
     except (KeyError, TypeError, ValueError) as err:
         raise InputError(f"{sub / 'sweep.json'}: key 'policy' is not a policy description ({err!r})") from None
-    delta = None
-    if not policy.is_expert:
-        if Path(policy.source).exists():
-            delta = training_delta(policy)
-        elif (sub / RED_FILE).exists():  # the run is elsewhere: the range the sweep measured RED against
-            delta = read_json(sub / RED_FILE, "a sweep's RED (written by icadapt eval)").get("delta")
-    return _Sweep(sub.name, description, rows, probe, delta)
+    recorded = None
+    if description.get("grid"):
+        recorded = load_red(sub, [float(r["value"]) for r in rows], [int(r["successes"]) for r in rows],
+                            [int(r["episodes"]) for r in rows])
+    if recorded is not None:
+        return _Sweep(sub.name, description, rows, probe, recorded.delta, recorded.red, True)
+    delta = training_delta(policy) if not policy.is_expert and Path(policy.source).exists() else None
+    return _Sweep(sub.name, description, rows, probe, delta, None, False)
 
 
 def _discover(root: Path) -> list[_Sweep]:
@@ -119,20 +115,12 @@ def _curve_plot(sweeps: Sequence[_Sweep], png: Path, title: str, root: Path,
     grids = [s for s in sweeps if s.description.get("grid")]
     if not grids:
         return []
-    # A sweep still running is drawn without its RED, as in the tables: its first cells may miss the training range.
+    # Only a finished sweep has recorded RED; the others are drawn without a training range.
     curves = [Curve(s.name, tuple(float(r["value"]) for r in s.rows), tuple(int(r["successes"]) for r in s.rows),
-                    tuple(int(r["episodes"]) for r in s.rows), s.delta if _complete(s) else None) for s in grids]
+                    tuple(int(r["episodes"]) for r in s.rows), s.delta if s.has_red else None, s.red)
+              for s in grids]
     plot = plot_success_curves(curves, png, title=title, xlabel=xlabel)
     return [f"![success curves]({plot.relative_to(root).as_posix()})", ""]
-
-
-def _red(s: _Sweep) -> REDResult | None:
-    """RED of a grid sweep with its uncertainty; None when undefined (no in-distribution success)."""
-    try:
-        return red_from_counts([float(x["value"]) for x in s.rows], [int(x["successes"]) for x in s.rows],
-                               [int(x["episodes"]) for x in s.rows], s.delta)
-    except ValueError:
-        return None
 
 
 def _in_distribution(s: _Sweep) -> str:
@@ -175,8 +163,7 @@ def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
         values = {r["cell"]: r["value"] for s in group for r in s.rows}
         cells = [c for c in dict.fromkeys(c for s in group for c in s.description["cells"]) if c in values]
         header = "eps = " + ", ".join(f"{float(values[c]):+g}" for c in cells) if kind == "grid" else ""
-        # RED over the cells of a sweep still running would mislead: its first cells may miss the training range.
-        reds = {s.name: _red(s) for s in group if kind == "grid" and _complete(s) and s.delta is not None}
+        reds = {s.name: s.red for s in group if kind == "grid" and s.has_red}
         red_column = "RED, mean of both sides [bootstrap 95%]" if kind == "grid" else "RED (neg / pos; in-distribution mean)"
         lines += [f"{level} {'Fixed dynamics' if kind == 'grid' else 'Schedules'}" + (f" ({header})" if header else ""), "",
                   "| policy | " + " | ".join(cells) + f" | {red_column} |",
@@ -189,6 +176,8 @@ def _tables(sweeps: Sequence[_Sweep], level: str = "##") -> list[str]:
             elif s.name in reds:
                 r = reds[s.name]
                 red = "n/a" if r is None else format_interval(r.mean, r.lower_bound, r.bootstrap and r.bootstrap.mean)
+            elif kind == "grid" and s.delta is not None:
+                red = "not recorded (no red.json)"
             lines.append(f"| {s.name} | " + " | ".join(_cell(by_cell[c]) if c in by_cell else "—" for c in cells)
                          + f" | {red} |")
         lines.append("")
@@ -290,7 +279,7 @@ def _evaluated(s: _Sweep) -> Evaluated:
                              int(r["episodes"])) for r in s.rows)
     done = {c.label for c in cells}
     planned = sweep_cells(s.description["grid"], s.description["schedules"])
-    return Evaluated(cells, s.delta, tuple((c.label, c.value) for c in planned if c.label not in done))
+    return Evaluated(cells, s.delta, tuple((c.label, c.value) for c in planned if c.label not in done), s.red)
 
 
 def _reproduction(root: Path, title: str) -> list[str]:

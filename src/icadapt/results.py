@@ -181,14 +181,49 @@ def _write_cells(out: Path, spec: SweepSpec, done: dict[str, CellResult]) -> Non
     write_text_atomic(out / CSV_FILE, buf.getvalue())
 
 
-def _write_red(out: Path, curve: Curve, delta: float) -> REDResult | None:
+def write_red(out: Path, curve: Curve) -> REDResult | None:
+    """Compute the grid sweep's RED against ``curve.delta`` and record it in ``out/red.json``; None where undefined.
+
+    The one place RED is computed from a sweep's counts: the report, the claims and the plots read it back
+    (`load_red`).
+    """
+    assert curve.delta is not None
     try:
-        red = red_from_counts(curve.eps, curve.successes, curve.episodes, delta)
+        red = red_from_counts(curve.eps, curve.successes, curve.episodes, curve.delta)
     except ValueError as err:
-        write_text_atomic(out / RED_FILE, json.dumps({"delta": delta, "error": str(err)}, indent=2) + "\n")
+        write_text_atomic(out / RED_FILE, json.dumps({"delta": curve.delta, "error": str(err)}, indent=2) + "\n")
         return None
     write_text_atomic(out / RED_FILE, json.dumps(red.to_dict(), indent=2) + "\n")
     return red
+
+
+@dataclass(frozen=True)
+class RecordedRED:
+    """What a sweep's ``red.json`` records: the training range RED was measured against, and RED (None where
+    undefined: no in-distribution success)."""
+
+    delta: float
+    red: REDResult | None
+
+
+def load_red(out: Path, eps: Sequence[float], successes: Sequence[int], episodes: Sequence[int]) -> RecordedRED | None:
+    """The RED recorded in ``out/red.json`` (`write_red`); None when the sweep recorded none.
+
+    A file written before icadapt recorded RED's bootstrap interval gets it from the sweep's counts
+    (``eps``, ``successes``, ``episodes``), exactly as `write_red` would now record it.
+    """
+    path = out / RED_FILE
+    if not path.exists():
+        return None
+    data = read_json(path, "a sweep's RED (written by icadapt eval)")
+    try:
+        delta = float(data["delta"])
+        red = None if "error" in data else REDResult.from_dict(data)
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(f"{path}: not a RED written by icadapt eval ({err!r})") from None
+    if red is not None and red.bootstrap is None:
+        red = red_from_counts(eps, successes, episodes, delta)
+    return RecordedRED(delta, red)
 
 
 # --- tables --------------------------------------------------------------------------------

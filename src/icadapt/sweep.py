@@ -24,7 +24,7 @@ and a resumed sweep's cells are those an uninterrupted run would have given.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -48,9 +48,9 @@ from icadapt.results import (
     SweepResult,
     _check_sweep_file,
     _write_cells,
-    _write_red,
     load_cells,
     print_table,
+    write_red,
 )
 
 CURVE_FILE = "success_curve.png"
@@ -271,9 +271,10 @@ def run_sweep(
                 episodes=tuple(c.success.episodes for c in cells),
                 delta=delta,
             )
-            plot = plot_success_curves([curve], out / CURVE_FILE, title=title)
             if delta is not None:
-                red = _write_red(out, curve, delta)
+                red = write_red(out, curve)
+                curve = replace(curve, red=red)
+            plot = plot_success_curves([curve], out / CURVE_FILE, title=title)
         else:
             plot = plot_schedule_bars(
                 [c.cell for c in cells], {spec.policy.label: [(c.success.successes, c.success.episodes) for c in cells]},
