@@ -7,7 +7,16 @@ import pytest
 
 from icadapt.metrics import wilson_interval
 from icadapt.red import format_mean, red_from_counts
-from icadapt.plots import Curve, _red_text, plot_schedule_bars, plot_success_curves, shared_delta
+from icadapt.errors import InputError
+from icadapt.plots import (
+    Curve,
+    LearningCurve,
+    _red_text,
+    plot_learning_curves,
+    plot_schedule_bars,
+    plot_success_curves,
+    shared_delta,
+)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EPS = (-1.0, -0.8, -0.6, -0.5, -0.25, 0.0, 0.25, 0.5, 0.6, 0.8, 1.0)
@@ -196,3 +205,53 @@ def test_the_shaded_range_is_the_one_the_curves_share_and_none_when_they_differ(
     assert shared_delta([a, wide]) is None
     png = plot_success_curves([a, wide, expert], tmp_path / "fig6.png")
     _check_png(png)
+
+
+def test_a_curve_draws_the_red_its_sweep_recorded(tmp_path):
+    a = _policy_a()
+    recorded = red_from_counts(a.eps, a.successes, a.episodes, 0.5)
+    assert Curve(a.label, a.eps, a.successes, a.episodes, 0.5, recorded).red is recorded
+    with pytest.raises(InputError, match="red was measured against delta 0.5, the curve has 1.0"):
+        Curve(a.label, a.eps, a.successes, a.episodes, 1.0, recorded)
+    plot_success_curves([Curve(a.label, a.eps, a.successes, a.episodes, 0.5, recorded)], tmp_path / "a.png")
+    _check_png(tmp_path / "a.png")
+
+
+def test_learning_curves_write_png_and_matching_csv(tmp_path):
+    push = LearningCurve("push", (1000, 2000, 3000), (21, 34, 83), (100, 100, 100))
+    reach = LearningCurve("reach", [1000, 3000], [np.int64(100), 100], np.array([100, 100]))
+    png = plot_learning_curves([push, reach], tmp_path / "curve.png", title="t", references={"paper": 0.4},
+                               log_steps=True)
+    _check_png(png)
+    rows = _read_csv(tmp_path / "curve.csv")
+    assert [(r["label"], int(r["step"]), int(r["successes"])) for r in rows] == [
+        ("push", 1000, 21), ("push", 2000, 34), ("push", 3000, 83), ("reach", 1000, 100), ("reach", 3000, 100)]
+    lo, hi = wilson_interval(83, 100)
+    assert (float(rows[2]["ci_low"]), float(rows[2]["ci_high"])) == pytest.approx((lo, hi))
+    assert reach.steps == (1000, 3000) and type(reach.successes[0]) is int
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"steps": (1000, 1000), "successes": (1, 2), "episodes": (4, 4)}, "positive and increasing"),
+    ({"steps": (0,), "successes": (1,), "episodes": (4,)}, "positive and increasing"),
+    ({"steps": (1.5,), "successes": (1,), "episodes": (4,)}, "steps must be integers"),
+    ({"steps": (), "successes": (), "episodes": ()}, "at least one checkpoint"),
+    ({"steps": (1,), "successes": (5,), "episodes": (4,)}, "at step 1"),
+    ({"steps": (1, 2), "successes": (1,), "episodes": (4, 4)}, "same length"),
+])
+def test_a_learning_curve_names_what_is_wrong(kwargs, match):
+    with pytest.raises((InputError, ValueError), match=match):
+        LearningCurve("run", **kwargs)
+
+
+def test_learning_curve_plot_checks_its_arguments(tmp_path):
+    run = LearningCurve("run", (1,), (1,), (2,))
+    with pytest.raises(InputError, match="needs at least one LearningCurve"):
+        plot_learning_curves([], tmp_path / "x.png")
+    with pytest.raises(InputError, match="labels must be unique"):
+        plot_learning_curves([run, run], tmp_path / "x.png")
+    with pytest.raises(InputError, match=r"references\['paper'\] must be a success rate in \[0, 1\], got 40"):
+        plot_learning_curves([run], tmp_path / "x.png", references={"paper": 40})
+    with pytest.raises(InputError, match="ending in .png"):
+        plot_learning_curves([run], tmp_path / "x.pdf")
+    assert not list(tmp_path.iterdir())  # nothing half-written

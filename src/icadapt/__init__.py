@@ -43,6 +43,8 @@ _EXPORTS = {
     "format_red": "icadapt.red",
     "Curve": "icadapt.plots",
     "plot_success_curves": "icadapt.plots",
+    "LearningCurve": "icadapt.plots",
+    "plot_learning_curves": "icadapt.plots",
     "IcadaptError": "icadapt.errors",
 }
 __all__ = sorted(_EXPORTS)

@@ -6,9 +6,11 @@ inside each curve's training range and bold dashed lines outside it, the trainin
 shaded, and each curve's relative extrapolation distance (see ``icadapt.red``)
 written on the axes with its 50 %-of-in-distribution level dotted, each crossing's
 bootstrap 95 % interval drawn along that level, and the legend giving RED with its
-interval and grid bracket (`icadapt.red.red_from_counts`, the numbers the report has).
-``plot_schedule_bars`` draws success under time-varying dynamics schedules as grouped
-bars with Wilson error bars.
+interval and grid bracket (the RED the sweep recorded, `icadapt.results.load_red`, or else
+`icadapt.red.red_from_counts` on the curve's counts). ``plot_schedule_bars`` draws success
+under time-varying dynamics schedules as grouped bars with Wilson error bars, and
+``plot_learning_curves`` success against training step, one line per run, to show the
+budget a task needs.
 
 Every figure is written as ``<stem>.png`` plus ``<stem>.csv`` holding its numbers, each
 through a temporary file renamed into place, so a reader never sees half a file.
@@ -43,6 +45,7 @@ _DPI = 120
 # exactly the cells that S_in averages.
 _IN_DIST_TOL = 1e-9
 _CURVE_CSV_HEADER = ("label", "eps", "successes", "episodes", "rate", "ci_low", "ci_high")
+_LEARNING_CSV_HEADER = ("label", "step", "successes", "episodes", "rate", "ci_low", "ci_high")
 _BARS_CSV_HEADER = ("policy", "schedule", "successes", "episodes", "rate", "ci_low", "ci_high")
 
 
@@ -274,6 +277,101 @@ def plot_success_curves(
         ax.set_title(title)
     ax.grid(True, alpha=0.3, linewidth=0.6)
     return _publish(fig, png, _CURVE_CSV_HEADER, rows)
+
+
+@dataclass(frozen=True)
+class LearningCurve:
+    """One run's success at its checkpoints: ``successes[i]`` of ``episodes[i]`` episodes at training step
+    ``steps[i]`` (say the success pooled over a checkpoint's in-distribution cells)."""
+
+    label: str
+    steps: tuple[int, ...]
+    successes: tuple[int, ...]
+    episodes: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.label, str) or not self.label:
+            raise InputError(f"LearningCurve.label must be a non-empty string, got {self.label!r}")
+        where = f"LearningCurve {self.label!r}"
+        if not (len(self.steps) == len(self.successes) == len(self.episodes)):
+            raise InputError(f"{where}: steps, successes and episodes must have the same length, "
+                             f"got {len(self.steps)}, {len(self.successes)} and {len(self.episodes)}")
+        if not self.steps:
+            raise InputError(f"{where}: steps is empty; a learning curve needs at least one checkpoint")
+        try:
+            steps = tuple(operator.index(s) for s in self.steps)
+        except TypeError:
+            raise InputError(f"{where}: steps must be integers, got {list(self.steps)}") from None
+        if any(s <= 0 for s in steps) or any(b <= a for a, b in zip(steps, steps[1:])):
+            raise InputError(f"{where}: steps must be positive and increasing, got {list(steps)}")
+        cells = [_cell(k, n, f"{where} at step {s}") for s, k, n in zip(steps, self.successes, self.episodes)]
+        object.__setattr__(self, "steps", steps)
+        object.__setattr__(self, "successes", tuple(c[0] for c in cells))
+        object.__setattr__(self, "episodes", tuple(c[1] for c in cells))
+
+
+def _step_text(step: int) -> str:
+    return f"{step / 1000:g}k" if step >= 1000 else str(step)
+
+
+def plot_learning_curves(
+    curves: Sequence[LearningCurve],
+    out_png: str | Path,
+    *,
+    title: str = "",
+    xlabel: str = "training steps",
+    ylabel: str = "success rate (%), Wilson 95%",
+    log_steps: bool = False,
+    references: Mapping[str, float] | None = None,
+) -> Path:
+    """Success (%) vs training step for one or more runs, with Wilson 95% error bars; writes ``out_png``
+    and a CSV beside it, and returns the PNG path.
+
+    ``references`` draws a dashed level per label (a success rate in [0, 1], e.g. a paper's number);
+    ``log_steps`` spaces the checkpoints logarithmically, for runs whose checkpoints grow geometrically.
+    """
+    curves = list(curves)
+    if not curves:
+        raise InputError("curves is empty: plot_learning_curves needs at least one LearningCurve")
+    for c in curves:
+        if not isinstance(c, LearningCurve):
+            raise TypeError(f"curves must hold LearningCurve objects, got {type(c).__name__}")
+    labels = [c.label for c in curves]
+    if len(set(labels)) != len(labels):
+        raise InputError(f"curve labels must be unique (they key the CSV rows), got {labels}")
+    for name, level in (references or {}).items():
+        if not (isinstance(level, (int, float)) and 0.0 <= level <= 1.0):
+            raise InputError(f"references[{name!r}] must be a success rate in [0, 1], got {level!r}")
+    png = _png_path(out_png)
+
+    fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    rows: list[tuple[Any, ...]] = []
+    for curve, colour in zip(curves, _colours(len(curves))):
+        s = np.asarray(curve.successes)
+        n = np.asarray(curve.episodes)
+        rate = s / n
+        bounds = np.array([wilson_interval(int(si), int(ni)) for si, ni in zip(s, n)])
+        rows.extend((curve.label, step, int(si), int(ni), float(ri), float(lo), float(hi))
+                    for step, si, ni, ri, (lo, hi) in zip(curve.steps, s, n, rate, bounds))
+        yerr = 100 * np.vstack([rate - bounds[:, 0], bounds[:, 1] - rate])
+        ax.errorbar(curve.steps, 100 * rate, yerr=yerr, marker="o", capsize=3, color=colour, label=curve.label)
+    for (name, level), colour in zip((references or {}).items(), ("0.45", "0.65", "0.25")):
+        ax.axhline(100 * level, color=colour, linestyle="--", linewidth=1.2, label=name)
+    if log_steps:
+        ax.set_xscale("log")
+    steps = sorted({s for c in curves for s in c.steps})
+    ax.set_xticks(steps, [_step_text(s) for s in steps])
+    ax.minorticks_off()
+    ax.set_ylim(-3, 103)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3, linewidth=0.6)
+    ax.legend(fontsize=8)
+    return _publish(fig, png, _LEARNING_CSV_HEADER, rows)
 
 
 def plot_schedule_bars(

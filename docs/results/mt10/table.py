@@ -11,7 +11,8 @@ task, each policy's success curve with its intervals. A sweep still running is l
 
 Then the learning curves: ``learning-curve/<task>/sweeps/step_<N>/`` is ``icadapt eval`` of checkpoint N
 of one 6,000-step run of icadapt's design (``learning-curve/<task>/run/``) on eps = -0.5 .. +0.5; prints
-their table and writes ``learning_curve.png``.
+their table and writes ``learning_curve.png`` (`icadapt.plot_learning_curves`, its numbers in
+``learning_curve.csv``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from icadapt.fileio import atomic_path  # noqa: E402
 from icadapt.metrics import SuccessRate  # noqa: E402
+from icadapt.plots import LearningCurve, plot_learning_curves  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 # The recipe's entries, in the order its sweep evaluates them.
@@ -112,9 +114,9 @@ def learning_curves() -> None:
     print("-->")
     print("| task/checkpoint | " + " | ".join(f"{v:+g}" if v else "0" for v in values) + " | \\|eps\\| <= 0.5 |")
     print("| --- " * (len(values) + 2) + "|")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    curves = []
     for run in runs:
-        points = []
+        steps, successes, episodes = [], [], []
         for sweep in sorted((run / "sweeps").glob("step_*"), key=lambda p: int(p.name.removeprefix("step_"))):
             if not complete(sweep):
                 continue
@@ -122,22 +124,16 @@ def learning_curves() -> None:
             if [float(r["value"]) for r in rows] != values:
                 raise SystemExit(f"{sweep}: cells {[r['value'] for r in rows]}, the others {values}")
             pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
-            points.append((int(sweep.name.removeprefix("step_")), pooled))
+            steps.append(int(sweep.name.removeprefix("step_")))
+            successes.append(pooled.successes)
+            episodes.append(pooled.episodes)
             texts = [f"{r['successes']}/{r['episodes']}" for r in rows]
             print(f"| {run.name}/{sweep.name} | " + " | ".join(texts) + f" | {pooled.text()} |")
-        ax.errorbar([s for s, _ in points], [100 * r.rate for _, r in points], marker="o", capsize=3, label=run.name,
-                    yerr=[[100 * (r.rate - r.interval[0]) for _, r in points],
-                          [100 * (r.interval[1] - r.rate) for _, r in points]])
-    ax.set_xlabel("training steps (checkpoints of one 6,000-step run)")
-    ax.set_ylabel("success on |eps| <= 0.5 (%), Wilson 95%")
-    ax.set_ylim(-3, 103)
-    ax.set_title("icadapt's design: success in distribution vs training length")
-    ax.legend()
-    fig.tight_layout()
-    with atomic_path(HERE / "learning_curve.png", durable=False) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-
+        curves.append(LearningCurve(run.name, steps, successes, episodes))
+    plot_learning_curves(curves, HERE / "learning_curve.png",
+                         title="icadapt's design: success in distribution vs training length",
+                         xlabel="training steps (checkpoints of one 6,000-step run)",
+                         ylabel="success on |eps| <= 0.5 (%), Wilson 95%")
 
 if __name__ == "__main__":
     main()
