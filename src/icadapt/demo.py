@@ -35,7 +35,8 @@ from icadapt.executors import LocalExecutor
 from icadapt.results import SweepResult
 from icadapt.sweep import SweepSpec, run_sweep
 from icadapt.policy import PolicyConfig
-from icadapt.training import LOG_FILE, TrainConfig, resolve_policy_config, train_or_reuse
+from icadapt.resume import LOG_FILE
+from icadapt.training import TrainConfig, resolve_policy_config, train_or_reuse
 
 TASK = "metaworld/pick-place-v3"
 TRAIN_DYNAMICS = "additive:x:U(-0.5,0.5)"

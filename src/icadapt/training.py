@@ -17,7 +17,6 @@ import contextlib
 import copy
 import dataclasses
 import json
-import shutil
 import time
 import warnings
 from pathlib import Path
@@ -33,13 +32,11 @@ from torch import nn
 from icadapt.checkpoint import (
     CHECKPOINTS,
     CONFIG_FILE,
-    CheckpointError,
     latest_checkpoint,
     load_training_state,
     read_normalizer,
     read_run_config,
     save_checkpoint,
-    verify_checkpoint,
     write_run_config,
 )
 from icadapt.config import TRANSITIONS_N_ACT, TrainConfig
@@ -47,24 +44,20 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import Task, make_task, task_families
-from icadapt.errors import ExistsError, IcadaptError, InputError, MissingError, StateError
-from icadapt.fileio import DirectoryLock, remove_temporaries, write_json_atomic, write_text_atomic
-from icadapt.policy.config import INFERENCE_FIELDS, PRESETS, PolicyConfig
+from icadapt.errors import IcadaptError, InputError, StateError
+from icadapt.fileio import DirectoryLock, remove_temporaries
+from icadapt.policy.config import PRESETS, PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 from icadapt.progress import progress_bar
-from icadapt.provenance import environment, kernel_differences
-
-# Fields that may differ when a run is resumed: how long and how verbosely it goes on, where its
-# directory now lies (a run copied or moved elsewhere resumes there), and how its batches are read
-# (the batches are the same whoever draws them).
-RESUMABLE_CHANGES = ("steps", "resume", "checkpoint_every", "keep_every", "log_every", "tensorboard", "progress",
-                     "out", "num_workers")
-# TrainConfig fields that only set how the trained policy acts (they resolve to PolicyConfig's INFERENCE_FIELDS):
-# a run is reused, or resumed, under new values, and a reused run's config.json is updated to them.
-INFERENCE_TRAIN_FIELDS = ("n_act", "n_act_warmup")
-LOG_FILE = "log.jsonl"
-
+from icadapt.resume import (
+    LOG_FILE,
+    check_resumable,
+    config_differences,
+    resume_point,
+    trim_log,
+    update_inference_settings,
+)
 
 # Demonstration windows the estimator is calibrated on at every checkpoint (`calibrate`).
 CALIBRATION_WINDOWS = 2048
@@ -240,88 +233,6 @@ def calibrate(policy: DiffusionPolicy, ema: EMA | None, windows: dict[str, torch
     policy.train(was_training)
 
 
-def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> list[str]:
-    """How a run's saved config (``config.json``) differs from ``cfg`` and ``policy_cfg``, resumable changes aside.
-
-    A field the saved config lacks did not exist when the run was written and is compared at its
-    default: a new training field's default does what the code did before it. Inference settings
-    (``INFERENCE_TRAIN_FIELDS``, PolicyConfig's ``INFERENCE_FIELDS``) are not compared: they do not
-    change what is trained.
-    """
-    # Through JSON, as config.json holds them (a tuple reads back as a list).
-    now = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
-    defaults = json.loads(json.dumps({part: {f.name: f.default_factory() if f.default is dataclasses.MISSING
-                                             else f.default for f in dataclasses.fields(kind)}
-                                      for part, kind in (("train", TrainConfig), ("policy", PolicyConfig))}))
-    # ``model`` is compared as the policy it resolves to: a run written before it existed took the same
-    # shape from a base config.
-    pairs = [("train", RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS + ("model",)), ("policy", INFERENCE_FIELDS)]
-    return [f"{part}.{k}: saved {saved[part].get(k, defaults[part].get(k))!r}, now {now[part].get(k)!r}"
-            for part, free in pairs for k in sorted(set(saved[part]) | set(now[part]))
-            if k not in free and saved[part].get(k, defaults[part].get(k)) != now[part].get(k)]
-
-
-def _update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> str:
-    """Write ``cfg``'s inference settings into a finished run's config.json; says what changed ("" if nothing)."""
-    train, policy = cfg.to_dict(), policy_cfg.to_dict()
-    # A setting the run's config lacks did not exist when it was written, so the run acted at its default;
-    # it is written only where it now differs.
-    default = PolicyConfig()
-    was = {k: saved["policy"].get(k, getattr(default, k)) for k in INFERENCE_FIELDS}
-    kept = {k: policy[k] for k in INFERENCE_FIELDS if k in saved["policy"] or was[k] != policy[k]}
-    # The train part follows only where how the run acts changes (an unset n_act that resolves to the
-    # saved value leaves the file as it is).
-    updated = {**saved, "train": {**saved["train"], **{k: train[k] for k in INFERENCE_TRAIN_FIELDS
-                                                       if was[k] != policy[k]}},
-               "policy": {**saved["policy"], **kept}}
-    if updated != saved:
-        write_json_atomic(run / CONFIG_FILE, updated)
-    return ", ".join(f"{k} {was[k]} -> {policy[k]}" for k in INFERENCE_FIELDS if was[k] != policy[k])
-
-
-def _check_resumable(run_dir: Path, cfg: TrainConfig, policy_cfg: PolicyConfig) -> dict[str, Any]:
-    """Refuse a changed config; returns the run's provenance (its first session's commit and machine)."""
-    saved = read_run_config(run_dir)
-    diff = config_differences(saved, cfg, policy_cfg)
-    if diff:
-        raise CheckpointError(f"{run_dir / CONFIG_FILE}: cannot resume with a different config ({'; '.join(diff)})")
-    if moved := kernel_differences(saved.get("environment"), environment()):
-        warnings.warn(f"{run_dir / CONFIG_FILE}: resuming a run started elsewhere ({'; '.join(moved)}); its "
-                      "weights will not be those an uninterrupted run on either machine gives", stacklevel=3)
-    return {key: saved.get(key) for key in ("git_commit", "environment")}
-
-
-def _trim_log(path: Path, step: int) -> None:
-    """Drop log lines past ``step``: a resumed run redoes those steps and logs them again. A torn last line
-    (the process was killed while writing it) is dropped with a warning; a torn line before it is an error."""
-    if not path.exists():
-        return
-    lines = [line for line in path.read_text().splitlines() if line.strip()]
-    kept = []
-    for number, line in enumerate(lines, start=1):
-        try:
-            entry = json.loads(line)
-            entry_step = entry["step"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            if number < len(lines):
-                raise InputError(f"{path}, line {number}: not a training log line ({exc!r})") from None
-            warnings.warn(f"{path}, line {number}: dropped a torn last line (a run killed while logging)", stacklevel=3)
-            continue
-        if entry_step <= step:
-            kept.append(line)
-    write_text_atomic(path, "".join(line + "\n" for line in kept))
-
-
-def _start_over(run_dir: Path) -> None:
-    """Remove what a run killed before its first checkpoint left: nothing it trained survives anyway."""
-    warnings.warn(f"{run_dir}: holds a run that was stopped before its first checkpoint; starting it over",
-                  stacklevel=3)
-    for name in (CONFIG_FILE, LOG_FILE):
-        (run_dir / name).unlink(missing_ok=True)
-    for name in (CHECKPOINTS, "tensorboard"):
-        shutil.rmtree(run_dir / name, ignore_errors=True)
-
-
 def _data_task(data: str, name: str) -> Task | None:
     """The task an episode file names; None, with a warning, for a name no simulator icadapt knows claims
     (data made outside icadapt: it trains, but cannot be evaluated or probed by that name). A known simulator
@@ -363,7 +274,7 @@ def train(cfg: TrainConfig, base_policy: PolicyConfig | None = None) -> Path:
             held.enter_context(DirectoryLock(run_dir, "training run"))
             remove_temporaries(run_dir)
             remove_temporaries(run_dir / CHECKPOINTS)
-            return _resume_point(run_dir, cfg)
+            return resume_point(run_dir, cfg)
 
         return _train(cfg, base_policy, accelerator, _on_main(accelerator, look))
 
@@ -385,29 +296,9 @@ def _on_main(accelerator: Accelerator, work: Callable[[], Any]) -> Any:
     return result
 
 
-def _resume_point(run_dir: Path, cfg: TrainConfig) -> Path | None:
-    """The checkpoint ``cfg`` continues from (None: a fresh start), after refusing what cannot go on."""
-    if not (run_dir / CONFIG_FILE).exists():
-        if cfg.resume:
-            raise MissingError(f"{run_dir}: nothing to resume (no {CONFIG_FILE}); drop --resume to start a run")
-        return None
-    last = latest_checkpoint(run_dir)
-    if last is None:
-        _start_over(run_dir)
-        return None
-    step = verify_checkpoint(last)["step"]
-    if not cfg.resume:
-        raise ExistsError(f"{run_dir} already holds a run (trained to step {step}); pass --resume to continue it, "
-                          "or choose another --out")
-    if cfg.steps < step:
-        raise InputError(f"--steps {cfg.steps} is below the step of {last} ({step}); a run cannot be shortened, "
-                         f"pass --steps {step} or more")
-    return last
-
-
 def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Accelerator,
            resume_from: Path | None) -> Path:
-    """The run, on every process, from ``resume_from`` (the main process's `_resume_point`)."""
+    """The run, on every process, from ``resume_from`` (the main process's `icadapt.resume.resume_point`)."""
     main = accelerator.is_main_process
     run_dir = Path(cfg.out)
     set_seed(cfg.seed)
@@ -421,7 +312,7 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
                          "proprioceptive state to read transitions from; pass --transition-state all")
     proprio = task.proprio_dims if task is not None and reads_transitions(cfg) and cfg.transition_state == "proprio" else ()
     policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, proprio)
-    provenance = _check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
+    provenance = check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
     obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
     dataset = WindowDataset(episodes, parse_dynamics(cfg.train_dynamics), policy_cfg.history, policy_cfg.horizon,
                             obs_keys, policy_cfg.drop_past_actions, policy_cfg.drop_past_obs, policy_cfg.action_scale)
@@ -453,7 +344,7 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_run_config(run_dir, cfg.to_dict(), policy_cfg, shapes, provenance)
-        _trim_log(run_dir / LOG_FILE, start)
+        trim_log(run_dir / LOG_FILE, start)
         log_file = stack.enter_context(open(run_dir / LOG_FILE, "a"))
         if cfg.tensorboard:
             try:
@@ -545,7 +436,7 @@ def train_or_reuse(cfg: TrainConfig, policy_cfg: PolicyConfig, base_policy: Poli
             raise InputError(f"{run / CONFIG_FILE} was trained with another config ({'; '.join(diff)}); "
                              "start over in a fresh directory")
         if last.name == f"step_{cfg.steps:08d}":
-            changed = _update_inference_settings(run, saved, cfg, policy_cfg)
+            changed = update_inference_settings(run, saved, cfg, policy_cfg)
             return f"reused, now with {changed}" if changed else "reused"
     train(dataclasses.replace(cfg, resume=last is not None), base_policy=base_policy)
     return "trained" if last is None else "resumed"
