@@ -17,6 +17,7 @@ from icadapt.dynamics import (
     Additive,
     AdditiveFixed,
     Affine,
+    Composite,
     Dynamics,
     Gaussian,
     NoDynamics,
@@ -24,6 +25,7 @@ from icadapt.dynamics import (
     RandomWalk,
     Sinusoid,
     Step,
+    compose,
     parse_dynamics,
     parse_grid,
     parse_sweep,
@@ -42,9 +44,11 @@ EXAMPLES = [
     "sinusoid:rz:0.3,50,1.5",
     "randomwalk:x+rx:0.05,0.5",
     "step:x:0,0.3@50",
+    "additive:x:U(-0.5,0.5)&affine:gripper:k=U(0.5,1.5),b=U(-0.5,0.5)",
+    "gaussian:x:0.3&step:y:0,0.3@50",
 ]
 FAMILIES = [parse_dynamics(spec) for spec in EXAMPLES]
-RANDOM_FAMILIES = [d for d in FAMILIES if d.spec in {EXAMPLES[1], EXAMPLES[3], EXAMPLES[5], EXAMPLES[7], EXAMPLES[9]}]
+RANDOM_FAMILIES = [d for d in FAMILIES if d.spec in {EXAMPLES[i] for i in (1, 3, 5, 7, 9, 11, 12)}]
 
 PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -245,7 +249,7 @@ def test_constant_families_keep_k_and_b_at_every_t(dyn: Dynamics) -> None:
 
 
 def test_constant_flags() -> None:
-    assert [d.constant for d in FAMILIES] == [True] * 5 + [False] * 6
+    assert [d.constant for d in FAMILIES] == [True] * 5 + [False] * 6 + [True, False]  # a composite: all its parts
 
 
 def test_a_family_without_constant_fails_when_built() -> None:
@@ -632,3 +636,47 @@ def test_the_gripper_is_the_last_action_dimension_on_any_simulator() -> None:
         parse_dynamics("additive:3+gripper:=0.1,0.2").apply(np.zeros(4), np.array([0.1, 0.2]), 0)
     assert parse_dynamics("additive:3+gripper:=0.1,0.2").apply(np.zeros(7), np.array([0.1, 0.2]), 0)[[3, 6]].tolist() \
         == [-0.1, -0.2]
+
+
+# ----------------------------------------------------------------------------- composites
+
+
+def test_a_composite_is_its_parts_each_on_its_dims() -> None:
+    bias, grip = parse_dynamics("additive:x:U(-0.5,0.5)"), parse_dynamics("affine:gripper:k=U(0.5,1.5),b=U(-0.5,0.5)")
+    both = parse_dynamics(f"{bias.spec}&{grip.spec}")
+    assert both == Composite(parts=(bias, grip)) == compose(bias, compose(grip))
+    assert (both.dims, both.param_dim, both.constant, both.table_length) == ((0, -1), 3, True, None)
+    # Its draws are the parts' draws, one after the other, from the same generator.
+    rng, again = np.random.default_rng(4), np.random.default_rng(4)
+    theta = both.sample(rng, 6)
+    np.testing.assert_array_equal(theta, np.concatenate([bias.sample(again, 6), grip.sample(again, 6)], axis=1))
+    commanded = np.random.default_rng(5).normal(size=(6, 3, 4))  # Meta-World's x, y, z, gripper
+    t = np.arange(3)
+    expected = grip.apply(bias.apply(commanded, theta[:, :1], t), theta[:, 1:], t)
+    np.testing.assert_array_equal(both.apply(commanded, theta, t), expected)
+    np.testing.assert_allclose(both.command_for(expected, theta, t), commanded, atol=1e-12)
+    # A time-varying part makes the composite time-varying, with its table's limit.
+    drift = parse_dynamics("gaussian:x:0.3&step:y:0,0.3@50")
+    assert not drift.constant and drift.table_length == TABLE_LENGTH
+    assert compose(parse_dynamics("none"), bias) == bias and isinstance(compose(), NoDynamics)
+
+
+def test_a_grid_in_a_composite_varies_its_part_only() -> None:
+    cells = parse_grid("additive:x:-0.5..0.5:3&affine:gripper:k=0.5,b=0")
+    assert [(v, c.spec) for v, c in cells] == [
+        (-0.5, "additive:x:=-0.5&affine:gripper:k=0.5,b=0"), (0.0, "additive:x:=0&affine:gripper:k=0.5,b=0"),
+        (0.5, "additive:x:=0.5&affine:gripper:k=0.5,b=0")]
+    gains = parse_grid("additive:x:U(-0.5,0.5)&affine:gripper:k=0.5..1.5:2,b=0")
+    assert [c.spec for _, c in gains] == ["additive:x:U(-0.5,0.5)&affine:gripper:k=0.5,b=0",
+                                          "additive:x:U(-0.5,0.5)&affine:gripper:k=1.5,b=0"]
+
+
+@pytest.mark.parametrize(("spec", "match"), [
+    ("additive:x:U(-0.5,0.5)&affine:x:k=1,b=0", r"both act on dim x .*on a shared dim their order would matter"),
+    ("none&additive:x:U(0,1)", "'none' cannot be part of a composite"),
+    ("additive:x:U(0,1)&", r"unknown family ''.*a composite is '<spec>&<spec>'"),
+    ("additive:x:U(0,1)&affine:y:k=0,b=0", r"admits k <= 0"),
+])
+def test_a_bad_composite_names_its_part(spec: str, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        parse_dynamics(spec)

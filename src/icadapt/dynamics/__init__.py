@@ -30,12 +30,14 @@ dimension on every simulator (Meta-World's 3, LIBERO's 6), joined by ``+``)::
     sinusoid:x:0.3,50[,phase]              eps_t = A sin(2 pi t / period + phase), phase ~ U[0, 2 pi) per dim
     randomwalk:x:0.05,0.5                  eps_0 = 0, N(0, sigma^2) steps, reflected into [-bound, bound]
     step:x:0,0.3@50                        eps_t = before for t < t0, after from t0 on
+    additive:x:U(-0.5,0.5)&affine:gripper:k=U(0.5,1.5),b=U(-0.5,0.5)
+                                           several families at once, each on its own dims (`.composite`)
 
 The time-varying families are additive (``k = 1, b = -eps_t``). A sweep writes one number of a
 spec as a grid ``lo..hi:n`` (``additive:x:-1.0..1.0:13``); see ``parse_sweep``. Each family
 class parses its own parameters and writes its own spec, and `register_dynamics` makes its name
 known to `parse_dynamics` (docs/architecture.md, "Adding a dynamics family"). The package holds the
-family API (`icadapt.dynamics.base`), the built-in families (`.builtin`) and the spec grammar
+family API (`icadapt.dynamics.base`), the built-in families (`.builtin`), composites (`.composite`) and the spec grammar
 (`.grammar`); every public name is here.
 """
 
@@ -61,6 +63,7 @@ from icadapt.dynamics.builtin import (
     Sinusoid,
     Step,
 )
+from icadapt.dynamics.composite import Composite, compose
 from icadapt.dynamics.grammar import (
     parse_dynamics,
     parse_grid,
@@ -78,6 +81,7 @@ __all__ = [
     "Additive",
     "AdditiveFixed",
     "Affine",
+    "Composite",
     "Dynamics",
     "Gaussian",
     "NoDynamics",
@@ -85,6 +89,7 @@ __all__ = [
     "RandomWalk",
     "Sinusoid",
     "Step",
+    "compose",
     "families",
     "fits_actions",
     "format_dims",

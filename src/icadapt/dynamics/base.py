@@ -130,8 +130,9 @@ class Dynamics(ABC):
     table_length: ClassVar[int | None] = None  # steps theta covers, for families with pre-drawn tables
 
     def __post_init__(self) -> None:
-        # A class attribute cannot be abstract: a family that forgets it fails here, not at first use.
-        if not isinstance(getattr(type(self), "constant", None), bool):
+        # A class attribute cannot be abstract: a family that forgets it fails here, not at first use
+        # (read on the instance: a composite's depends on its parts).
+        if not isinstance(getattr(self, "constant", None), bool):
             raise TypeError(f"dynamics family {type(self).__name__} must declare `constant: ClassVar[bool]`")
         object.__setattr__(self, "dims", _check_dims(self.dims))
 

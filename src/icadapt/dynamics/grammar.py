@@ -10,6 +10,7 @@ import re
 import numpy as np
 
 from icadapt.dynamics.base import _REGISTRY, DIM_NAMES, GRIPPER, Dynamics, Fail, families, format_number
+from icadapt.dynamics.composite import SEPARATOR, Composite
 from icadapt.errors import InputError
 
 _UNIFORM = re.compile(r"U\(([^(),]*),([^(),]*)\)")
@@ -76,6 +77,11 @@ def parse_dynamics(spec: str) -> Dynamics:
     if not isinstance(spec, str):
         raise InputError(f"dynamics spec must be a str, got {type(spec).__name__}")
     text = spec.strip()
+    if SEPARATOR in text:
+        try:
+            return Composite(parts=tuple(parse_dynamics(part) for part in text.split(SEPARATOR)))
+        except ValueError as err:
+            raise fail(f"{err} (a composite is '<spec>{SEPARATOR}<spec>', each family on its own dims)") from None
     family, _, rest = text.partition(":")
     if family not in _REGISTRY:
         *head, last = families()
@@ -126,6 +132,8 @@ def parse_grid(spec: str) -> list[tuple[float, Dynamics]]:
     for several dims the bare grid sets every dim (``additive:x+y:-1..1:3`` gives ``=-1,-1`` ...).
     Elsewhere the grid stands for exactly one number: ``affine:x:k=0.5..1.5:5,b=0``,
     ``step:x:0,-0.5..0.5:5@50``, ``gaussian:x:0.1..0.3:3`` (families stay random where the spec says so).
+    In a composite the grid is in one part, ``additive:x:-0.5..0.5:5&affine:gripper:k=1,b=-0.5``, and the
+    other parts are the same in every cell.
     """
 
     def fail(problem: str) -> InputError:
@@ -145,13 +153,20 @@ def parse_grid(spec: str) -> list[tuple[float, Dynamics]]:
         raise fail(f"grid {match[0]!r} needs finite lo < hi")
     if not 2 <= n <= MAX_GRID_POINTS:
         raise fail(f"grid {match[0]!r} has n = {n} (expected 2 <= n <= {MAX_GRID_POINTS} points, both ends included)")
-    family, dims_text, params = (text.split(":", 2) + ["", ""])[:3]
+    # In a composite the grid is one part's; the other parts are the same in every cell.
+    parts = text.split(SEPARATOR)
+    at = next(i for i, part in enumerate(parts) if ".." in part)
+    before, after = SEPARATOR.join(parts[:at] + [""]), SEPARATOR.join([""] + parts[at + 1 :])
+    part = parts[at]
+    family, dims_text, params = (part.split(":", 2) + ["", ""])[:3]
     if family == "additive" and _GRID.fullmatch(params.removeprefix("=")):
         width = len(_parse_dims(dims_text, fail))
-        templates = [f"additive:{dims_text}:=" + ",".join([format_number(v)] * width) for v in _grid_values(low, high, n)]
+        cells = [f"additive:{dims_text}:=" + ",".join([format_number(v)] * width) for v in _grid_values(low, high, n)]
     else:
-        head, tail = text[: match.start()], text[match.end() :]
-        templates = [head + format_number(v) + tail for v in _grid_values(low, high, n)]
+        inner = _GRID.search(part)
+        assert inner is not None
+        cells = [part[: inner.start()] + format_number(v) + part[inner.end() :] for v in _grid_values(low, high, n)]
+    templates = [before + cell + after for cell in cells]
     try:
         return [(v, parse_dynamics(item)) for v, item in zip(_grid_values(low, high, n), templates, strict=True)]
     except ValueError as err:
