@@ -13,8 +13,9 @@ README.md). Both estimators act in closed loop under ``affine:x:k=GAIN,b=B`` for
   expert's commands; it fits its inverse-dynamics model on RUN's training demonstrations.
 
 Each step records the estimates of k and b on x, and the compensation error they leave: a policy that
-wants to execute a* commands (a* - b^) / k^, which executes k / k^ (a* - b^) + b, so at a* = 0 the
-executed action is off by ``b - (k / k^) b^``. Writes ``estimates-k<GAIN>.json`` (per B and step: the
+wants to execute a* commands (a* - b^) / max(k^, MIN_GAIN) (both estimators bound the gain they divide
+by, `icadapt.policy.policy.MIN_GAIN`), which executes k / max(k^, MIN_GAIN) (a* - b^) + b, so at a* = 0
+the executed action is off by ``b - k b^ / max(k^, MIN_GAIN)``. Writes ``estimates-k<GAIN>.json`` (per B and step: the
 mean and standard deviation over episodes) and ``estimates-k<GAIN>.png`` beside this file, and prints
 the table the README quotes.
 """
@@ -35,6 +36,7 @@ from icadapt.envs import make_task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.fileio import atomic_path, write_text_atomic
 from icadapt.policies import PolicySpec
+from icadapt.policy.policy import MIN_GAIN
 from icadapt.pretrained import source_config
 
 HERE = Path(__file__).resolve().parent
@@ -70,7 +72,7 @@ def rollout(spec: PolicySpec, gain: float, episodes: int, steps: int) -> dict[st
 
 def summarize(est: dict[str, np.ndarray], gain: float) -> dict[str, dict[str, list]]:
     bias = np.asarray(BIASES)[:, None, None]
-    error = bias - (gain / est["k"]) * est["b"]  # what inversion leaves on x at a* = 0
+    error = bias - gain * est["b"] / np.maximum(est["k"], MIN_GAIN)  # what inversion leaves on x at a* = 0
     return {name: {"mean": values.mean(axis=1).tolist(), "sd": values.std(axis=1).tolist()}
             for name, values in (("k", est["k"]), ("b", est["b"]), ("error", error))}
 
@@ -107,7 +109,7 @@ def main() -> None:
     colours = {b: c for b, c in zip(BIASES, ("tab:blue", "tab:cyan", "tab:gray", "tab:orange", "tab:red"))}
     for (name, res), style in zip(results.items(), ("-", "--")):
         for ax, key, label in zip(axes, ("k", "b", "error"), (f"estimated k on x (true {gain:g})", "estimated b on x",
-                                                               "b - (k / k^) b^ on x")):
+                                                               "b - k b^ / max(k^, MIN_GAIN) on x")):
             for i, b in enumerate(BIASES):
                 ax.plot(res[key]["mean"][i], linestyle=style, color=colours[b],
                         label=f"{name.split(' ')[0]}, b = {b:+g}" if key == "b" else None)
