@@ -79,7 +79,7 @@ def test_partial_sweeps_with_different_cells_show_every_cell_run(tmp_path):
     assert row["a"][3] == row["b"][3] == "partial: 2 of 3 cells"
 
 
-def published_sweep(root, name, counts, delta=0.5, episodes=20):
+def published_sweep(root, name, counts, delta=0.5, episodes=20, source=None):
     """A grid sweep as a published directory holds it: its cells, and the red.json its sweep wrote, but not its run."""
     import csv
 
@@ -93,7 +93,7 @@ def published_sweep(root, name, counts, delta=0.5, episodes=20):
     out.mkdir(parents=True)
     cells = [f"additive:x:={v:g}" for v in grid]
     (out / "sweep.json").write_text(json.dumps({
-        "task": {"name": "metaworld/pick-place-v3"}, "policy": {"source": str(root / "gone" / name), "noise": 0.0, "seed": 0},
+        "task": {"name": "metaworld/pick-place-v3"}, "policy": {"source": source or str(root / "gone" / name), "noise": 0.0, "seed": 0},
         "grid": "additive:x:-1.0..1.0:5", "schedules": [], "cells": cells, "episodes": episodes, "seed": 0}))
     with open(out / "cells.csv", "w", newline="") as f:
         writer = csv.writer(f)
@@ -149,3 +149,28 @@ def test_report_shows_the_red_the_sweep_recorded_and_says_when_it_recorded_none(
     assert next(line for line in text.splitlines() if line.startswith("| old | 4/20")).endswith(
         "| not recorded (no red.json) |")
     assert "| old |" not in text.split("# RED (relative extrapolation distance)")[1].split("## Provenance")[0]
+
+
+def test_checkpoints_of_one_run_get_a_learning_curve(tmp_path):
+    import csv
+
+    run = "/elsewhere/runs/A-icadapt"
+    for step, counts in ((1000, [0, 4, 5, 3, 0]), (3000, [1, 17, 16, 17, 2]), (2000, [0, 9, 5, 7, 1])):
+        published_sweep(tmp_path, f"step_{step}", counts, source=f"{run}/checkpoints/step_{step:08d}")
+    published_sweep(tmp_path, "other", [0, 20, 20, 20, 0])  # not a checkpoint: no curve of its own
+    text = write_report(ReportConfig(dir=tmp_path)).read_text()
+    section = text.split("## Learning curve")[1].split("\n## ")[0]
+    assert "![learning curve](learning_curve.png)" in section
+    rows = [line for line in section.splitlines() if line.startswith("| A-icadapt |")]
+    # In step order, pooled over |eps| <= 0.5: the three middle cells of the five.
+    assert rows == ["| A-icadapt | 1000 | step_1000 | 12/60 (20%) [12, 32] (\\|eps\\| <= its training range) |",
+                    "| A-icadapt | 2000 | step_2000 | 21/60 (35%) [24, 48] (\\|eps\\| <= its training range) |",
+                    "| A-icadapt | 3000 | step_3000 | 50/60 (83%) [72, 91] (\\|eps\\| <= its training range) |"]
+    with open(tmp_path / "learning_curve.csv", newline="") as f:
+        assert [(r["step"], r["successes"]) for r in csv.DictReader(f)] == [("1000", "12"), ("2000", "21"), ("3000", "50")]
+    # One checkpoint alone is no curve.
+    for step in (2000, 3000):
+        for path in (tmp_path / f"step_{step}").iterdir():
+            path.unlink()
+        (tmp_path / f"step_{step}").rmdir()
+    assert "## Learning curve" not in write_report(ReportConfig(dir=tmp_path)).read_text()

@@ -3,7 +3,8 @@
 Every subdirectory holding a ``sweep.json`` (written by ``icadapt eval``) is one
 policy; a ``probe/probe.json`` inside it (written by ``icadapt probe``) adds its
 self-delusion read-out. The report has the overlaid success curves, one table
-with every cell's success, episode count and Wilson 95% interval, RED where a
+with every cell's success, episode count and Wilson 95% interval, a learning curve
+where several checkpoints of one run were swept, RED where a
 training range is known (a table per grid: each side's interpolated value, its
 bootstrap 95% interval over episodes and the grid bracket it lies in, and the
 in-distribution success it is relative to),
@@ -24,6 +25,7 @@ Nothing in either is typed by hand: rerun the command to refresh it.
 from __future__ import annotations
 
 import csv
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +37,7 @@ from icadapt.errors import InputError
 from icadapt.policies import PolicySpec
 from icadapt.fileio import read_json, write_text_atomic
 from icadapt.metrics import SuccessRate
-from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
+from icadapt.plots import Curve, LearningCurve, plot_learning_curves, plot_schedule_bars, plot_success_curves
 from icadapt.probe import Readout
 from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
@@ -55,6 +57,9 @@ class _Sweep:
     has_red: bool
 
 
+# A sweep of one checkpoint of a run (`icadapt.checkpoint.run_of`), read from its recorded path alone: a
+# published directory keeps no runs.
+_CHECKPOINT = re.compile(r"(?P<run>.+)/checkpoints/step_(?P<step>[0-9]+)/?")
 # What the tables read of each cells.csv row: a file without them was not written by `icadapt eval`.
 _ROW_NUMBERS = ("successes", "episodes", "ci_low", "ci_high", "wall_time")
 
@@ -123,11 +128,45 @@ def _curve_plot(sweeps: Sequence[_Sweep], png: Path, title: str, root: Path,
     return [f"![success curves]({plot.relative_to(root).as_posix()})", ""]
 
 
+def _pooled(s: _Sweep) -> SuccessRate:
+    """Success pooled over the cells RED's in-distribution mean averages (equal episodes per cell: the same),
+    or over every cell where the training range is not known."""
+    inside = [x for x in s.rows if s.delta is None or abs(float(x["value"])) <= s.delta + 1e-9]
+    return SuccessRate(sum(int(x["successes"]) for x in inside), sum(int(x["episodes"]) for x in inside))
+
+
 def _in_distribution(s: _Sweep) -> str:
-    """Success pooled over the cells RED's in-distribution mean averages (equal episodes per cell: the same)."""
-    inside = [x for x in s.rows if abs(float(x["value"])) <= s.delta + 1e-9]
-    pooled = SuccessRate(sum(int(x["successes"]) for x in inside), sum(int(x["episodes"]) for x in inside))
+    pooled = _pooled(s)
     return pooled.text() if pooled.episodes else "no cell"
+
+
+def _learning_curves(sweeps: Sequence[_Sweep], png: Path, root: Path) -> list[str]:
+    """Success against training step for each run of which two or more checkpoints were swept on the same
+    grid (``--policy RUN/checkpoints/step_<N>``, `icadapt train --keep-every`): how much training a task needs."""
+    runs: dict[str, list[tuple[int, _Sweep]]] = {}
+    for s in sweeps:
+        match = _CHECKPOINT.fullmatch(str(s.description["policy"]["source"]))
+        if match and s.description.get("grid") and _complete(s):
+            runs.setdefault(match["run"], []).append((int(match["step"]), s))
+    curves, rows = [], []
+    for run, points in sorted(runs.items()):
+        points.sort(key=lambda p: p[0])
+        if len(points) < 2 or len({tuple(s.description["cells"]) for _, s in points}) > 1:
+            continue
+        pooled = [_pooled(s) for _, s in points]
+        label = Path(run).name if sum(Path(r).name == Path(run).name for r in runs) == 1 else run
+        curves.append(LearningCurve(label, [step for step, _ in points], [p.successes for p in pooled],
+                                    [p.episodes for p in pooled]))
+        where = "\\|eps\\| <= its training range" if points[0][1].delta is not None else "every cell"
+        rows += [f"| {label} | {step} | {s.name} | {p.text()} ({where}) |" for (step, s), p in zip(points, pooled)]
+    if not curves:
+        return []
+    plot = plot_learning_curves(curves, png, title="success against training step",
+                                xlabel="training step (checkpoint swept)", ylabel="success rate (%), Wilson 95%")
+    return ["## Learning curve", "", "Each run's checkpoints swept on the same grid; success pooled over the cells "
+            "inside the run's training range where it is known, over every cell otherwise.", "",
+            f"![learning curve]({plot.relative_to(root).as_posix()})", "",
+            "| run | step | sweep | success |", "| --- | --- | --- | --- |", *rows, ""]
 
 
 def _red_table(reds: dict[str, REDResult | None], sweeps: Sequence[_Sweep], level: str) -> list[str]:
@@ -250,7 +289,8 @@ def write_report(cfg: ReportConfig) -> Path:
              f"Generated by `icadapt report {root}` from the sweeps below; success is k/n (rate) "
              "[Wilson 95% interval], episode k of every cell uses seed k.", ""]
     lines += _curve_plot(sweeps, out.parent / "success_curves.png", cfg.title or root.name, out.parent)
-    lines += _tables(sweeps) + _probes(sweeps) + _blocks(cfg.sections) + _provenance([(s.name, s) for s in sweeps])
+    lines += _tables(sweeps) + _learning_curves(sweeps, out.parent / "learning_curve.png", out.parent)
+    lines += _probes(sweeps) + _blocks(cfg.sections) + _provenance([(s.name, s) for s in sweeps])
     return _write(out, lines)
 
 
