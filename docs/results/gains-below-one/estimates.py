@@ -91,8 +91,8 @@ def main() -> None:
     results = {name: summarize(rollout(spec, gain, args.episodes, args.steps), gain) for name, spec in policies.items()}
     record = {"task": TASK, "gain": gain, "biases": list(BIASES), "episodes": args.episodes, "steps": args.steps,
               "run": args.run, "estimators": results}
-    stem = HERE / f"estimates-k{gain:g}"
-    write_text_atomic(stem.with_suffix(".json"), json.dumps(record, indent=1) + "\n", durable=False)
+    stem = f"estimates-k{gain:g}"  # not Path.with_suffix: k0.5 has a dot of its own
+    write_text_atomic(HERE / f"{stem}.json", json.dumps(record, indent=1) + "\n", durable=False)
 
     print(f"k = {gain:g}:")
     print("| estimator | true b | " + " | ".join(f"step {s}: k^, b^, error" for s in REPORTED) + " |")
@@ -123,7 +123,7 @@ def main() -> None:
     axes[1].legend(fontsize=6, ncol=2)
     fig.suptitle(f"pick-place, k = {gain:g} on x: per-step estimates, mean over {args.episodes} episodes per b "
                  "(solid: in-context, dashed: explicit)", fontsize=9)
-    with atomic_path(stem.with_suffix(".png"), durable=False) as tmp:
+    with atomic_path(HERE / f"{stem}.png", durable=False) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
 
 
