@@ -18,9 +18,9 @@ comparisons is reproduced when all of them are, not reproduced when any of them 
 
 RED's interval is the bootstrap interval over episodes that the sweep recorded with RED
 (`icadapt.results.write_red`: each cell's episodes resampled, seeded, so the same interval on
-every run); `red_range` returns it. Two REDs are told apart when their intervals separate, as success rates are, and a
-target on RED (``RED >= 55%``) is met only when the interval's lower bound reaches it
-(`judge_target`), not when the interpolated value does.
+every run); `red_range` returns it. Two REDs are told apart when their intervals separate, as
+success rates are, and a target on RED (``RED >= 55%``) is met only when the interval's lower
+bound reaches it (`judge_target`), not when the interpolated value does.
 """
 
 from __future__ import annotations

@@ -357,8 +357,9 @@ def plot_learning_curves(
                     for step, si, ni, ri, (lo, hi) in zip(curve.steps, s, n, rate, bounds))
         yerr = 100 * np.vstack([rate - bounds[:, 0], bounds[:, 1] - rate])
         ax.errorbar(curve.steps, 100 * rate, yerr=yerr, marker="o", capsize=3, color=colour, label=curve.label)
-    for (name, level), colour in zip((references or {}).items(), ("0.45", "0.65", "0.25")):
-        ax.axhline(100 * level, color=colour, linestyle="--", linewidth=1.2, label=name)
+    greys = ("0.45", "0.65", "0.25")
+    for i, (name, level) in enumerate((references or {}).items()):
+        ax.axhline(100 * level, color=greys[i % len(greys)], linestyle="--", linewidth=1.2, label=name)
     if log_steps:
         ax.set_xscale("log")
     steps = sorted({s for c in curves for s in c.steps})
