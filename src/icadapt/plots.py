@@ -111,6 +111,25 @@ class Curve:
         object.__setattr__(self, "episodes", episodes)
 
 
+def _checked_curves(curves: Sequence[Any], kind: type, caller: str) -> list[Any]:
+    """``curves`` as a list, checked: at least one, each a ``kind``, their labels unique."""
+    curves = list(curves)
+    if not curves:
+        raise InputError(f"curves is empty: {caller} needs at least one {kind.__name__}")
+    for c in curves:
+        if not isinstance(c, kind):
+            raise TypeError(f"curves must hold {kind.__name__} objects, got {type(c).__name__}")
+    labels = [c.label for c in curves]
+    if len(set(labels)) != len(labels):
+        raise InputError(f"curve labels must be unique (they key the CSV rows), got {labels}")
+    return curves
+
+
+def _rates(successes: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell's success rate, and its Wilson 95% interval as rows ``(low, high)``."""
+    return successes / episodes, np.array([wilson_interval(int(k), int(n)) for k, n in zip(successes, episodes)])
+
+
 def _png_path(out_png: str | Path) -> Path:
     path = Path(out_png)
     if path.suffix.lower() != ".png":
@@ -219,15 +238,7 @@ def plot_success_curves(
     The shaded training range is ``±shade_delta``, or when not given the curves' own training
     range if they share one (none if they differ, as fig6's action scales do). Returns the PNG path.
     """
-    curves = list(curves)
-    if not curves:
-        raise InputError("curves is empty: plot_success_curves needs at least one Curve")
-    for c in curves:
-        if not isinstance(c, Curve):
-            raise TypeError(f"curves must hold Curve objects, got {type(c).__name__}")
-    labels = [c.label for c in curves]
-    if len(set(labels)) != len(labels):
-        raise InputError(f"curve labels must be unique (they key the CSV rows), got {labels}")
+    curves = _checked_curves(curves, Curve, "plot_success_curves")
     shade = shade_delta if shade_delta is not None else shared_delta(curves)
     if shade is not None and not (math.isfinite(shade) and shade > 0):
         raise InputError(f"shade_delta must be a positive finite number or None, got {shade!r}")
@@ -248,8 +259,7 @@ def plot_success_curves(
         e = np.asarray(curve.eps, dtype=np.float64)[order]
         s = np.asarray(curve.successes)[order]
         n = np.asarray(curve.episodes)[order]
-        rate = s / n
-        bounds = np.array([wilson_interval(int(si), int(ni)) for si, ni in zip(s, n)])
+        rate, bounds = _rates(s, n)
         rows.extend(
             (curve.label, float(ei), int(si), int(ni), float(ri), float(lo), float(hi))
             for ei, si, ni, ri, (lo, hi) in zip(e, s, n, rate, bounds)
@@ -330,15 +340,7 @@ def plot_learning_curves(
     ``references`` draws a dashed level per label (a success rate in [0, 1], e.g. a paper's number);
     ``log_steps`` spaces the checkpoints logarithmically, for runs whose checkpoints grow geometrically.
     """
-    curves = list(curves)
-    if not curves:
-        raise InputError("curves is empty: plot_learning_curves needs at least one LearningCurve")
-    for c in curves:
-        if not isinstance(c, LearningCurve):
-            raise TypeError(f"curves must hold LearningCurve objects, got {type(c).__name__}")
-    labels = [c.label for c in curves]
-    if len(set(labels)) != len(labels):
-        raise InputError(f"curve labels must be unique (they key the CSV rows), got {labels}")
+    curves = _checked_curves(curves, LearningCurve, "plot_learning_curves")
     for name, level in (references or {}).items():
         if not (isinstance(level, (int, float)) and 0.0 <= level <= 1.0):
             raise InputError(f"references[{name!r}] must be a success rate in [0, 1], got {level!r}")
@@ -351,8 +353,7 @@ def plot_learning_curves(
     for curve, colour in zip(curves, _colours(len(curves))):
         s = np.asarray(curve.successes)
         n = np.asarray(curve.episodes)
-        rate = s / n
-        bounds = np.array([wilson_interval(int(si), int(ni)) for si, ni in zip(s, n)])
+        rate, bounds = _rates(s, n)
         rows.extend((curve.label, step, int(si), int(ni), float(ri), float(lo), float(hi))
                     for step, si, ni, ri, (lo, hi) in zip(curve.steps, s, n, rate, bounds))
         yerr = 100 * np.vstack([rate - bounds[:, 0], bounds[:, 1] - rate])
@@ -425,8 +426,7 @@ def plot_schedule_bars(
     for i, ((policy, counts), colour) in enumerate(zip(cells.items(), _colours(len(cells)))):
         s = np.array([c[0] for c in counts])
         n = np.array([c[1] for c in counts])
-        rate = s / n
-        bounds = np.array([wilson_interval(int(si), int(ni)) for si, ni in zip(s, n)])
+        rate, bounds = _rates(s, n)
         rows.extend(
             (policy, lab, int(si), int(ni), float(ri), float(lo), float(hi))
             for lab, si, ni, ri, (lo, hi) in zip(labels, s, n, rate, bounds)
