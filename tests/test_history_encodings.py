@@ -7,6 +7,7 @@ import torch
 from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
+from icadapt.errors import StateError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.training import calibration_windows, fit_normalizer
 
@@ -123,6 +124,101 @@ def test_ridge_affine_fit_recovers_gain_and_bias_and_falls_back_to_the_prior():
     same = torch.full((1, 8, 1), 0.5)
     fit = ridge_affine_fit(same, 0.5 * same, torch.ones(1, 8, dtype=torch.bool), torch.ones(1))
     assert fit[0, 0] < 0 and fit[0, 1] < 0 and float(0.5 * fit[0, 0] + fit[0, 1]) == pytest.approx(-0.25, abs=0.03)
+
+
+def test_a_fit_memory_of_earlier_transitions_adds_up_to_the_fit_over_all_of_them():
+    from icadapt.policy.denoiser import affine_fit_sums, ridge_affine_fit
+
+    gen = torch.Generator().manual_seed(1)
+    command = torch.rand((2, 12, 3), generator=gen) * 2 - 1
+    executed = 0.6 * command + 0.2 + 0.05 * torch.randn((2, 12, 3), generator=gen)
+    valid = torch.ones(2, 12, dtype=torch.bool)
+    valid[1, 9] = False
+    ridge = torch.tensor([0.1, 1.0, 3.0])
+    whole = ridge_affine_fit(command, executed, valid, ridge)
+    memory = affine_fit_sums(command[:, :7], executed[:, :7], valid[:, :7])
+    torch.testing.assert_close(ridge_affine_fit(command[:, 7:], executed[:, 7:], valid[:, 7:], ridge, memory), whole)
+    assert not torch.allclose(ridge_affine_fit(command[:, 7:], executed[:, 7:], valid[:, 7:], ridge), whole)
+
+
+def _point_mass_rollout(policy: DiffusionPolicy, steps: int, gain: float = 0.5, bias: float = 0.1):
+    """``policy`` acting on two point masses whose x executes ``gain * c + bias``: the states it saw
+    ``(2, steps, 2)``, its commands ``(2, steps, 2)`` and its ``current_estimate`` after each step."""
+    torch.manual_seed(0)
+    pos = np.zeros((2, 2), np.float32)
+    states, commands, estimates = [], [], []
+    for _ in range(steps):
+        states.append(pos.copy())
+        command = policy.select_action({"state": pos})
+        estimates.append(policy.current_estimate())
+        commands.append(command)
+        executed = command.copy()
+        executed[:, 0] = gain * command[:, 0] + bias
+        pos = pos + 0.01 * executed
+    return np.stack(states, 1), np.stack(commands, 1), np.stack(estimates, 1)
+
+
+def _window(states: np.ndarray, commands: np.ndarray, t: int, k: int) -> dict[str, torch.Tensor]:
+    """The context at step ``t`` with ``k`` past commands: o[t-k..t] and c[t-k..t-1], masked before step 0."""
+    n, d = states.shape[0], states.shape[2]
+    state, obs_mask = np.zeros((n, k + 1, d), np.float32), np.zeros((n, k + 1), bool)
+    past, past_mask = np.zeros((n, k, commands.shape[2]), np.float32), np.zeros((n, k), bool)
+    for j in range(k + 1):
+        if t - k + j >= 0:
+            state[:, j], obs_mask[:, j] = states[:, t - k + j], True
+        if j < k and t - k + j >= 0:
+            past[:, j], past_mask[:, j] = commands[:, t - k + j], True
+    return {"state": torch.as_tensor(state), "obs_mask": torch.as_tensor(obs_mask),
+            "past_actions": torch.as_tensor(past), "past_action_mask": torch.as_tensor(past_mask)}
+
+
+def _least_squares_policy(**changes) -> DiffusionPolicy:
+    dataset = toy_dataset("affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)")
+    torch.manual_seed(0)
+    cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
+                       num_inference_steps=2, history_encoding="estimator", estimator="least-squares",
+                       compensation="inverse", **changes)
+    return DiffusionPolicy(cfg, fit_normalizer(dataset, np.random.default_rng(0), 500), action_dim=2,
+                           state_dim=2).eval()
+
+
+def test_the_current_estimate_is_the_one_the_policy_acted_on():
+    """After select_action at step t, the estimate reads o[t-K..t] with c[t-K..t-1]: the commands
+    paired with the state changes they produced, not shifted onto the next ones."""
+    policy = _least_squares_policy()
+    states, commands, estimates = _point_mass_rollout(policy, 8)
+    for t in range(8):
+        expected = policy.estimate_dynamics(_window(states, commands, t, 3)).numpy()
+        np.testing.assert_allclose(estimates[:, t], expected, atol=1e-6)
+    policy.reset([0])
+    with pytest.raises(StateError, match="select_action first"):
+        policy.current_estimate()
+
+
+def test_an_episode_memory_fits_every_transition_since_the_episode_began():
+    steps = 10
+    policy = _least_squares_policy(estimator_memory="episode")
+    states, commands, estimates = _point_mass_rollout(policy, steps)
+    for t in range(steps):
+        # The denoiser's context stays K = 3 steps long; the estimator's fit reads all t transitions.
+        expected = policy.estimate_dynamics(_window(states, commands, t, max(t, 1))).numpy()
+        np.testing.assert_allclose(estimates[:, t], expected, atol=1e-5)
+    windowed = policy.estimate_dynamics(_window(states, commands, steps - 1, 3)).numpy()
+    assert np.abs(estimates[:, -1] - windowed).max() > 1e-3
+    # A reset forgets the memory: the same episode again gives the same estimates.
+    policy.reset()
+    np.testing.assert_allclose(_point_mass_rollout(policy, steps)[2], estimates, atol=1e-6)
+
+
+def test_only_a_least_squares_estimator_has_an_episode_memory():
+    with pytest.raises(ValueError, match="estimator_memory"):
+        PolicyConfig(history=2, obs_encoder="state", history_encoding="estimator", estimator_memory="episode")
+    with pytest.raises(ValueError, match="estimator_memory"):
+        PolicyConfig(history=2, obs_encoder="state", history_encoding="estimator", estimator="least-squares",
+                     estimator_memory="all")
+    policy = _least_squares_policy()
+    policy.set_inference(estimator_memory="episode")
+    assert policy.config.estimator_memory == "episode"
 
 
 def test_the_least_squares_estimator_needs_the_estimator_encoding():

@@ -253,6 +253,23 @@ def test_an_evaluation_may_send_a_scaled_runs_commands_undivided_and_says_so(run
         PolicySpec(str(run), command_units="model", adapter="oracle")
 
 
+def test_an_evaluation_may_give_a_least_squares_estimator_the_whole_episode(data, tmp_path):
+    from icadapt.policies import PolicySpec
+
+    ls = train(config(data, tmp_path / "ls", steps=2, checkpoint_every=2, history=2, history_encoding="estimator",
+                      estimator="least-squares", compensation="inverse", transition_state="all",
+                      train_dynamics="affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)"))
+    spec = PolicySpec(str(ls), estimator_memory="episode")
+    assert spec.build(task=None).config.estimator_memory == "episode"
+    assert spec.label == "ls (estimator_memory episode)" and PolicySpec.from_dict(spec.to_dict()) == spec
+    assert "estimator_memory" not in PolicySpec(str(ls)).to_dict()
+    with pytest.raises(ValueError, match="estimator_memory applies to a run"):
+        PolicySpec("expert", estimator_memory="episode")
+    with pytest.raises(ValueError, match="estimator_memory must be 'window' unless the estimator is least-squares"):
+        PolicySpec(str(train(config(data, tmp_path / "actions", steps=2, checkpoint_every=2))),
+                   estimator_memory="episode").build(task=None)
+
+
 def test_keep_every_keeps_a_learning_curves_checkpoints_and_eval_reads_any_of_them(data, tmp_path):
     from icadapt.policies import PolicySpec
     from icadapt.pretrained import source_config

@@ -272,7 +272,7 @@ def load_policy(run_dir: str | Path, use_ema: bool = True, device: str | torch.d
 
     ``use_ema`` takes the EMA weights when the run kept an EMA (``ema=False`` runs have only
     the raw weights, which are then used). ``inference`` may override the inference-only settings
-    ``sampler``, ``num_inference_steps``, ``ddim_eta`` and ``n_act``.
+    (`icadapt.policy.config.INFERENCE_FIELDS`: ``sampler``, ``num_inference_steps``, ``n_act``, ...).
     """
     run_dir, ckpt = run_of(run_dir)
     run = read_run_config(run_dir)

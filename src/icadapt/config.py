@@ -109,7 +109,8 @@ MODEL_HELP = {
     "ddim_eta": "DDIM's noise (1 adds DDPM's posterior noise, 0 is deterministic)",
 }
 _OWNERS = {"transition_dims": "is set by transition_state",
-           "command_units": "is an evaluation setting (icadapt eval --command-units)"}
+           "command_units": "is an evaluation setting (icadapt eval --command-units)",
+           "estimator_memory": "is an evaluation setting (icadapt eval --estimator-memory)"}
 # Why each other PolicyConfig field is not set through TrainConfig.model.
 MODEL_RESERVED = {f.name: _OWNERS.get(f.name, "is set by the TrainConfig field of the same name")
                   for f in dataclasses.fields(PolicyConfig) if f.name not in MODEL_HELP}
@@ -250,6 +251,9 @@ class EvalConfig:
     command_units: str | None = field(default=None, metadata={
         "help": "what the env receives from a run trained with --action-scale s: env (its commands divided by s) or "
                 "model (undivided, s x the env's units); default: as the run was trained, env"})
+    estimator_memory: str | None = field(default=None, metadata={
+        "help": "what a least-squares estimator fits: window (the context's K transitions, as trained) or episode "
+                "(every transition since the episode began); default: as the run was trained, window"})
     forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
                                                              "(0, 1]; below 1 tracks dynamics that drift"})
     sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from icadapt.envs import Policy, Task
 from icadapt.errors import InputError, StateError
-from icadapt.policy.config import COMMAND_UNITS
+from icadapt.policy.config import COMMAND_UNITS, ESTIMATOR_MEMORIES
 
 if TYPE_CHECKING:
     import torch
@@ -67,8 +67,9 @@ class PolicySpec:
     on ``data`` (by default the run's training demonstrations) and weighs a step
     ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
     ``n_act_warmup``, ``num_inference_steps`` (DDIM's steps per chunk) and ``command_units`` (``model``
-    sends a run with ``action_scale`` s its commands undivided, s x the env's units) override the run's
-    (`PolicyConfig`); None keeps what it was trained with.
+    sends a run with ``action_scale`` s its commands undivided, s x the env's units) and ``estimator_memory``
+    (``episode``: a least-squares estimator fits every transition since the episode began) override the
+    run's (`PolicyConfig`); None keeps what it was trained with.
     Where the policy runs is not part of the spec (the executor says, `build`'s ``device``): a
     sweep's description holds the spec, and a sweep resumed on another device resumes.
     """
@@ -83,6 +84,7 @@ class PolicySpec:
     num_inference_steps: int | None = None
     forgetting: float = 1.0
     command_units: str | None = None
+    estimator_memory: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
@@ -102,6 +104,9 @@ class PolicySpec:
         if self.command_units is not None and (self.is_expert or self.command_units not in COMMAND_UNITS):
             raise InputError(f"policy command_units applies to a run and must be one of {COMMAND_UNITS}, got "
                              f"{self.command_units!r} for {self.source!r}")
+        if self.estimator_memory is not None and (self.is_expert or self.estimator_memory not in ESTIMATOR_MEMORIES):
+            raise InputError(f"policy estimator_memory applies to a run and must be one of {ESTIMATOR_MEMORIES}, got "
+                             f"{self.estimator_memory!r} for {self.source!r}")
         if self.command_units == "model" and self.adapter != "none":
             raise InputError(f"policy command_units 'model' cannot be combined with adapter {self.adapter!r}: an "
                              "adapter turns env-unit actions into env-unit commands")
@@ -134,7 +139,8 @@ class PolicySpec:
     def inference(self) -> dict[str, int | str]:
         """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
         overrides = (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup),
-                     ("num_inference_steps", self.num_inference_steps), ("command_units", self.command_units))
+                     ("num_inference_steps", self.num_inference_steps), ("command_units", self.command_units),
+                     ("estimator_memory", self.estimator_memory))
         return {k: v for k, v in overrides if v is not None}
 
     @property
@@ -173,7 +179,7 @@ class PolicySpec:
                 "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup,
                 "forgetting": self.forgetting}
         # Only where set: the sweeps written before it existed describe themselves as they did, and resume.
-        for key in ("num_inference_steps", "command_units"):
+        for key in ("num_inference_steps", "command_units", "estimator_memory"):
             if getattr(self, key) is not None:
                 spec[key] = getattr(self, key)
         return spec
@@ -184,6 +190,6 @@ class PolicySpec:
                    adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
                    n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
                    num_inference_steps=data.get("num_inference_steps"), forgetting=float(data.get("forgetting", 1.0)),
-                   command_units=data.get("command_units"))
+                   command_units=data.get("command_units"), estimator_memory=data.get("estimator_memory"))
 
 

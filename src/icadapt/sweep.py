@@ -294,7 +294,8 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
     policy = PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data, n_act=cfg.n_act,
                         n_act_warmup=cfg.n_act_warmup, num_inference_steps=cfg.num_inference_steps,
-                        forgetting=cfg.forgetting, command_units=cfg.command_units)
+                        forgetting=cfg.forgetting, command_units=cfg.command_units,
+                        estimator_memory=cfg.estimator_memory)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
     device = str(resolve_device(cfg.device))

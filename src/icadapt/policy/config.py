@@ -14,8 +14,10 @@ HISTORY_ENCODINGS = ("actions", "transitions", "estimator")
 COMPENSATIONS = ("learned", "inverse")
 ESTIMATORS = ("deepsets", "least-squares")
 COMMAND_UNITS = ("env", "model")
+ESTIMATOR_MEMORIES = ("window", "episode")
 # Settings that change only how a trained policy samples and acts, never its weights.
-INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup", "command_units")
+INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup", "command_units",
+                    "estimator_memory")
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,11 @@ class PolicyConfig:
     read-out could copy) and regresses it on the commands in closed form, a ridge fit of
     ``executed = k c + b`` per action dimension over the valid transitions, so that telling gain
     from bias, which needs the commands to vary, is done by algebra rather than learned.
+    ``estimator_memory`` (least-squares only, set at run time) is what that fit reads: ``window``, the K
+    transitions of the context, as in training; ``episode``, every transition since the episode began,
+    the ones that have left the context kept as the fit's running sums, as online least squares does. A
+    window forgets the motions that told gain from bias once the commands stop varying
+    (docs/results/gains-below-one/); an episode's memory cannot follow dynamics that change within it.
     ``history_dropout`` hides each history token with that probability in training.
     ``compensation="inverse"`` (estimator only) makes the denoiser model the
     *nominal* chunk, the expert's own actions, which no theta disturbs, and
@@ -97,6 +104,7 @@ class PolicyConfig:
     transition_dims: tuple[int, ...] = ()
     estimator: str = "deepsets"
     command_units: str = "env"
+    estimator_memory: str = "window"
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -140,6 +148,10 @@ class PolicyConfig:
         need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
         if self.estimator != "deepsets":
             need(self.history_encoding == "estimator", "estimator", "'deepsets' unless history_encoding is 'estimator'")
+        need(self.estimator_memory in ESTIMATOR_MEMORIES, "estimator_memory", f"one of {ESTIMATOR_MEMORIES}")
+        if self.estimator_memory != "window":
+            need(self.history_encoding == "estimator" and self.estimator == "least-squares", "estimator_memory",
+                 "'window' unless the estimator is least-squares (only a closed-form fit has sums to carry)")
         if self.compensation == "inverse":
             need(self.history_encoding == "estimator", "compensation", "'learned' unless history_encoding is 'estimator'")
         if self.history_encoding != "actions":

@@ -54,14 +54,31 @@ def transition_mask(batch: dict[str, torch.Tensor]) -> torch.Tensor:
     return batch["past_action_mask"].bool() & obs_mask[:, 1:] & obs_mask[:, :-1]
 
 
-def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor,
-                     ridge: torch.Tensor) -> torch.Tensor:
-    """Per dimension, the ``(k - 1, b)`` minimizing ``sum_i (executed_i - k c_i - b)^2 + ridge ((k - 1)^2 + b^2)``
-    over the valid transitions: ``command``, ``executed`` ``(B, K, A)``, ``valid`` ``(B, K)``, ``ridge`` ``(A,)``
-    > 0. Returns ``(B, 2A)`` as ``[k - 1, b]``; with no valid transition, the prior ``[0, 0]``."""
+# The batch key of a context's fit memory: the least-squares estimator's sums over the transitions that have
+# left the context since the episode began (`DiffusionPolicy` keeps it where ``estimator_memory`` is
+# ``episode``), ``(B, 5, A)`` as ``affine_fit_sums`` gives them.
+FIT_MEMORY = "fit_memory"
+
+
+def affine_fit_sums(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The sufficient statistics of ``ridge_affine_fit`` over the valid transitions, ``(B, 5, A)``: the count,
+    the sums of the command, of its square, of the residual ``executed - command`` and of command x residual.
+    Sums of disjoint sets of transitions add."""
     v = valid[..., None].to(command.dtype)
     c, r = command * v, (executed - command) * v  # regress the residual over k = 1 on the command
-    n, sc, scc, sr, scr = v.sum(1), c.sum(1), (c * c).sum(1), r.sum(1), (c * r).sum(1)
+    return torch.stack([v.sum(1).expand_as(c[:, 0]), c.sum(1), (c * c).sum(1), r.sum(1), (c * r).sum(1)], dim=1)
+
+
+def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor,
+                     ridge: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
+    """Per dimension, the ``(k - 1, b)`` minimizing ``sum_i (executed_i - k c_i - b)^2 + ridge ((k - 1)^2 + b^2)``
+    over the valid transitions: ``command``, ``executed`` ``(B, K, A)``, ``valid`` ``(B, K)``, ``ridge`` ``(A,)``
+    > 0, and over those ``memory`` (``affine_fit_sums`` of earlier transitions) sums up. Returns ``(B, 2A)``
+    as ``[k - 1, b]``; with no transition at all, the prior ``[0, 0]``."""
+    sums = affine_fit_sums(command, executed, valid)
+    if memory is not None:
+        sums = sums + memory.to(sums.dtype)
+    n, sc, scc, sr, scr = sums.unbind(1)
     # det >= ridge^2 > 0 (Cauchy-Schwarz: n * scc >= sc^2), so the 2x2 solve is always defined.
     det = (scc + ridge) * (n + ridge) - sc * sc
     gain = ((n + ridge) * scr - sc * sr) / det
@@ -207,7 +224,7 @@ class Denoiser(nn.Module):
                     tokens.append(self._tag(self.transition_proj(pairs), KIND_ACTION, act_off))
                     masks.append(valid)
                 else:
-                    estimate, support, executed = self._estimate(pairs, valid)
+                    estimate, support, executed = self._estimate(pairs, valid, batch.get(FIT_MEMORY))
                     if cfg.compensation == "learned":
                         # Detached: the denoiser's loss must not turn the estimate into a channel for raw commands.
                         tok = self.estimate_proj(torch.cat([estimate.detach(), support], dim=-1))[:, None]
@@ -226,18 +243,29 @@ class Denoiser(nn.Module):
 
     def estimate(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The ``estimator`` encoding's read-out ``(B, 2A)`` alone, from ``past_actions``, ``past_action_mask``,
-        ``obs_mask`` and ``state_delta``: no observation is encoded (no image, however large the batch)."""
-        return self._estimate(*self._transitions(batch))[0]
+        ``obs_mask``, ``state_delta`` and any ``FIT_MEMORY``: no observation is encoded (no image, however
+        large the batch)."""
+        return self._estimate(*self._transitions(batch), batch.get(FIT_MEMORY))[0]
 
-    def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def oldest_transition_sums(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(B, 5, A)``: the least-squares estimator's ``affine_fit_sums`` of the oldest transition of each
+        context (zero where that slot holds none), the one the next step's context no longer holds."""
+        pairs, valid = self._transitions(batch)
+        a = self.estimator_readout.out_features
+        executed = self.estimator_readout(self.estimator_in(pairs[:, :1, a:])).float()
+        return affine_fit_sums(pairs[:, :1, :a].float(), executed, valid[:, :1])
+
+    def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor, memory: torch.Tensor | None = None,
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``, and for the
-        least-squares estimator each transition's executed action as it read it ``(B, K, A)``, else None)."""
+        least-squares estimator each transition's executed action as it read it ``(B, K, A)``, else None).
+        ``memory``: the least-squares fit's sums over transitions older than the context (`FIT_MEMORY`)."""
         support = valid.float().sum(1, keepdim=True) / valid.shape[1]
         if self.config.estimator == "least-squares":
             a = self.estimator_readout.out_features
             executed = self.estimator_readout(self.estimator_in(pairs[..., a:])).float()
             ridge = nn.functional.softplus(self.estimator_ridge.float()) + 1e-3
-            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge)
+            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge, memory)
             return self.estimator_units(fit), support, executed
         feats = self.estimator_in(pairs)
         logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))

@@ -19,7 +19,7 @@ from torch import nn
 
 from icadapt.errors import InputError, MissingKeyError, StateError
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
-from icadapt.policy.denoiser import Denoiser, transition_mask
+from icadapt.policy.denoiser import FIT_MEMORY, Denoiser, transition_mask
 from icadapt.policy.normalizer import Normalizer
 
 Scheduler = DDPMScheduler | DDIMScheduler
@@ -76,10 +76,11 @@ def denoise(scheduler: Scheduler, eps_fn: Callable[[torch.Tensor, torch.Tensor],
 
 
 class _ContextBuffer:
-    """Per-env-slot rolling context: the last observations and the policy's own commanded actions."""
+    """Per-env-slot rolling context: the last observations and the policy's own commanded actions, and
+    where the estimator remembers the whole episode, its fit's sums over the transitions older than that."""
 
     def __init__(self, n: int, obs: dict[str, torch.Tensor], obs_steps: int, action_tokens: int,
-                 action_dim: int, n_act: int) -> None:
+                 action_dim: int, n_act: int, fit_memory: bool = False) -> None:
         dev = next(iter(obs.values())).device
         self.obs = {k: torch.zeros((n, obs_steps, *v.shape[1:]), dtype=v.dtype, device=dev) for k, v in obs.items()}
         self.obs_mask = torch.zeros(n, obs_steps, dtype=torch.bool, device=dev)
@@ -88,6 +89,9 @@ class _ContextBuffer:
         self.queue = torch.zeros(n, n_act, action_dim, device=dev)
         self.queue_left = torch.zeros(n, dtype=torch.long, device=dev)
         self.queue_pos = torch.zeros(n, dtype=torch.long, device=dev)
+        self.fit_memory = torch.zeros(n, 5, action_dim, device=dev) if fit_memory else None
+        # The context of the last step, as that step's chunk was sampled from it (`view`); None after a reset.
+        self.acted: dict[str, torch.Tensor] | None = None
         self.n = n
 
     def clear(self, idx: torch.Tensor) -> None:
@@ -97,6 +101,9 @@ class _ContextBuffer:
         self.actions[idx] = 0
         self.action_mask[idx] = False
         self.queue_left[idx] = 0
+        if self.fit_memory is not None:
+            self.fit_memory[idx] = 0
+        self.acted = None
 
     def push_obs(self, obs: dict[str, torch.Tensor]) -> None:
         if set(obs) != set(self.obs):
@@ -110,13 +117,21 @@ class _ContextBuffer:
             self.actions = torch.cat([self.actions[:, 1:], action[:, None]], dim=1)
             self.action_mask = torch.cat([self.action_mask[:, 1:], torch.ones_like(self.action_mask[:, :1])], dim=1)
 
-    def context_all(self) -> dict[str, torch.Tensor]:
-        """The context of every slot, as it stands."""
-        return self.context(torch.arange(self.n, device=self.obs_mask.device))
+    def view(self) -> dict[str, torch.Tensor]:
+        """The context of every slot as it stands, sharing the buffer's tensors: the pushes replace them
+        rather than write into them, so a view keeps the step it was taken at (`clear` writes in place,
+        and forgets `acted`)."""
+        ctx = {**self.obs, "obs_mask": self.obs_mask, "past_actions": self.actions,
+               "past_action_mask": self.action_mask}
+        if self.fit_memory is not None:
+            ctx[FIT_MEMORY] = self.fit_memory
+        return ctx
 
     def context(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         ctx = {k: v[idx] for k, v in self.obs.items()}
         ctx.update(obs_mask=self.obs_mask[idx], past_actions=self.actions[idx], past_action_mask=self.action_mask[idx])
+        if self.fit_memory is not None:
+            ctx[FIT_MEMORY] = self.fit_memory[idx]
         return ctx
 
 
@@ -170,8 +185,8 @@ class DiffusionPolicy(nn.Module):
         return next(self.parameters()).device
 
     def set_inference(self, **changes: object) -> None:
-        """Change how the policy samples and acts (``sampler``, ``num_inference_steps``, ``ddim_eta``,
-        ``n_act``); the context of every env slot is forgotten."""
+        """Change how the policy samples and acts (``INFERENCE_FIELDS``: ``sampler``, ``num_inference_steps``,
+        ``ddim_eta``, ``n_act``, ...); the context of every env slot is forgotten."""
         bad = sorted(set(changes) - set(INFERENCE_FIELDS))
         if bad:
             raise InputError(f"set_inference can change only {INFERENCE_FIELDS}, got {bad}")
@@ -192,6 +207,8 @@ class DiffusionPolicy(nn.Module):
         if cfg.action_tokens:
             inputs["past_actions"] = self.normalizer.normalize("action", batch["past_actions"].to(dev, torch.float32))
             inputs["past_action_mask"] = batch["past_action_mask"].to(dev)
+        if FIT_MEMORY in batch:
+            inputs[FIT_MEMORY] = batch[FIT_MEMORY].to(dev)
         if cfg.history_encoding != "actions":
             state = batch["state"].to(dev, torch.float32)
             inputs["state_delta"] = self.normalizer.normalize("delta", state[:, 1:] - state[:, :-1])
@@ -273,20 +290,25 @@ class DiffusionPolicy(nn.Module):
         estimate = (raw - self.estimate_offset) / self.estimate_gain
         return torch.maximum(torch.minimum(estimate, self.estimate_bound), -self.estimate_bound)
 
+    def _acted_context(self, caller: str) -> dict[str, torch.Tensor]:
+        """The context the last ``select_action`` acted on: observations up to o[t] with the commands up to
+        c[t-1]. After that call the buffer already holds c[t], which no observation has followed yet."""
+        if self._buffer is None or self._buffer.acted is None:
+            raise StateError(f"{caller} needs a context: call select_action first (after any reset)")
+        return self._buffer.acted
+
     @torch.no_grad()
     def current_estimate(self) -> np.ndarray:
-        """``(N, 2A)``: the estimator's run-time estimate of each env slot's dynamics from its context right now."""
-        if self._buffer is None:
-            raise StateError("current_estimate needs a context: call select_action first")
-        return self.estimate_dynamics(self._buffer.context_all()).cpu().numpy()
+        """``(N, 2A)``: the estimator's run-time estimate of each env slot's dynamics, the one its last
+        ``select_action`` acted on (a chunk sampled then would have been compensated with it)."""
+        return self.estimate_dynamics(self._acted_context("current_estimate")).cpu().numpy()
 
     @torch.no_grad()
     def context_embedding(self) -> np.ndarray:
-        """``(N, (1 + S) * W)``: each env slot's context as the denoiser's action tokens see it (the memory at
-        the last denoising step, hidden slots zeroed), flattened, for a linear probe of what it holds."""
-        if self._buffer is None:
-            raise StateError("context_embedding needs a context: call select_action first")
-        encoded = self.denoiser.encode(self.prepare_context(self._buffer.context_all()))
+        """``(N, (1 + S) * W)``: each env slot's context as the denoiser's action tokens saw it at the last
+        ``select_action`` (the memory at the last denoising step, hidden slots zeroed), flattened, for a
+        linear probe of what it holds."""
+        encoded = self.denoiser.encode(self.prepare_context(self._acted_context("context_embedding")))
         memory, pad = self.denoiser.memory(torch.zeros((), dtype=torch.long, device=self.device), encoded)
         return memory.masked_fill(pad[..., None], 0.0).flatten(1).float().cpu().numpy()
 
@@ -387,11 +409,13 @@ class DiffusionPolicy(nn.Module):
         obs = self._obs_tensors(obs_batch)
         n = next(iter(obs.values())).shape[0]
         if self._buffer is None:
-            self._buffer = _ContextBuffer(n, obs, cfg.obs_steps, cfg.action_tokens, self.action_dim, cfg.n_act)
+            self._buffer = _ContextBuffer(n, obs, cfg.obs_steps, cfg.action_tokens, self.action_dim, cfg.n_act,
+                                          fit_memory=cfg.estimator_memory == "episode")
         elif self._buffer.n != n:
             raise InputError(f"got {n} observations for {self._buffer.n} env slots; call reset() to change the number")
         buf = self._buffer
         buf.push_obs(obs)
+        buf.acted = buf.view()
         need = torch.nonzero(buf.queue_left == 0).flatten()
         if need.numel():
             chunk = self.predict_chunk(buf.context(need), generator if generator is not None else self._row_generators(need))
@@ -402,6 +426,11 @@ class DiffusionPolicy(nn.Module):
         action = buf.queue[rows, buf.queue_pos]
         buf.queue_pos += 1
         buf.queue_left -= 1
+        if buf.fit_memory is not None:
+            # The oldest transition leaves the context with this push: its sums carry on in the fit.
+            # Out of place, so that `acted` keeps the memory this step acted with.
+            buf.fit_memory = buf.fit_memory + self.denoiser.oldest_transition_sums(
+                self.prepare_context(buf.acted, pixels=False))
         buf.push_action(action)
         if cfg.command_units == "env":
             action = action / cfg.action_scale
