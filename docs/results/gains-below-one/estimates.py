@@ -7,7 +7,9 @@ RUN is an in-context policy trained under ``affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)`
 README.md). Both estimators act in closed loop under ``affine:x:k=GAIN,b=B`` for B = -0.5 .. +0.5
 (``--episodes`` per B, episode j with env seed j, all in lockstep for ``--steps`` steps):
 
-* the in-context policy's estimator (``current_estimate``: its [k - 1, b] for every action dimension);
+* the in-context policy's estimator (``current_estimate``: its [k - 1, b] for every action dimension),
+  over its window of K transitions, as trained;
+* the same estimator fitting every transition since the episode began (``--estimator-memory episode``);
 * the classical online least-squares estimator (`icadapt.adapters.ExplicitEstimator`, the README's
   ``explicit``), wrapped here around the scripted expert so that only its estimate differs from the
   expert's commands; it fits its inverse-dynamics model on RUN's training demonstrations.
@@ -85,7 +87,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=80)
     args = parser.parse_args()
     data = source_config(args.run)["train"]["data"]
-    policies = {"in-context (" + Path(args.run).name + ")": PolicySpec(args.run),
+    name = Path(args.run).name
+    policies = {f"in-context, window ({name})": PolicySpec(args.run),
+                f"in-context, episode ({name})": PolicySpec(args.run, estimator_memory="episode"),
                 "explicit (least squares)": PolicySpec("expert", adapter="explicit", data=data)}
     gain = args.gain
     results = {name: summarize(rollout(spec, gain, args.episodes, args.steps), gain) for name, spec in policies.items()}
@@ -107,12 +111,12 @@ def main() -> None:
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(1, 3, i + 1) for i in range(3)]
     colours = {b: c for b, c in zip(BIASES, ("tab:blue", "tab:cyan", "tab:gray", "tab:orange", "tab:red"))}
-    for (name, res), style in zip(results.items(), ("-", "--")):
+    for (name, res), style in zip(results.items(), ("-", "-.", "--")):
         for ax, key, label in zip(axes, ("k", "b", "error"), (f"estimated k on x (true {gain:g})", "estimated b on x",
                                                                "b - k b^ / max(k^, MIN_GAIN) on x")):
             for i, b in enumerate(BIASES):
                 ax.plot(res[key]["mean"][i], linestyle=style, color=colours[b],
-                        label=f"{name.split(' ')[0]}, b = {b:+g}" if key == "b" else None)
+                        label=f"{name.split(' (')[0]}, b = {b:+g}" if key == "b" else None)
             ax.set_xlabel("steps since episode start")
             ax.set_title(label, fontsize=9)
             ax.grid(alpha=0.3)
@@ -120,9 +124,9 @@ def main() -> None:
     for b in BIASES:
         axes[1].axhline(b, color=colours[b], linewidth=0.6, linestyle=":")
     axes[2].axhline(0.0, color="black", linewidth=0.8, linestyle=":")
-    axes[1].legend(fontsize=6, ncol=2)
+    axes[1].legend(fontsize=5, ncol=3)
     fig.suptitle(f"pick-place, k = {gain:g} on x: per-step estimates, mean over {args.episodes} episodes per b "
-                 "(solid: in-context, dashed: explicit)", fontsize=9)
+                 "(solid: in-context window, dash-dot: in-context episode, dashed: explicit)", fontsize=9)
     with atomic_path(HERE / f"{stem}.png", durable=False) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
 
