@@ -11,7 +11,7 @@ from icadapt.data.episodes import Episode, EpisodeWriter
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.policy import PRESETS, DiffusionPolicy, Normalizer, PolicyConfig
-from icadapt.policy.policy import X0_CLIP, denoise
+from icadapt.policy.sampling import X0_CLIP, denoise
 from icadapt.training import TrainConfig, fit_normalizer, train
 
 TINY = PolicyConfig(history=2, horizon=4, n_act=2, width=32, layers=2, heads=4, dropout=0.0, obs_encoder="state")

@@ -9,130 +9,23 @@ value of what it commanded, which is what the history tokens were trained on.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
-from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
 from icadapt.errors import InputError, MissingKeyError, StateError
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
+from icadapt.policy.context import ContextBuffer
 from icadapt.policy.denoiser import FIT_MEMORY, Denoiser, transition_mask
 from icadapt.policy.normalizer import Normalizer
-
-Scheduler = DDPMScheduler | DDIMScheduler
-# One generator for a whole batch, or one per row (diffusers' convention, which its schedulers follow).
-Generators = torch.Generator | list[torch.Generator]
-
-# Bound on the samplers' intermediate x0 estimates, in normalized units (the fitted range is [-1, 1]).
-# Diffusion Policy clips at 1, which caps every command at the training range. Near t = T-1 the
-# squaredcos_cap_v2 schedule has alpha_bar ~ 2e-7, so x0 = (x_t - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar)
-# multiplies the noise-prediction error by ~2000 and, unbounded, DDPM's first step throws some chunks
-# far off. Five half-ranges from the centre stops that while leaving room for any command the
-# dynamics could demand (an eps of 0.5 on actions in [-1, 1] needs 1.5, i.e. 1 in these units).
-X0_CLIP = 5.0
+from icadapt.policy.sampling import Generators, denoise, make_sampler, make_train_scheduler
 
 # Smallest estimated gain k the inverse compensation divides by: a near-zero estimate early in an
 # episode must not turn into an enormous command.
 MIN_GAIN = 0.2
-
-
-def make_train_scheduler(config: PolicyConfig) -> DDPMScheduler:
-    """DDPM, squaredcos_cap_v2, epsilon prediction, x0 estimates bounded only at ``X0_CLIP``."""
-    return DDPMScheduler(
-        num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
-        prediction_type="epsilon", clip_sample=True, clip_sample_range=X0_CLIP, variance_type="fixed_small",
-    )
-
-
-def make_sampler(config: PolicyConfig) -> Scheduler:
-    """The inference scheduler: full DDPM, or DDIM (eta 0, "leading" spacing: steps T/n*(n-1), ..., 0).
-
-    DDIM does not start at t = T-1 (see ``X0_CLIP``): an x0 estimate bounded at 5 there would
-    still move x_t by 5 * sqrt(alpha_bar of the next step); starting at t = T - T/n, where
-    alpha_bar is about 0.02, treats pure noise as that step.
-    """
-    if config.sampler == "ddpm":
-        return make_train_scheduler(config)
-    return DDIMScheduler(
-        num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
-        prediction_type="epsilon", clip_sample=True, clip_sample_range=X0_CLIP, set_alpha_to_one=True,
-        timestep_spacing="leading",
-    )
-
-
-def denoise(scheduler: Scheduler, eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-            noise: torch.Tensor, num_steps: int, generator: Generators | None = None,
-            eta: float = 0.0) -> torch.Tensor:
-    """Run the reverse process from ``noise``; ``eps_fn(x_t, t) -> predicted noise``; ``eta`` is DDIM's."""
-    scheduler.set_timesteps(num_steps, device=noise.device)
-    extra = {"eta": eta} if isinstance(scheduler, DDIMScheduler) else {}
-    x = noise
-    for t in scheduler.timesteps:
-        x = scheduler.step(eps_fn(x, t), t, x, generator=generator, **extra).prev_sample
-    return x
-
-
-class _ContextBuffer:
-    """Per-env-slot rolling context: the last observations and the policy's own commanded actions, and
-    where the estimator remembers the whole episode, its fit's sums over the transitions older than that."""
-
-    def __init__(self, n: int, obs: dict[str, torch.Tensor], obs_steps: int, action_tokens: int,
-                 action_dim: int, n_act: int, fit_memory: bool = False) -> None:
-        dev = next(iter(obs.values())).device
-        self.obs = {k: torch.zeros((n, obs_steps, *v.shape[1:]), dtype=v.dtype, device=dev) for k, v in obs.items()}
-        self.obs_mask = torch.zeros(n, obs_steps, dtype=torch.bool, device=dev)
-        self.actions = torch.zeros(n, action_tokens, action_dim, device=dev)
-        self.action_mask = torch.zeros(n, action_tokens, dtype=torch.bool, device=dev)
-        self.queue = torch.zeros(n, n_act, action_dim, device=dev)
-        self.queue_left = torch.zeros(n, dtype=torch.long, device=dev)
-        self.queue_pos = torch.zeros(n, dtype=torch.long, device=dev)
-        self.fit_memory = torch.zeros(n, 5, action_dim, device=dev) if fit_memory else None
-        # The context of the last step, as that step's chunk was sampled from it (`view`); None after a reset.
-        self.acted: dict[str, torch.Tensor] | None = None
-        self.n = n
-
-    def clear(self, idx: torch.Tensor) -> None:
-        for v in self.obs.values():
-            v[idx] = 0
-        self.obs_mask[idx] = False
-        self.actions[idx] = 0
-        self.action_mask[idx] = False
-        self.queue_left[idx] = 0
-        if self.fit_memory is not None:
-            self.fit_memory[idx] = 0
-        self.acted = None
-
-    def push_obs(self, obs: dict[str, torch.Tensor]) -> None:
-        if set(obs) != set(self.obs):
-            raise InputError(f"observation keys changed from {sorted(self.obs)} to {sorted(obs)}; call reset() first")
-        for k, v in obs.items():
-            self.obs[k] = torch.cat([self.obs[k][:, 1:], v[:, None].to(self.obs[k].dtype)], dim=1)
-        self.obs_mask = torch.cat([self.obs_mask[:, 1:], torch.ones_like(self.obs_mask[:, :1])], dim=1)
-
-    def push_action(self, action: torch.Tensor) -> None:
-        if self.actions.shape[1]:
-            self.actions = torch.cat([self.actions[:, 1:], action[:, None]], dim=1)
-            self.action_mask = torch.cat([self.action_mask[:, 1:], torch.ones_like(self.action_mask[:, :1])], dim=1)
-
-    def view(self) -> dict[str, torch.Tensor]:
-        """The context of every slot as it stands, sharing the buffer's tensors: the pushes replace them
-        rather than write into them, so a view keeps the step it was taken at (`clear` writes in place,
-        and forgets `acted`)."""
-        ctx = {**self.obs, "obs_mask": self.obs_mask, "past_actions": self.actions,
-               "past_action_mask": self.action_mask}
-        if self.fit_memory is not None:
-            ctx[FIT_MEMORY] = self.fit_memory
-        return ctx
-
-    def context(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        ctx = {k: v[idx] for k, v in self.obs.items()}
-        ctx.update(obs_mask=self.obs_mask[idx], past_actions=self.actions[idx], past_action_mask=self.action_mask[idx])
-        if self.fit_memory is not None:
-            ctx[FIT_MEMORY] = self.fit_memory[idx]
-        return ctx
 
 
 class DiffusionPolicy(nn.Module):
@@ -168,7 +61,7 @@ class DiffusionPolicy(nn.Module):
         self.denoiser = Denoiser(config, action_dim, state_dim, self.image_shape)
         self.train_scheduler = make_train_scheduler(config)
         self.sampler = make_sampler(config)
-        self._buffer: _ContextBuffer | None = None
+        self._buffer: ContextBuffer | None = None
         self._episode_noise: dict[int, torch.Generator] = {}  # env slot -> its episode's generator (seed_episode)
         if config.history_encoding == "estimator":
             # How the estimator's read-out is used at run time (`calibrate_estimator`); identity until calibrated.
@@ -409,7 +302,7 @@ class DiffusionPolicy(nn.Module):
         obs = self._obs_tensors(obs_batch)
         n = next(iter(obs.values())).shape[0]
         if self._buffer is None:
-            self._buffer = _ContextBuffer(n, obs, cfg.obs_steps, cfg.action_tokens, self.action_dim, cfg.n_act,
+            self._buffer = ContextBuffer(n, obs, cfg.obs_steps, cfg.action_tokens, self.action_dim, cfg.n_act,
                                           fit_memory=cfg.estimator_memory == "episode")
         elif self._buffer.n != n:
             raise InputError(f"got {n} observations for {self._buffer.n} env slots; call reset() to change the number")
