@@ -26,24 +26,17 @@ from icadapt.checkpoint import (
     save_checkpoint,
     write_run_config,
 )
+from icadapt.data.batches import StepBatches, step_batches
 from icadapt.data.episodes import Episode, EpisodeWriter
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
+from icadapt.ema import EMA
 from icadapt.errors import InputError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
 from icadapt.policy.config import PRESETS
 from icadapt.policy.normalizer import Normalizer
 from icadapt.provenance import environment, git_commit
-from icadapt.training import (
-    EMA,
-    StepBatches,
-    TrainConfig,
-    fit_normalizer,
-    param_groups,
-    resolve_policy_config,
-    step_batches,
-    train,
-)
+from icadapt.training import TrainConfig, fit_normalizer, param_groups, resolve_policy_config, train
 
 train_module = importlib.import_module("icadapt.training")
 

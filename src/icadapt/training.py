@@ -20,7 +20,7 @@ import json
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -40,9 +40,11 @@ from icadapt.checkpoint import (
     write_run_config,
 )
 from icadapt.config import TRANSITIONS_N_ACT, TrainConfig
+from icadapt.data.batches import StepBatches, step_batches
 from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
+from icadapt.ema import EMA
 from icadapt.envs import Task, make_task, task_families
 from icadapt.errors import IcadaptError, InputError, StateError
 from icadapt.fileio import DirectoryLock, remove_temporaries
@@ -133,76 +135,6 @@ def param_groups(policy: DiffusionPolicy, weight_decay: float, lr: float,
                 groups.append({"params": params, "weight_decay": weight_decay if decays else 0.0,
                                "lr": lr * (estimator_lr_scale if in_estimator else 1.0)})
     return groups
-
-
-class EMA:
-    """Exponential moving average of a model's state; decay ``min(max, 1 - n^-power)`` at update n.
-
-    The warm-up (``n^-power``, Diffusion Policy's power 0.75) lets early updates move the average
-    fast; buffers are copied, not averaged. Each shadow tensor lives on the device of the model's
-    tensor it averages, ``state`` (a checkpoint's, read on the CPU) included, so an update never copies
-    weights between devices: build it from the model where it trains (after ``accelerator.prepare``).
-    """
-
-    def __init__(self, model: nn.Module, power: float, max_decay: float,
-                 state: dict[str, torch.Tensor] | None = None, updates: int = 0) -> None:
-        self.power, self.max_decay, self.updates = power, max_decay, updates
-        own = model.state_dict()
-        source = state if state is not None else own
-        self.state = {k: self._shadow(v.detach().to(own[k].device)) for k, v in source.items()}
-
-    @staticmethod
-    def _shadow(value: torch.Tensor) -> torch.Tensor:
-        return value.clone().float() if value.is_floating_point() else value.clone()
-
-    @torch.no_grad()
-    def update(self, model: nn.Module) -> None:
-        self.updates += 1
-        decay = min(self.max_decay, 1.0 - self.updates ** -self.power)
-        params = dict(model.named_parameters())
-        for name, value in model.state_dict().items():
-            shadow = self.state[name]
-            if name in params and shadow.is_floating_point():
-                shadow.lerp_(value.detach().to(shadow.device, shadow.dtype), 1.0 - decay)
-            else:
-                shadow.copy_(value)
-
-
-class StepBatches(torch.utils.data.Dataset):
-    """Item ``step``: the noise seed and the batch of that optimizer step, drawn as the training loop draws
-    them, from one generator seeded by ``(seed, process, step)``; whoever draws it, in whatever order,
-    gets the same. A map-style dataset, so that a `torch.utils.data.DataLoader` over the steps to go
-    returns them in order whatever its number of workers."""
-
-    def __init__(self, dataset: WindowDataset, seed: int, process: int, batch_size: int) -> None:
-        self.dataset, self.seed, self.process, self.batch_size = dataset, seed, process, batch_size
-
-    def __getitem__(self, step: int) -> tuple[int, dict[str, torch.Tensor]]:
-        rng = np.random.default_rng([self.seed, self.process, int(step)])
-        noise_seed = int(rng.integers(2**62))  # first, then the windows: the order the loop always drew them in
-        return noise_seed, self.dataset.sample_batch(rng, self.batch_size)
-
-
-def step_batches(source: StepBatches, steps: range, num_workers: int = 0,
-                 pin_memory: bool = False) -> Iterator[tuple[int, dict[str, torch.Tensor]]]:
-    """``source``'s items for ``steps``, in order: drawn here, one per step, with ``num_workers=0``; else by
-    a DataLoader whose workers draw ahead (two batches each) into ``pin_memory`` pages. The workers stop
-    when the iteration ends or the generator is closed."""
-    if num_workers == 0:
-        for step in steps:
-            yield source[step]
-        return
-    # Its own generator: a DataLoader seeds its workers from torch's global one otherwise, whose draws (dropout)
-    # would then differ from an in-loop run's. The workers draw nothing from theirs.
-    loader = torch.utils.data.DataLoader(source, batch_size=None, sampler=steps, num_workers=num_workers,
-                                         pin_memory=pin_memory, prefetch_factor=2,
-                                         generator=torch.Generator().manual_seed(source.seed))
-    iterator = iter(loader)
-    try:
-        for noise_seed, batch in iterator:
-            yield int(noise_seed), batch
-    finally:
-        del iterator  # shuts the workers down now, not whenever the garbage collector gets to it
 
 
 def calibration_windows(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> dict[str, torch.Tensor]:
