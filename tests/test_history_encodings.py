@@ -9,6 +9,7 @@ from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.errors import StateError
 from icadapt.policy import DiffusionPolicy, PolicyConfig
+from icadapt.policy.denoiser import FIT_MEMORY
 from icadapt.training import calibration_windows, fit_normalizer
 
 
@@ -139,6 +140,11 @@ def test_a_fit_memory_of_earlier_transitions_adds_up_to_the_fit_over_all_of_them
     memory = affine_fit_sums(command[:, :7], executed[:, :7], valid[:, :7])
     torch.testing.assert_close(ridge_affine_fit(command[:, 7:], executed[:, 7:], valid[:, 7:], ridge, memory), whole)
     assert not torch.allclose(ridge_affine_fit(command[:, 7:], executed[:, 7:], valid[:, 7:], ridge), whole)
+    # Read as 4 transitions' worth, the 12 (11) weigh against the ridge as if it were 3 (2.75) times stronger.
+    counts = valid.sum(1, keepdim=True).float()
+    torch.testing.assert_close(ridge_affine_fit(command, executed, valid, ridge, evidence=4.0),
+                               ridge_affine_fit(command, executed, valid, ridge * counts / 4.0))
+    torch.testing.assert_close(ridge_affine_fit(command, executed, valid, ridge, evidence=12.0), whole)
 
 
 def _point_mass_rollout(policy: DiffusionPolicy, steps: int, gain: float = 0.5, bias: float = 0.1):
@@ -199,9 +205,11 @@ def test_an_episode_memory_fits_every_transition_since_the_episode_began():
     steps = 10
     policy = _least_squares_policy(estimator_memory="episode")
     states, commands, estimates = _point_mass_rollout(policy, steps)
+    none_older = torch.zeros(2, 5, 2)
     for t in range(steps):
-        # The denoiser's context stays K = 3 steps long; the estimator's fit reads all t transitions.
-        expected = policy.estimate_dynamics(_window(states, commands, t, max(t, 1))).numpy()
+        # The denoiser's context stays K = 3 steps long; the estimator's fit reads all t transitions, as
+        # K transitions' worth of evidence (a fit memory, even an empty one, says so).
+        expected = policy.estimate_dynamics({**_window(states, commands, t, max(t, 1)), FIT_MEMORY: none_older}).numpy()
         np.testing.assert_allclose(estimates[:, t], expected, atol=1e-5)
     windowed = policy.estimate_dynamics(_window(states, commands, steps - 1, 3)).numpy()
     assert np.abs(estimates[:, -1] - windowed).max() > 1e-3

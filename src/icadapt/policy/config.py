@@ -65,7 +65,8 @@ class PolicyConfig:
     from bias, which needs the commands to vary, is done by algebra rather than learned.
     ``estimator_memory`` (least-squares only, set at run time) is what that fit reads: ``window``, the K
     transitions of the context, as in training; ``episode``, every transition since the episode began,
-    the ones that have left the context kept as the fit's running sums, as online least squares does. A
+    the ones that have left the context kept as the fit's running sums, as online least squares does,
+    weighed as K transitions' worth (the estimator's ridge and calibration were fitted at that much). A
     window forgets the motions that told gain from bias once the commands stop varying
     (docs/results/gains-below-one/); an episode's memory cannot follow dynamics that change within it.
     ``history_dropout`` hides each history token with that probability in training.

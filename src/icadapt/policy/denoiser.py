@@ -66,18 +66,24 @@ def affine_fit_sums(command: torch.Tensor, executed: torch.Tensor, valid: torch.
     Sums of disjoint sets of transitions add."""
     v = valid[..., None].to(command.dtype)
     c, r = command * v, (executed - command) * v  # regress the residual over k = 1 on the command
-    return torch.stack([v.sum(1).expand_as(c[:, 0]), c.sum(1), (c * c).sum(1), r.sum(1), (c * r).sum(1)], dim=1)
+    count = v.sum(1).expand(c.shape[0], c.shape[2])
+    return torch.stack([count, c.sum(1), (c * c).sum(1), r.sum(1), (c * r).sum(1)], dim=1)
 
 
 def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor,
-                     ridge: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
+                     ridge: torch.Tensor, memory: torch.Tensor | None = None,
+                     evidence: float | None = None) -> torch.Tensor:
     """Per dimension, the ``(k - 1, b)`` minimizing ``sum_i (executed_i - k c_i - b)^2 + ridge ((k - 1)^2 + b^2)``
     over the valid transitions: ``command``, ``executed`` ``(B, K, A)``, ``valid`` ``(B, K)``, ``ridge`` ``(A,)``
-    > 0, and over those ``memory`` (``affine_fit_sums`` of earlier transitions) sums up. Returns ``(B, 2A)``
-    as ``[k - 1, b]``; with no transition at all, the prior ``[0, 0]``."""
+    > 0, and over those ``memory`` (``affine_fit_sums`` of earlier transitions) sums up. ``evidence`` scales
+    the sums down to at most that many transitions' worth: the fit keeps their spread of commands, and the
+    ridge weighs as much against them as it did against a window of that length. Returns ``(B, 2A)`` as
+    ``[k - 1, b]``; with no transition at all, the prior ``[0, 0]``."""
     sums = affine_fit_sums(command, executed, valid)
     if memory is not None:
         sums = sums + memory.to(sums.dtype)
+    if evidence is not None:
+        sums = sums * (evidence / sums[:, :1].clamp(min=evidence))
     n, sc, scc, sr, scr = sums.unbind(1)
     # det >= ridge^2 > 0 (Cauchy-Schwarz: n * scc >= sc^2), so the 2x2 solve is always defined.
     det = (scc + ridge) * (n + ridge) - sc * sc
@@ -259,13 +265,16 @@ class Denoiser(nn.Module):
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(read-out ``(B, 2A)``, share of the K slots holding a real transition ``(B, 1)``, and for the
         least-squares estimator each transition's executed action as it read it ``(B, K, A)``, else None).
-        ``memory``: the least-squares fit's sums over transitions older than the context (`FIT_MEMORY`)."""
+        ``memory``: the least-squares fit's sums over transitions older than the context (`FIT_MEMORY`), read
+        as K transitions' worth of evidence, as much as a window held in training: the read-out's units and
+        its calibration were fitted to the shrinkage of the ridge at that much (docs/results/gains-below-one/)."""
         support = valid.float().sum(1, keepdim=True) / valid.shape[1]
         if self.config.estimator == "least-squares":
             a = self.estimator_readout.out_features
             executed = self.estimator_readout(self.estimator_in(pairs[..., a:])).float()
             ridge = nn.functional.softplus(self.estimator_ridge.float()) + 1e-3
-            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge, memory)
+            evidence = None if memory is None else float(self.config.history)
+            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge, memory, evidence)
             return self.estimator_units(fit), support, executed
         feats = self.estimator_in(pairs)
         logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))
