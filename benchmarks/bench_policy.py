@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from reference_dpt import ReferenceDenoiser, ReferencePolicy
 from torch import nn
 
 from icadapt.data.episodes import Episode
@@ -49,8 +50,6 @@ from icadapt.fileio import atomic_path
 from icadapt.policy import PRESETS, DiffusionPolicy, PolicyConfig
 from icadapt.provenance import record
 from icadapt.training import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config
-
-from reference_dpt import ReferenceDenoiser, ReferencePolicy
 
 STATE_DIM, ACTION_DIM = 21, 4
 # The optimizer and EMA settings a training run gets by default.

@@ -26,8 +26,8 @@ from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 from icadapt.probe import ProbeConfig, run_probe
+from icadapt.recipe_parse import load_recipe
 from icadapt.reproduce import ReproduceConfig, _identity
-from icadapt.recipe import load_recipe
 from icadapt.sweep import CELLS_FILE, SWEEP_FILE, EvalConfig, LocalExecutor
 
 TASK = "metaworld/pick-place-v3"

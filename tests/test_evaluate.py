@@ -15,8 +15,8 @@ from icadapt.dynamics import parse_dynamics
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.evaluate import evaluate, record_videos, rollout
-from icadapt.records import EpisodeResult, episode_jobs
 from icadapt.policies import PolicySpec
+from icadapt.records import EpisodeResult, episode_jobs
 from icadapt.sweep import LocalExecutor, SweepSpec, run_sweep
 
 PICK = "metaworld/pick-place-v3"

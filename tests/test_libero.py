@@ -6,11 +6,10 @@ import sys
 import h5py
 import numpy as np
 import pytest
+from official_libero import write_official_file
 
 from icadapt.envs import make_task
 from icadapt.envs.libero import LiberoTask, configure_libero
-
-from official_libero import write_official_file
 
 configure_libero()  # before libero.libero is imported: the original package would prompt for paths
 pytest.importorskip("libero.libero")

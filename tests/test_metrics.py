@@ -19,7 +19,6 @@ from icadapt.red import (
     relative_extrapolation_distance,
 )
 
-
 # ---------------------------------------------------------------- Wilson intervals
 
 

@@ -5,9 +5,8 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from icadapt.metrics import wilson_interval
-from icadapt.red import format_mean, red_from_counts
 from icadapt.errors import InputError
+from icadapt.metrics import wilson_interval
 from icadapt.plots import (
     Curve,
     LearningCurve,
@@ -17,6 +16,7 @@ from icadapt.plots import (
     plot_success_curves,
     shared_delta,
 )
+from icadapt.red import format_mean, red_from_counts
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EPS = (-1.0, -0.8, -0.6, -0.5, -0.25, 0.0, 0.25, 0.5, 0.6, 0.8, 1.0)

@@ -14,8 +14,17 @@ from icadapt.checkpoint import load_policy
 from icadapt.cli import main
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.errors import ExistsError, InputError, MissingError, StateError
-from icadapt.pretrained import (CONFIG_FILE, INDEX_FILE, WEIGHTS_FILE, from_pretrained, load_source, read_config,
-                                recorded_actions, save_pretrained, source_config)
+from icadapt.pretrained import (
+    CONFIG_FILE,
+    INDEX_FILE,
+    WEIGHTS_FILE,
+    from_pretrained,
+    load_source,
+    read_config,
+    recorded_actions,
+    save_pretrained,
+    source_config,
+)
 from icadapt.training import TrainConfig, train
 
 TASK = "metaworld/pick-place-v3"

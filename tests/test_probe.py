@@ -8,8 +8,16 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
-from icadapt.probe import (DELUSION_GAP, ProbeReport, Readout, closed_loop, linear_probe, plot_probe, readout_stats,
-                           teacher_forced)
+from icadapt.probe import (
+    DELUSION_GAP,
+    ProbeReport,
+    Readout,
+    closed_loop,
+    linear_probe,
+    plot_probe,
+    readout_stats,
+    teacher_forced,
+)
 
 
 def test_readout_statistics_on_known_lines():

@@ -22,14 +22,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from official_libero import write_official_file
 
 from icadapt.cli import main
 from icadapt.data.collect import rollout_expert
 from icadapt.data.libero_import import ImportConfig
 from icadapt.envs import make_task
 from icadapt.envs.libero import configure_libero
-
-from official_libero import write_official_file
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

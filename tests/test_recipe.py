@@ -11,7 +11,8 @@ from icadapt.checkpoint import load_policy, read_run_config
 from icadapt.cli import main
 from icadapt.data.collect import collect
 from icadapt.policy.config import PolicyConfig
-from icadapt.recipe import RecipeError, available_recipes, find_recipe, load_recipe
+from icadapt.recipe import RecipeError
+from icadapt.recipe_parse import available_recipes, find_recipe, load_recipe
 from icadapt.training import TrainConfig, train_or_reuse
 
 TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")

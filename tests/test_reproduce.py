@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from icadapt.recipe import available_recipes, find_recipe
+from icadapt.recipe_parse import available_recipes, find_recipe
 from icadapt.report import ReportConfig, write_report
 from icadapt.reproduce import ReproduceConfig, _first_difference, run_reproduce
 

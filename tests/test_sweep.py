@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 
 from icadapt.envs import make_task
-from icadapt.records import EpisodeResult
+from icadapt.executors import LocalExecutor, RayExecutor
 from icadapt.policies import PolicySpec
 from icadapt.provenance import environment, git_commit
-from icadapt.executors import LocalExecutor, RayExecutor
+from icadapt.records import EpisodeResult
 from icadapt.results import CELLS_FILE, CSV_FILE, SWEEP_FILE, CellResult, format_table, load_cells
 from icadapt.sweep import CURVE_FILE, SweepSpec, grid_cells, run_sweep, schedule_cells, training_delta
 

@@ -29,10 +29,10 @@ import numpy as np
 from icadapt.data.episodes import Episode
 from icadapt.dynamics import Dynamics
 from icadapt.envs.base import EpisodeSeeded, Policy
+
 # The smallest estimated gain a command divides by, as in the policy's own inverse compensation.
 from icadapt.errors import InputError, MissingKeyError, StateError
 from icadapt.policy.policy import MIN_GAIN
-
 
 
 @dataclass(frozen=True)

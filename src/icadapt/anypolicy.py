@@ -26,10 +26,10 @@ import numpy as np
 from icadapt.envs import Policy, Task, make_task
 from icadapt.errors import InputError
 from icadapt.evaluate import rollout
-from icadapt.records import EpisodeResult
-from icadapt.policies import OBJECT, PolicySpec
-from icadapt.gym import NAMESPACE, task_name
 from icadapt.executors import sweep_jobs
+from icadapt.gym import NAMESPACE, task_name
+from icadapt.policies import OBJECT, PolicySpec
+from icadapt.records import EpisodeResult
 from icadapt.results import SweepResult
 from icadapt.sweep import Cell, SweepSpec, run_sweep
 

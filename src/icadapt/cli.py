@@ -153,8 +153,18 @@ def _report(cfg: Any) -> None:
 
 def _commands() -> dict[str, Command]:
     # The configs only: a command's own module (torch, simulators) is imported when that command runs.
-    from icadapt.config import (CollectConfig, DemoConfig, EvalConfig, ExportConfig, ExportPretrainedConfig,
-                                ImportConfig, ProbeConfig, ReportConfig, ReproduceConfig, TrainConfig)
+    from icadapt.config import (
+        CollectConfig,
+        DemoConfig,
+        EvalConfig,
+        ExportConfig,
+        ExportPretrainedConfig,
+        ImportConfig,
+        ProbeConfig,
+        ReportConfig,
+        ReproduceConfig,
+        TrainConfig,
+    )
 
     return {
         "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),

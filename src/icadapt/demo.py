@@ -25,17 +25,17 @@ import torch
 from icadapt.config import PROFILES, DemoConfig, DemoProfile
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.dynamics import parse_dynamics
-from icadapt.envs import make_task
 from icadapt.envpool import exit_with_parent
+from icadapt.envs import make_task
 from icadapt.evaluate import record_videos
+from icadapt.executors import LocalExecutor
 from icadapt.policies import PolicySpec
+from icadapt.policy import PolicyConfig
 from icadapt.progress import progress_bar
 from icadapt.report import ReportConfig, write_report
-from icadapt.executors import LocalExecutor
 from icadapt.results import SweepResult
-from icadapt.sweep import SweepSpec, run_sweep
-from icadapt.policy import PolicyConfig
 from icadapt.resume import LOG_FILE
+from icadapt.sweep import SweepSpec, run_sweep
 from icadapt.training import TrainConfig, resolve_policy_config, train_or_reuse
 
 TASK = "metaworld/pick-place-v3"

@@ -41,12 +41,13 @@ import numpy as np
 import torch
 
 from icadapt.dynamics import Dynamics
+from icadapt.envpool import Pool, Reset, Step
 from icadapt.envs import DynamicsAware, EpisodeSeeded, Policy, Task
 from icadapt.errors import InputError, StateError
-from icadapt.envpool import Pool, Reset, Step
 from icadapt.fileio import atomic_path
 from icadapt.policies import PolicySpec
 from icadapt.records import EpisodeJob, EpisodeResult, Trace, episode_jobs
+
 
 @dataclass
 class _Running:

@@ -29,12 +29,12 @@ from typing import Any, Callable, Sequence
 
 import torch
 
+from icadapt.envpool import exit_with_parent, one_thread_environ
 from icadapt.envs import Task
 from icadapt.errors import InputError, StateError
-from icadapt.envpool import exit_with_parent, one_thread_environ
 from icadapt.evaluate import rollout
-from icadapt.records import EpisodeJob, EpisodeResult
 from icadapt.policies import PolicySpec
+from icadapt.records import EpisodeJob, EpisodeResult
 
 _JOIN_TIMEOUT = 5.0
 

@@ -34,13 +34,14 @@ from typing import Any
 from icadapt.claims import INCONCLUSIVE, CellCounts, Evaluated, Results
 from icadapt.config import ReportConfig
 from icadapt.errors import InputError
-from icadapt.policies import PolicySpec
 from icadapt.fileio import read_json, write_text_atomic
 from icadapt.metrics import SuccessRate
 from icadapt.plots import Curve, LearningCurve, plot_learning_curves, plot_schedule_bars, plot_success_curves
+from icadapt.policies import PolicySpec
 from icadapt.probe import Readout
 from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
+from icadapt.recipe_parse import parse_recipe
 from icadapt.red import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, REDResult, format_interval, format_mean, format_side
 from icadapt.results import load_red
 from icadapt.sweep import sweep_cells, training_delta
@@ -324,7 +325,7 @@ def _evaluated(s: _Sweep) -> Evaluated:
 
 def _reproduction(root: Path, title: str) -> list[str]:
     manifest = read_json(root / MANIFEST_FILE, "a reproduction's manifest (written by icadapt reproduce)")
-    recipe = Recipe.from_dict(manifest["recipe"]["contents"], name=manifest["recipe"]["name"],
+    recipe = parse_recipe(manifest["recipe"]["contents"], name=manifest["recipe"]["name"],
                               source=f"{root / MANIFEST_FILE} (recipe)")
     profile, task = manifest["profile"], manifest["task"]
     discovered = {sweep.name: {s.name: s for s in _discover(root / SWEEPS_DIR / sweep.name)}

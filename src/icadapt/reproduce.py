@@ -33,14 +33,15 @@ from typing import Any
 from icadapt import __version__
 from icadapt.checkpoint import CONFIG_FILE
 from icadapt.config import ReproduceConfig
-from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
 from icadapt.data.collect import collect
 from icadapt.device import resolve_device
 from icadapt.errors import InputError
-from icadapt.provenance import environment, git_commit
-from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe, load_recipe
-from icadapt.report import ReportConfig, write_report
 from icadapt.executors import LocalExecutor
+from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
+from icadapt.provenance import environment, git_commit
+from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe
+from icadapt.recipe_parse import load_recipe, parse_recipe
+from icadapt.report import ReportConfig, write_report
 from icadapt.results import SWEEP_FILE
 from icadapt.sweep import run_sweep
 from icadapt.training import train_or_reuse
@@ -116,7 +117,7 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
         differ.insert(0, f"recipe {recorded.get('name')!r} there, {want['name']!r} now")
     elif not differ and recorded.get("contents") != want["contents"]:
         try:
-            there = _resolved(Recipe.from_dict(recorded["contents"], name=want["name"], source=str(path)),
+            there = _resolved(parse_recipe(recorded["contents"], name=want["name"], source=str(path)),
                               identity["task"], identity["profile"])
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"{path}: the recipe it records no longer resolves ({err}); "

@@ -27,10 +27,10 @@ import numpy as np
 from icadapt import __version__
 from icadapt.errors import ExistsError, InputError
 from icadapt.fileio import read_json, write_text_atomic
-from icadapt.records import EpisodeResult
-from icadapt.policies import PolicySpec
 from icadapt.metrics import SuccessRate
+from icadapt.policies import PolicySpec
 from icadapt.provenance import environment, kernel_differences, record
+from icadapt.records import EpisodeResult
 from icadapt.red import REDResult, red_from_counts
 
 if TYPE_CHECKING:  # types only: icadapt.sweep imports this module, and plots imports matplotlib

@@ -29,18 +29,18 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from icadapt.config import MAX_EPISODES, EvalConfig
-from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_grid
 from icadapt.device import resolve_device
+from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_grid
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError, StateError
+from icadapt.evaluate import record_videos
 from icadapt.executors import Executor, LocalExecutor, RayExecutor
 from icadapt.fileio import DirectoryLock, remove_temporaries
-from icadapt.evaluate import record_videos
-from icadapt.records import EpisodeResult
-from icadapt.policies import PolicySpec
-from icadapt.red import format_red
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
+from icadapt.policies import PolicySpec
 from icadapt.progress import progress_bar
+from icadapt.records import EpisodeResult
+from icadapt.red import format_red
 from icadapt.results import (
     CELLS_FILE,
     SWEEP_FILE,

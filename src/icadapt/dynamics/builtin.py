@@ -28,6 +28,7 @@ from icadapt.dynamics.base import (
 from icadapt.dynamics.grammar import _AFFINE, _UNIFORM, parse_number, parse_numbers, parse_range
 from icadapt.errors import InputError
 
+
 def _full(shape: tuple[int, ...], values: list[float]) -> np.ndarray:
     return np.broadcast_to(np.asarray(values, dtype=np.float64), shape + (len(values),)).copy()
 

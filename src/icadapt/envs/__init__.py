@@ -15,8 +15,8 @@ from dataclasses import fields
 from typing import Any, Callable
 
 from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpert, Task
-from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.envs.libero import LiberoTask
+from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.errors import InputError
 
 _FAMILIES: dict[str, Callable[..., Task]] = {"metaworld": MetaWorldTask}

@@ -30,9 +30,9 @@ writer (`write`) and the reader (`read`). Every public name is here.
 
 from __future__ import annotations
 
-from icadapt.data.episodes.schema import FORMAT_VERSION
 from icadapt.data.episodes.model import Episode, EpisodeFile, EpisodeFileError, episode_from_steps
 from icadapt.data.episodes.read import read_episodes
+from icadapt.data.episodes.schema import FORMAT_VERSION
 from icadapt.data.episodes.write import EpisodeWriter
 
 __all__ = [

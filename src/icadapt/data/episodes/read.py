@@ -10,6 +10,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from icadapt.data.episodes.model import Episode, EpisodeFile, EpisodeFileError
 from icadapt.data.episodes.schema import (
     _DEMO_RESERVED,
     _FILE_RESERVED,
@@ -26,7 +27,6 @@ from icadapt.data.episodes.schema import (
     _load_json,
     _plain,
 )
-from icadapt.data.episodes.model import Episode, EpisodeFile, EpisodeFileError
 from icadapt.errors import MissingError
 
 _DEMO_NAME = re.compile(r"demo_(\d+)")

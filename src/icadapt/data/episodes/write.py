@@ -13,6 +13,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from icadapt.data.episodes.model import Episode
 from icadapt.data.episodes.schema import (
     _DEMO_RESERVED,
     _FILE_RESERVED,
@@ -27,7 +28,6 @@ from icadapt.data.episodes.schema import (
     _encode_attrs,
     _Invalid,
 )
-from icadapt.data.episodes.model import Episode
 from icadapt.errors import ExistsError, InputError, MissingError, StateError
 from icadapt.fileio import fsync_path
 
