@@ -1,5 +1,7 @@
 """The oracle and explicit-estimator baselines, on the real Meta-World simulator."""
 
+from dataclasses import dataclass, field
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from icadapt.data.episodes import Episode, read_episodes
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.evaluate import evaluate
-from icadapt.policies import PolicySpec
+from icadapt.policies import ExplicitOptions, NoOptions, PolicySpec
 
 TASK = "metaworld/pick-place-v3"
 
@@ -118,7 +120,7 @@ def test_adapters_pass_episode_seeds_on_to_the_policy_they_wrap():
 
 
 def test_policy_spec_carries_the_adapter():
-    spec = PolicySpec("runs/nominal", adapter="explicit", data="demos.hdf5")
+    spec = PolicySpec("runs/nominal", adapter="explicit", options=ExplicitOptions(data="demos.hdf5"))
     assert PolicySpec.from_dict(spec.to_dict()) == spec
     assert spec.label == "nominal + explicit"
     old = {"source": "runs/a", "noise": 0.0, "seed": 0}  # a sweep.json written before adapters existed
@@ -127,14 +129,26 @@ def test_policy_spec_carries_the_adapter():
         PolicySpec("runs/a", adapter="kalman")
     with pytest.raises(ValueError, match="needs demonstrations"):
         PolicySpec("expert", adapter="explicit")
-    drifting = PolicySpec("runs/nominal", adapter="explicit", forgetting=0.9)
-    assert PolicySpec.from_dict(drifting.to_dict()) == drifting and PolicySpec.from_dict(old).forgetting == 1.0
+    drifting = PolicySpec("runs/nominal", adapter="explicit", options=ExplicitOptions(forgetting=0.9))
+    assert PolicySpec.from_dict(drifting.to_dict()) == drifting and PolicySpec.from_dict(old).options == NoOptions()
     assert drifting.label == "nominal + explicit (forgetting 0.9)"
     assert PolicySpec("runs/a", n_act=4, n_act_warmup=2).label == "a (n_act 4, n_act_warmup 2)"
     with pytest.raises(ValueError, match="n_act applies to a run"):
         PolicySpec("expert", n_act=4)
     with pytest.raises(ValueError, match=r"forgetting must be in \(0, 1\]"):
-        PolicySpec("runs/a", adapter="explicit", forgetting=0.0)
+        PolicySpec("runs/a", adapter="explicit", options=ExplicitOptions(forgetting=0.0))
+    with pytest.raises(ValueError, match="adapter 'oracle' takes NoOptions options, got ExplicitOptions"):
+        PolicySpec("runs/a", adapter="oracle", options=ExplicitOptions())
+    # Every description records the explicit adapter's options, as before adapters owned theirs, so that
+    # the sweeps written then resume; another adapter's description written then may set them, to no effect.
+    assert PolicySpec("runs/a").to_dict() == {"source": "runs/a", "noise": 0.0, "seed": 0, "adapter": "none",
+                                              "data": "", "n_act": None, "n_act_warmup": None, "forgetting": 1.0}
+    assert PolicySpec.from_dict({**old, "adapter": "oracle", "data": "demos.hdf5"}) == PolicySpec("runs/a", adapter="oracle")
+
+
+@dataclass(frozen=True)
+class _ShiftOptions:
+    shift: float = field(default=0.5, metadata={"label": True})
 
 
 class _Shift:
@@ -152,10 +166,13 @@ class _Shift:
         return commands
 
 
-def test_a_new_baseline_adapter_is_one_class_and_one_registry_entry(monkeypatch):
+def test_a_new_baseline_adapter_is_one_class_and_one_registry_entry(monkeypatch, tmp_path):
     from icadapt import policies
+    from icadapt.config import EvalConfig
+    from icadapt.sweep import run_eval
 
-    monkeypatch.setitem(policies.ADAPTERS, "shift", lambda spec, nominal, task: _Shift(nominal, 0.5))
+    monkeypatch.setitem(policies.ADAPTERS, "shift", policies.Adapter(
+        lambda spec, nominal, task: _Shift(nominal, spec.options.shift), _ShiftOptions))
     task = make_task(TASK)
     shifted = evaluate(task, PolicySpec("expert", adapter="shift"), parse_dynamics("additive:x:=0.5"), 2,
                        workers=0, slots=2)
@@ -164,6 +181,16 @@ def test_a_new_baseline_adapter_is_one_class_and_one_registry_entry(monkeypatch)
     assert all(r.success for r in nominal)
     assert [(r.success, r.steps) for r in shifted] == [(r.success, r.steps) for r in nominal]
     assert PolicySpec("expert", adapter="shift").label == "expert + shift"
+    # Its options come from the command line (and a recipe's baseline table) with no code of their own.
+    swept = run_eval(EvalConfig(policy="expert", task=TASK, out=tmp_path / "sweep", adapter="shift",
+                                adapter_options=("shift=0.25",), schedules=("additive:x:=0.25",), episodes=2,
+                                workers=0, slots=2, progress=False))
+    assert swept.spec.policy.options == _ShiftOptions(0.25) and swept.cells[0].success.successes == 2
+    assert swept.spec.policy.label == "expert + shift (shift 0.25)"
+    assert PolicySpec.from_dict(swept.spec.policy.to_dict()) == swept.spec.policy
+    with pytest.raises(ValueError, match=r"--adapter-options: shift must be float, got 'far'"):
+        run_eval(EvalConfig(policy="expert", task=TASK, out=tmp_path / "bad", adapter="shift",
+                            adapter_options=("shift=far",), schedules=("additive:x:=0.25",), progress=False))
     monkeypatch.delitem(policies.ADAPTERS, "shift")
     with pytest.raises(ValueError, match="policy adapter must be one of"):
         PolicySpec("expert", adapter="shift")

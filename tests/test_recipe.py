@@ -10,6 +10,7 @@ import icadapt
 from icadapt.checkpoint import load_policy, read_run_config
 from icadapt.cli import main
 from icadapt.data.collect import collect
+from icadapt.policies import ExplicitOptions, NoOptions
 from icadapt.policy.config import PolicyConfig
 from icadapt.recipe import RecipeError
 from icadapt.recipe_parse import available_recipes, find_recipe, load_recipe
@@ -121,7 +122,9 @@ def test_a_valid_recipe_file_resolves(tmp_path):
     (('name = "additive"', 'name = "additive"\nschedules = ["gaussian:x:0.3"]'), "exactly one of grid"),
     (('description = "a test recipe"', 'description = "a test recipe"\n[evaluation]'), r"unknown keys \['evaluation'\]"),
     (('name = "nominal"', 'name = "no/minal"'), "is not a valid name"),
-    (('adapter = "oracle"', 'adapter = "oracle"\nforgetting = "0.9"'), r"forgetting: expected float, got str"),
+    (('adapter = "oracle"', 'adapter = "explicit"\nforgetting = "0.9"'), r"forgetting: expected float, got str"),
+    (('adapter = "oracle"', 'adapter = "oracle"\nforgetting = 0.9'), r"unknown keys \['forgetting'\]; expected some of"),
+    (('adapter = "oracle"', 'adapter = "explicit"\ndata = "x.hdf5"'), r"'data' is set by icadapt reproduce"),
     (('name = "A"', 'name = "A"\nlike = "nominal"'), r"entry 1 \('A'\).like: 'nominal' is not a policy defined above it"),
 ])
 def test_a_malformed_recipe_is_refused_naming_file_and_key(tmp_path, change, message):
@@ -178,13 +181,13 @@ def test_a_recipes_n_act_and_model_reach_the_trained_policy_and_a_field_owned_el
     assert plan.trains[1].policy.n_act == 4  # no transitions to read, and still the TrainConfig field owns it
 
 
-def test_a_baseline_forgetting_reaches_the_explicit_estimator_and_nothing_else(tmp_path):
+def test_a_baselines_options_reach_its_adapter_with_the_recipes_demonstrations(tmp_path):
     explicit = VALID.replace('adapter = "oracle"', 'adapter = "explicit"\nforgetting = 0.9')
     plan = load_recipe(write(tmp_path, explicit)).plan(TASKS[0], "smoke", tmp_path / "out")
-    assert plan.evals[1].spec.policy.forgetting == 0.9
-    oracle = load_recipe(write(tmp_path, VALID.replace('adapter = "oracle"', 'adapter = "oracle"\nforgetting = 0.9')))
-    with pytest.raises(RecipeError, match="forgetting applies to the explicit adapter only"):
-        oracle.plan(TASKS[0], "smoke", tmp_path / "out")
+    assert plan.evals[1].spec.policy.options == ExplicitOptions(data=str(tmp_path / "out" / "demos.hdf5"),
+                                                                forgetting=0.9)
+    assert load_recipe(write(tmp_path, VALID)).plan(TASKS[0], "smoke", tmp_path / "out").evals[1].spec.policy.options \
+        == NoOptions()
 
 
 def test_a_baseline_may_send_its_sources_commands_undivided_and_names_the_runs_it_needs(tmp_path):

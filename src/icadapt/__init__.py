@@ -32,6 +32,7 @@ _EXPORTS = {
     "EvalConfig": "icadapt.config",
     "run_eval": "icadapt.sweep",
     "PolicySpec": "icadapt.policies",
+    "ExplicitOptions": "icadapt.policies",  # PolicySpec(..., adapter="explicit", options=ExplicitOptions(...))
     "SweepSpec": "icadapt.sweep",
     "LocalExecutor": "icadapt.executors",
     "run_sweep": "icadapt.sweep",

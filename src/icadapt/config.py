@@ -240,8 +240,11 @@ class EvalConfig:
     out: Path = field(metadata={"help": "output directory (resumed when it holds the same sweep)"})
     adapter: str = field(default="none", metadata={"help": "wrap the policy as a nominal one: none, oracle (inverts the "
                                                           "true dynamics) or explicit (online least-squares estimate)"})
+    adapter_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "the adapter's options as KEY=VALUE, e.g. forgetting=0.9 (explicit: data, forgetting)"})
     adapter_data: str = field(default="", metadata={"help": "demonstrations for the explicit estimator's "
-                                                            "inverse-dynamics model (default: the run's training data)"})
+                                                            "inverse-dynamics model (default: the run's training data; "
+                                                            "the same as --adapter-options data=...)"})
     n_act: int | None = field(default=None, metadata={"help": "actions executed per chunk before replanning "
                                                            "(default: as the run was trained)"})
     n_act_warmup: int | None = field(default=None, metadata={"help": "actions per chunk while the history is short "
@@ -255,7 +258,8 @@ class EvalConfig:
         "help": "what a least-squares estimator fits: window (the context's K transitions, as trained) or episode "
                 "(every transition since the episode began); default: as the run was trained, window"})
     forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
-                                                             "(0, 1]; below 1 tracks dynamics that drift"})
+                                                             "(0, 1]; below 1 tracks dynamics that drift (the same as "
+                                                             "--adapter-options forgetting=...)"})
     sweep: str | None = field(default=None, metadata={"help": "grid of fixed dynamics, e.g. 'additive:x:-1.0..1.0:13'"})
     schedules: tuple[str, ...] = field(default=(), metadata={"help": "dynamics specs, e.g. 'gaussian:x:0.3' 'powerlaw:x:-0.2,0.25'"})
     episodes: int = field(default=20, metadata={"help": "episodes per cell; episode k uses seed seed+k in every cell"})

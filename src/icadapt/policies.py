@@ -3,16 +3,22 @@ a training run (or one of its checkpoints), a pretrained directory or hub id, an
 a nominal one (`icadapt.adapters`).
 
 Adding a baseline adapter is one class in `icadapt.adapters` and, here, the function that builds it
-around the nominal policy, named in `ADAPTERS` (docs/architecture.md, "Adding a baseline adapter").
+around the nominal policy and the frozen dataclass of its options, named in `ADAPTERS`
+(docs/architecture.md, "Adding a baseline adapter"). `icadapt eval --adapter NAME --adapter-options
+KEY=VALUE ...`, a recipe's baselines and sweeps then take it with its options.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
 from icadapt.envs import Policy, Task
 from icadapt.errors import InputError, StateError
+from icadapt.fields import build, read_fields
 from icadapt.policy.config import COMMAND_UNITS, ESTIMATOR_MEMORIES
 
 if TYPE_CHECKING:
@@ -26,6 +32,24 @@ EXPERT = "expert"
 OBJECT = "python:"
 
 
+@dataclass(frozen=True)
+class NoOptions:
+    """The options of an adapter that takes none."""
+
+
+@dataclass(frozen=True)
+class ExplicitOptions:
+    """The explicit adapter's options. A field whose metadata says ``label`` is named in the policy's label
+    when it is not its default."""
+
+    data: str = ""  # the demonstrations its inverse-dynamics model is fitted on; empty: the run's training data
+    forgetting: float = field(default=1.0, metadata={"label": True})  # a step's weight per step of age
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.forgetting <= 1.0:
+            raise InputError(f"policy forgetting must be in (0, 1], got {self.forgetting}")
+
+
 def _oracle(spec: PolicySpec, nominal: Policy, task: Task) -> Policy:
     from icadapt.adapters import OracleAdapter
 
@@ -36,21 +60,72 @@ def _explicit(spec: PolicySpec, nominal: Policy, task: Task) -> Policy:
     from icadapt.adapters import ExplicitEstimator, InverseDynamics
     from icadapt.data.episodes import read_episodes
 
-    data = spec.data
+    data = spec.options.data
     if not data:
         from icadapt.pretrained import source_config
 
         data = source_config(spec.source)["train"]["data"]
     return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims,
-                             forgetting=spec.forgetting)
+                             forgetting=spec.options.forgetting)
 
 
-# Each adapter by name: what builds it around the nominal policy, for `PolicySpec.build`.
-ADAPTERS: dict[str, Callable[[PolicySpec, Policy, Task], Policy] | None] = {
-    "none": None,
-    "oracle": _oracle,
-    "explicit": _explicit,
+@dataclass(frozen=True)
+class Adapter:
+    """A baseline that wraps a nominal policy: ``build(spec, nominal, task)`` (None: the nominal policy
+    itself) and the frozen dataclass of its options, which ``spec.options`` holds."""
+
+    build: Callable[[PolicySpec, Policy, Task], Policy] | None
+    options: type = NoOptions
+
+
+# Each adapter by name, for `PolicySpec.build`.
+ADAPTERS: dict[str, Adapter] = {
+    "none": Adapter(None),
+    "oracle": Adapter(_oracle),
+    "explicit": Adapter(_explicit, ExplicitOptions),
 }
+
+
+def _adapter(name: str) -> Adapter:
+    if name not in ADAPTERS:
+        raise InputError(f"policy adapter must be one of {tuple(ADAPTERS)}, got {name!r}")
+    return ADAPTERS[name]
+
+
+def adapter_options(adapter: str, values: Mapping[str, Any], where: str = "adapter options") -> Any:
+    """The options of ``adapter`` from a table of field values, each checked to be one of its options' fields
+    of the right type (``where`` names the table in errors)."""
+    cls = _adapter(adapter).options
+    if values and not dataclasses.fields(cls):
+        raise InputError(f"{where}: adapter {adapter!r} takes no options, got {sorted(values)}")
+    return build(cls, read_fields(cls, values, where), where)
+
+
+def parse_adapter_options(adapter: str, items: Sequence[str], where: str = "--adapter-options") -> dict[str, Any]:
+    """``KEY=VALUE`` texts as a table of ``adapter``'s option values, each read by its field's type."""
+    cls = _adapter(adapter).options
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in hints:
+            raise InputError(f"{where}: expected KEY=VALUE with KEY one of adapter {adapter!r}'s options "
+                             f"{list(hints)}, got {item!r}")
+        kind = hints[key]
+        try:
+            values[key] = {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int,
+                           float: float}.get(kind, str)(text)
+        except (KeyError, ValueError):
+            raise InputError(f"{where}: {key} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+    return values
+
+
+def _changed_options(options: Any) -> list[str]:
+    """The options named in a label: those marked ``label`` whose value is not their default."""
+    return [f"{f.name} {getattr(options, f.name):g}" if isinstance(getattr(options, f.name), float)
+            else f"{f.name} {getattr(options, f.name)}"
+            for f in dataclasses.fields(options)
+            if f.metadata.get("label") and getattr(options, f.name) != f.default]
 
 
 @dataclass(frozen=True)
@@ -61,11 +136,11 @@ class PolicySpec:
     directory (loaded with `icadapt.checkpoint.load_policy`), a pretrained
     directory or a Hugging Face Hub id (`icadapt.pretrained.load_source`). ``noise`` and
     ``seed`` set the expert's Gaussian action noise; they do not apply to a run.
-    ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`):
-    ``oracle`` inverts each episode's true dynamics, ``explicit`` inverts an
-    online least-squares estimate read through an inverse-dynamics model fitted
-    on ``data`` (by default the run's training demonstrations) and weighs a step
-    ``forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
+    ``adapter`` wraps the source as a nominal policy (`icadapt.adapters`), with ``options``, an instance of
+    its options dataclass (``ADAPTERS[adapter].options``; None: its defaults): ``oracle`` inverts each
+    episode's true dynamics, ``explicit`` inverts an online least-squares estimate read through an
+    inverse-dynamics model fitted on ``options.data`` (by default the run's training demonstrations) and
+    weighs a step ``options.forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
     ``n_act_warmup``, ``num_inference_steps`` (DDIM's steps per chunk) and ``command_units`` (``model``
     sends a run with ``action_scale`` s its commands undivided, s x the env's units) and ``estimator_memory``
     (``episode``: a least-squares estimator fits every transition since the episode began) override the
@@ -78,11 +153,10 @@ class PolicySpec:
     noise: float = 0.0
     seed: int = 0
     adapter: str = "none"
-    data: str = ""
+    options: Any = None
     n_act: int | None = None
     n_act_warmup: int | None = None
     num_inference_steps: int | None = None
-    forgetting: float = 1.0
     command_units: str | None = None
     estimator_memory: str | None = None
 
@@ -110,15 +184,15 @@ class PolicySpec:
         if self.command_units == "model" and self.adapter != "none":
             raise InputError(f"policy command_units 'model' cannot be combined with adapter {self.adapter!r}: an "
                              "adapter turns env-unit actions into env-unit commands")
-        if self.adapter not in ADAPTERS:
-            raise InputError(f"policy adapter must be one of {tuple(ADAPTERS)}, got {self.adapter!r}")
-        if self.adapter == "explicit" and self.is_expert and not self.data:
+        kind = _adapter(self.adapter).options
+        if self.options is None:
+            object.__setattr__(self, "options", kind())
+        elif not isinstance(self.options, kind):
+            raise InputError(f"policy adapter {self.adapter!r} takes {kind.__name__} options, got "
+                             f"{type(self.options).__name__} {self.options!r}")
+        if self.adapter == "explicit" and self.is_expert and not self.options.data:
             raise InputError("the explicit estimator around the scripted expert needs demonstrations (data) "
                              "to fit its inverse-dynamics model")
-        if not 0.0 < self.forgetting <= 1.0:
-            raise InputError(f"policy forgetting must be in (0, 1], got {self.forgetting}")
-        if self.forgetting != 1.0 and self.adapter != "explicit":
-            raise InputError(f"policy forgetting applies to the explicit adapter only, not to {self.adapter!r}")
 
     @classmethod
     def of_run(cls, run: str, policy: PolicyConfig) -> PolicySpec:
@@ -157,7 +231,8 @@ class PolicySpec:
                 base += f" ({', '.join(f'{k} {v}' for k, v in self.inference.items())})"
         if self.adapter == "none":
             return base
-        return f"{base} + {self.adapter}" + (f" (forgetting {self.forgetting:g})" if self.forgetting != 1.0 else "")
+        changed = _changed_options(self.options)
+        return f"{base} + {self.adapter}" + (f" ({', '.join(changed)})" if changed else "")
 
     def build(self, task: Task, device: str | torch.device = "cpu") -> Policy:
         """The policy, a run's on ``device`` (its observations come as numpy arrays from envs on the CPU,
@@ -171,13 +246,16 @@ class PolicySpec:
             from icadapt.pretrained import load_source
 
             nominal = load_source(self.source, device=device, **self.inference)
-        wrap = ADAPTERS[self.adapter]
+        wrap = ADAPTERS[self.adapter].build
         return nominal if wrap is None else wrap(self, nominal, task)
 
     def to_dict(self) -> dict[str, Any]:
+        """The spec as sweep.json and reproduce.json record it: the adapter's options beside the other keys.
+        Every spec records ``data`` and ``forgetting``, the explicit adapter's, as every spec did before
+        adapters owned their options, so that the sweeps written then match the specs that resume them."""
         spec = {"source": self.source, "noise": self.noise, "seed": self.seed, "adapter": self.adapter,
-                "data": self.data, "n_act": self.n_act, "n_act_warmup": self.n_act_warmup,
-                "forgetting": self.forgetting}
+                "data": "", "n_act": self.n_act, "n_act_warmup": self.n_act_warmup, "forgetting": 1.0}
+        spec.update(dataclasses.asdict(self.options))
         # Only where set: the sweeps written before it existed describe themselves as they did, and resume.
         for key in ("num_inference_steps", "command_units", "estimator_memory"):
             if getattr(self, key) is not None:
@@ -186,10 +264,15 @@ class PolicySpec:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
-        return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]),
-                   adapter=str(data.get("adapter", "none")), data=str(data.get("data", "")),
-                   n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
-                   num_inference_steps=data.get("num_inference_steps"), forgetting=float(data.get("forgetting", 1.0)),
-                   command_units=data.get("command_units"), estimator_memory=data.get("estimator_memory"))
+        adapter = str(data.get("adapter", "none"))
+        kind = _adapter(adapter).options
+        # An adapter without the explicit one's options ignores the ``data`` and ``forgetting`` its description
+        # records: before adapters owned their options, a sweep could set them for any adapter, to no effect.
+        names = {f.name for f in dataclasses.fields(kind)}
+        options = adapter_options(adapter, {k: v for k, v in data.items() if k in names}, "policy description")
+        return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]), adapter=adapter,
+                   options=options, n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
+                   num_inference_steps=data.get("num_inference_steps"), command_units=data.get("command_units"),
+                   estimator_memory=data.get("estimator_memory"))
 
 

@@ -5,7 +5,8 @@ A recipe says what to collect (``[collect]``, CollectConfig fields), which polic
 (``[[policies]]``: a name, TrainConfig fields over the shared ``[train]`` table, and the preset's shape
 and sampler fields under ``model``, TrainConfig.model; ``like = "NAME"`` starts from an earlier
 policy's fields), which baselines to evaluate beside them
-(``[[baselines]]``: the scripted expert, or an adapter around one of the policies), the sweeps
+(``[[baselines]]``: the scripted expert, or an adapter around one of the policies, with the adapter's
+options as keys of its own, e.g. ``forgetting = 0.9`` for ``explicit``), the sweeps
 (``[[sweeps]]``: a grid or named schedules, and the policies each one evaluates), the paper's
 numbers and claims to compare with (``[[paper]]``, ``[claims.<id>]``, see `icadapt.claims`), and
 its profiles: ``[profiles.<name>]`` overrides the recipe's ``collect``, ``train``, ``eval`` and
@@ -32,7 +33,7 @@ from icadapt.data.collect import CollectConfig
 from icadapt.dynamics import with_grid_points
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
-from icadapt.policies import EXPERT, PolicySpec
+from icadapt.policies import ADAPTERS, EXPERT, PolicySpec, adapter_options
 from icadapt.policy.config import PolicyConfig
 from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
@@ -83,7 +84,7 @@ class BaselineEntry:
     name: str
     source: str  # "expert" or the name of one of the recipe's policies
     adapter: str = "none"
-    forgetting: float = 1.0  # the explicit estimator's, per step
+    options: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # the adapter's, as the recipe sets them
     command_units: str | None = None  # "model": the source's commands reach the env undivided by its action scale
 
 
@@ -205,10 +206,14 @@ class Recipe:
             return PolicySpec.of_run(runs[entry].config.out, runs[entry].policy)
         baseline = next(b for b in self.baselines if b.name == entry)
         source = PolicySpec(EXPERT) if baseline.source == EXPERT else self._policy_spec(baseline.source, runs, demos)
-        # The explicit estimator fits its inverse-dynamics model on the recipe's demonstrations, whatever it wraps.
-        data = str(demos) if baseline.adapter == "explicit" else ""
-        return _build(f"{self.source} baseline {entry!r}", dataclasses.replace, source, adapter=baseline.adapter,
-                      data=data, forgetting=baseline.forgetting, command_units=baseline.command_units)
+        # An adapter that reads demonstrations (the explicit estimator's inverse-dynamics model) reads the
+        # recipe's, whatever it wraps.
+        where = f"{self.source} baseline {entry!r}"
+        fields = {f.name for f in dataclasses.fields(ADAPTERS[baseline.adapter].options)}
+        values = {**baseline.options, **({"data": str(demos)} if "data" in fields else {})}
+        options = _build(where, adapter_options, baseline.adapter, values, where)
+        return _build(where, dataclasses.replace, source, adapter=baseline.adapter, options=options,
+                      command_units=baseline.command_units)
 
 
 def _build(where: str, factory: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:

@@ -4,6 +4,7 @@ file and the key (the format: `icadapt.recipe`'s docstring and docs/reproduce.md
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import tomllib
 from collections.abc import Callable, Mapping
@@ -15,7 +16,7 @@ from typing import Any
 from icadapt.claims import ClaimBinding, PaperNumber
 from icadapt.config import MODEL_RESERVED
 from icadapt.data.collect import CollectConfig
-from icadapt.fields import read_fields, typed
+from icadapt.fields import read_fields
 from icadapt.policies import ADAPTERS, EXPERT
 from icadapt.policy.config import COMMAND_UNITS, PolicyConfig
 from icadapt.recipe import (
@@ -163,21 +164,25 @@ def _policy(data: dict[str, Any], where: str, earlier: Mapping[str, PolicyEntry]
 
 
 def _baseline(data: dict[str, Any], where: str, policies: set[str]) -> BaselineEntry:
-    _keys(data, ("name", "source", "adapter", "forgetting", "command_units"), where)
     name = _name(data.get("name"), f"{where}.name")
     where = f"{where} ({name!r})"
-    source = _string(data.get("source"), f"{where}.source")
-    if source != EXPERT and source not in policies:
-        raise RecipeError(f"{where}.source: {source!r} is neither 'expert' nor one of the policies {sorted(policies)}")
     adapter = _string(data.get("adapter", "none"), f"{where}.adapter")
     if adapter not in ADAPTERS:
         raise RecipeError(f"{where}.adapter: expected one of {list(ADAPTERS)}, got {adapter!r}")
-    forgetting = typed(data.get("forgetting", 1.0), float, f"{where}.forgetting", RecipeError)
+    options = ADAPTERS[adapter].options
+    own = ("name", "source", "adapter", "command_units")
+    # Its options are keys of the baseline's table; demonstrations are the recipe's own.
+    _keys(data, own + tuple(f.name for f in dataclasses.fields(options)), where)
+    values = read_fields(options, {k: v for k, v in data.items() if k not in own}, where, RecipeError,
+                         reserved={"data": f"is set by icadapt reproduce (DIR/{DEMOS_FILE})"})
+    source = _string(data.get("source"), f"{where}.source")
+    if source != EXPERT and source not in policies:
+        raise RecipeError(f"{where}.source: {source!r} is neither 'expert' nor one of the policies {sorted(policies)}")
     units = data.get("command_units")
     if units is not None and (source == EXPERT or units not in COMMAND_UNITS):
         raise RecipeError(f"{where}.command_units: expected one of {list(COMMAND_UNITS)} for one of the recipe's "
                           f"policies, got {units!r} for {source!r}")
-    return BaselineEntry(name, source, adapter, float(forgetting), units)
+    return BaselineEntry(name, source, adapter, values, units)
 
 
 def _sweep(data: dict[str, Any], where: str, entries: tuple[str, ...]) -> SweepEntry:

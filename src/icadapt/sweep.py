@@ -37,7 +37,7 @@ from icadapt.evaluate import record_videos
 from icadapt.executors import Executor, LocalExecutor, RayExecutor
 from icadapt.fileio import DirectoryLock, remove_temporaries
 from icadapt.plots import Curve, plot_schedule_bars, plot_success_curves
-from icadapt.policies import PolicySpec
+from icadapt.policies import PolicySpec, adapter_options, parse_adapter_options
 from icadapt.progress import progress_bar
 from icadapt.records import EpisodeResult
 from icadapt.red import format_red
@@ -290,12 +290,23 @@ def run_sweep(
         return SweepResult(spec, out, cells, plot, red, time.perf_counter() - start, skipped)
 
 
+def _adapter_options(cfg: EvalConfig) -> Any:
+    """The adapter's options from ``--adapter-options`` and the explicit adapter's own flags."""
+    values = parse_adapter_options(cfg.adapter, cfg.adapter_options)
+    for key, flag, value, default in (("data", "--adapter-data", cfg.adapter_data, ""),
+                                      ("forgetting", "--forgetting", cfg.forgetting, 1.0)):
+        if value != default:
+            if key in values:
+                raise InputError(f"{flag} and --adapter-options {key}=... say the same thing; give one")
+            values[key] = value
+    return adapter_options(cfg.adapter, values, "--adapter-options")
+
+
 def run_eval(cfg: EvalConfig) -> SweepResult:
     task = make_task(cfg.task, obs_mode=cfg.obs_mode)
-    policy = PolicySpec(cfg.policy, adapter=cfg.adapter, data=cfg.adapter_data, n_act=cfg.n_act,
+    policy = PolicySpec(cfg.policy, adapter=cfg.adapter, options=_adapter_options(cfg), n_act=cfg.n_act,
                         n_act_warmup=cfg.n_act_warmup, num_inference_steps=cfg.num_inference_steps,
-                        forgetting=cfg.forgetting, command_units=cfg.command_units,
-                        estimator_memory=cfg.estimator_memory)
+                        command_units=cfg.command_units, estimator_memory=cfg.estimator_memory)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
     device = str(resolve_device(cfg.device))

@@ -37,7 +37,7 @@ from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.fileio import atomic_path, write_text_atomic
-from icadapt.policies import PolicySpec
+from icadapt.policies import ExplicitOptions, PolicySpec
 from icadapt.policy.policy import MIN_GAIN
 from icadapt.pretrained import source_config
 
@@ -90,7 +90,7 @@ def main() -> None:
     name = Path(args.run).name
     policies = {f"in-context, window ({name})": PolicySpec(args.run),
                 f"in-context, episode ({name})": PolicySpec(args.run, estimator_memory="episode"),
-                "explicit (least squares)": PolicySpec("expert", adapter="explicit", data=data)}
+                "explicit (least squares)": PolicySpec("expert", adapter="explicit", options=ExplicitOptions(data=data))}
     gain = args.gain
     results = {name: summarize(rollout(spec, gain, args.episodes, args.steps), gain) for name, spec in policies.items()}
     record = {"task": TASK, "gain": gain, "biases": list(BIASES), "episodes": args.episodes, "steps": args.steps,
