@@ -1,6 +1,7 @@
 """What each estimator believes, step by step, when the arm is slowed (k = 0.5 on x) or sped up.
 
     python docs/results/gains-below-one/estimates.py --run RUN [--gain 0.5] [--episodes 20] [--steps 80]
+    python docs/results/gains-below-one/estimates.py --gain 0.5 --plot-only
 
 RUN is an in-context policy trained under ``affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)`` (here
 ``runs/icadapt-ls-K32-affine``: its checkpoints are not published, so it is retrained by the command in
@@ -79,35 +80,10 @@ def summarize(est: dict[str, np.ndarray], gain: float) -> dict[str, dict[str, li
             for name, values in (("k", est["k"]), ("b", est["b"]), ("error", error))}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="an in-context run trained under an affine x range")
-    parser.add_argument("--gain", type=float, default=0.5, help="the true k on x")
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--steps", type=int, default=80)
-    args = parser.parse_args()
-    data = source_config(args.run)["train"]["data"]
-    name = Path(args.run).name
-    policies = {f"in-context, window ({name})": PolicySpec(args.run),
-                f"in-context, episode ({name})": PolicySpec(args.run, estimator_memory="episode"),
-                "explicit (least squares)": PolicySpec("expert", adapter="explicit", options=ExplicitOptions(data=data))}
-    gain = args.gain
-    results = {name: summarize(rollout(spec, gain, args.episodes, args.steps), gain) for name, spec in policies.items()}
-    record = {"task": TASK, "gain": gain, "biases": list(BIASES), "episodes": args.episodes, "steps": args.steps,
-              "run": args.run, "estimators": results}
-    stem = f"estimates-k{gain:g}"  # not Path.with_suffix: k0.5 has a dot of its own
-    write_text_atomic(HERE / f"{stem}.json", json.dumps(record, indent=1) + "\n", durable=False)
-
-    print(f"k = {gain:g}:")
-    print("| estimator | true b | " + " | ".join(f"step {s}: k^, b^, error" for s in REPORTED) + " |")
-    print("| --- | --- |" + " --- |" * len(REPORTED))
-    for name, res in results.items():
-        for i, b in enumerate(BIASES):
-            cells = [f"{res['k']['mean'][i][s]:.2f}, {res['b']['mean'][i][s]:+.2f}, {res['error']['mean'][i][s]:+.2f}"
-                     for s in REPORTED if s < args.steps]
-            print(f"| {name} | {b:+g} | " + " | ".join(cells) + " |")
-
-    fig = Figure(figsize=(11, 3.6), layout="constrained")
+def plot(record: dict, png: Path) -> None:
+    """The three panels of ``record`` (k^, b^ and the offset per step, one line per estimator and b)."""
+    gain, results = record["gain"], record["estimators"]
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(1, 3, i + 1) for i in range(3)]
     colours = {b: c for b, c in zip(BIASES, ("tab:blue", "tab:cyan", "tab:gray", "tab:orange", "tab:red"))}
@@ -124,11 +100,47 @@ def main() -> None:
     for b in BIASES:
         axes[1].axhline(b, color=colours[b], linewidth=0.6, linestyle=":")
     axes[2].axhline(0.0, color="black", linewidth=0.8, linestyle=":")
-    axes[1].legend(fontsize=5, ncol=3)
-    fig.suptitle(f"pick-place, k = {gain:g} on x: per-step estimates, mean over {args.episodes} episodes per b "
+    fig.legend(*axes[1].get_legend_handles_labels(), loc="outside lower center", ncol=5, fontsize=6)
+    fig.suptitle(f"pick-place, k = {gain:g} on x: per-step estimates, mean over {record['episodes']} episodes per b "
                  "(solid: in-context window, dash-dot: in-context episode, dashed: explicit)", fontsize=9)
-    with atomic_path(HERE / f"{stem}.png", durable=False) as tmp:
+    with atomic_path(png, durable=False) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", help="an in-context run trained under an affine x range")
+    parser.add_argument("--gain", type=float, default=0.5, help="the true k on x")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=80)
+    parser.add_argument("--plot-only", action="store_true", help="redraw the figure from estimates-k<GAIN>.json")
+    args = parser.parse_args()
+    stem = f"estimates-k{args.gain:g}"  # not Path.with_suffix: k0.5 has a dot of its own
+    if args.plot_only:
+        plot(json.loads((HERE / f"{stem}.json").read_text()), HERE / f"{stem}.png")
+        return
+    if not args.run:
+        parser.error("--run is required unless --plot-only")
+    data = source_config(args.run)["train"]["data"]
+    name = Path(args.run).name
+    policies = {f"in-context, window ({name})": PolicySpec(args.run),
+                f"in-context, episode ({name})": PolicySpec(args.run, estimator_memory="episode"),
+                "explicit (least squares)": PolicySpec("expert", adapter="explicit", options=ExplicitOptions(data=data))}
+    gain = args.gain
+    results = {name: summarize(rollout(spec, gain, args.episodes, args.steps), gain) for name, spec in policies.items()}
+    record = {"task": TASK, "gain": gain, "biases": list(BIASES), "episodes": args.episodes, "steps": args.steps,
+              "run": args.run, "estimators": results}
+    write_text_atomic(HERE / f"{stem}.json", json.dumps(record, indent=1) + "\n", durable=False)
+
+    print(f"k = {gain:g}:")
+    print("| estimator | true b | " + " | ".join(f"step {s}: k^, b^, error" for s in REPORTED) + " |")
+    print("| --- | --- |" + " --- |" * len(REPORTED))
+    for name, res in results.items():
+        for i, b in enumerate(BIASES):
+            cells = [f"{res['k']['mean'][i][s]:.2f}, {res['b']['mean'][i][s]:+.2f}, {res['error']['mean'][i][s]:+.2f}"
+                     for s in REPORTED if s < args.steps]
+            print(f"| {name} | {b:+g} | " + " | ".join(cells) + " |")
+    plot(record, HERE / f"{stem}.png")
 
 
 if __name__ == "__main__":
