@@ -13,7 +13,9 @@ under a fresh (k, b) each, its run-time estimate of k and b on x is computed thr
   "episode"`` does with the transitions that have left the context.
 
 For each it prints the slope of the estimate on the truth (1: unbiased) and the root-mean-square error,
-and writes ``evidence-<RUN name>.json`` beside this file.
+and, first, how much the run amplifies the fit on x: the diagonal of its learned map from the fit to the
+estimate (``estimator_units``) divided by its calibration's gain (`DiffusionPolicy.calibrate_estimator`).
+Writes ``evidence-<RUN name>.json`` beside this file.
 """
 
 from __future__ import annotations
@@ -72,6 +74,10 @@ def main() -> None:
     if policy.config.estimator != "least-squares":
         raise SystemExit(f"{args.run}: its estimator is {policy.config.estimator!r}, not least-squares")
     episodes = read_episodes(source_config(args.run)["train"]["data"], obs_keys=["state"])
+    units, a = policy.denoiser.estimator_units.weight.detach(), policy.action_dim
+    gain = policy.estimate_gain
+    amplification = {"k": float(units[0, 0] / gain[0]), "b": float(units[a, a] / gain[a])}
+    print(f"the fit on x is amplified {amplification['k']:.2f}x (k - 1) and {amplification['b']:.2f}x (b)\n")
     rows = []
     print("| H | fit | k: slope | k: RMSE | b: slope | b: RMSE |")
     print("| --- | --- | --- | --- | --- | --- |")
@@ -86,7 +92,7 @@ def main() -> None:
             rows.append({"span": span, "fit": name, "slope": slope, "rmse": rmse})
             print(f"| {span} | {name} | {slope[0]:.2f} | {rmse[0]:.3f} | {slope[1]:.2f} | {rmse[1]:.3f} |")
     record = {"run": args.run, "history": policy.config.history, "dynamics": DYNAMICS, "windows": args.windows,
-              "seed": args.seed, "rows": rows}
+              "seed": args.seed, "amplification": amplification, "rows": rows}
     write_text_atomic(HERE / f"evidence-{Path(args.run).name}.json", json.dumps(record, indent=1) + "\n",
                       durable=False)
 
