@@ -3,8 +3,10 @@
     python docs/results/gains-below-one/table.py
 
 Prints, per gain k, the in-distribution cells (b = -0.5 .. +0.5, 20 episodes each) of icadapt's design
-with the least-squares estimator over 32 transitions (``sweeps/``) beside fig5's policies on the same
-cells and seeds, with the comment that lets tests/test_doc_numbers.py check it.
+with the least-squares estimator over 32 transitions, and over 32 or 8 with an episode memory
+(``-episode``), and fig5's K = 8 policy retrained (``sweeps/``), beside fig5's policies on the same
+cells and seeds, with the comment that lets tests/test_doc_numbers.py check it. A sweep not run is left
+out.
 """
 
 from __future__ import annotations
@@ -16,7 +18,9 @@ from icadapt.metrics import SuccessRate
 
 HERE = Path(__file__).resolve().parent
 FIG5 = Path("..") / "fig5-pick-place" / "sweeps"
-POLICIES = (("icadapt-ls-K32-affine", Path("sweeps")), ("icadapt-ls-K8-affine", FIG5),
+POLICIES = (("icadapt-ls-K32-affine", Path("sweeps")), ("icadapt-ls-K32-affine-episode", Path("sweeps")),
+            ("icadapt-ls-K8-affine", FIG5), ("icadapt-ls-K8-affine-retrained", Path("sweeps")),
+            ("icadapt-ls-K8-affine-episode", Path("sweeps")),
             ("icadapt-K8-affine", FIG5), ("explicit", FIG5), ("nominal", FIG5))
 VALUES = (-0.5, -0.25, 0.0, 0.25, 0.5)
 
