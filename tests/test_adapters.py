@@ -191,6 +191,11 @@ def test_a_new_baseline_adapter_is_one_class_and_one_registry_entry(monkeypatch,
     with pytest.raises(ValueError, match=r"--adapter-options: shift must be float, got 'far'"):
         run_eval(EvalConfig(policy="expert", task=TASK, out=tmp_path / "bad", adapter="shift",
                             adapter_options=("shift=far",), schedules=("additive:x:=0.25",), progress=False))
+    # Written beside the spec's own keys, an option may not be named like one of them.
+    monkeypatch.setitem(policies.ADAPTERS, "shift", policies.Adapter(None, dataclass(frozen=True)(
+        type("SeedOptions", (), {"__annotations__": {"seed": int}, "seed": 0}))))
+    with pytest.raises(ValueError, match=r"may not be named like PolicySpec's own fields \['seed'\]"):
+        PolicySpec("expert", adapter="shift")
     monkeypatch.delitem(policies.ADAPTERS, "shift")
     with pytest.raises(ValueError, match="policy adapter must be one of"):
         PolicySpec("expert", adapter="shift")

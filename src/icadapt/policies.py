@@ -190,6 +190,10 @@ class PolicySpec:
         elif not isinstance(self.options, kind):
             raise InputError(f"policy adapter {self.adapter!r} takes {kind.__name__} options, got "
                              f"{type(self.options).__name__} {self.options!r}")
+        # The options are written beside the spec's own keys (`to_dict`).
+        if clash := sorted({f.name for f in dataclasses.fields(kind)} & _OWN_KEYS):
+            raise InputError(f"adapter {self.adapter!r}: its options {kind.__name__} may not be named like "
+                             f"PolicySpec's own fields {clash}")
         if self.adapter == "explicit" and self.is_expert and not self.options.data:
             raise InputError("the explicit estimator around the scripted expert needs demonstrations (data) "
                              "to fit its inverse-dynamics model")
@@ -276,3 +280,4 @@ class PolicySpec:
                    estimator_memory=data.get("estimator_memory"))
 
 
+_OWN_KEYS = {f.name for f in dataclasses.fields(PolicySpec)} - {"options"}
