@@ -45,11 +45,12 @@ from torch import nn
 from icadapt.data.episodes import Episode
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
+from icadapt.ema import EMA
 from icadapt.envs import make_task
 from icadapt.fileio import atomic_path
 from icadapt.policy import PRESETS, DiffusionPolicy, PolicyConfig
 from icadapt.provenance import record
-from icadapt.training import EMA, TrainConfig, fit_normalizer, param_groups, resolve_policy_config
+from icadapt.training import TrainConfig, fit_normalizer, param_groups, resolve_policy_config
 
 STATE_DIM, ACTION_DIM = 21, 4
 # The optimizer and EMA settings a training run gets by default.
