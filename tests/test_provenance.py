@@ -27,6 +27,15 @@ def test_the_record_does_not_depend_on_which_other_wheels_bundled_a_blas_were_im
     assert environment() == before
 
 
+def test_the_record_lists_the_blas_libraries_in_one_order_whatever_order_they_were_loaded_in(monkeypatch):
+    import threadpoolctl
+
+    before = environment()
+    loaded = threadpoolctl.threadpool_info()
+    monkeypatch.setattr(threadpoolctl, "threadpool_info", lambda: loaded[::-1])
+    assert environment() == before
+
+
 def test_kernel_differences_name_what_changed_and_nothing_else():
     here = environment()
     assert kernel_differences(here, here) == []

@@ -76,9 +76,11 @@ def environment() -> dict[str, Any]:
 
     # Only numpy's and scipy's own: other wheels bundle theirs (opencv's OpenBLAS, loaded by LIBERO, names
     # this CPU "Zen" where numpy's says "Haswell"), and which of those are loaded depends on imports.
-    blas = [{key: lib.get(key) for key in ("internal_api", "version", "architecture", "prefix")}
-            for lib in threadpoolctl.threadpool_info()
-            if lib.get("user_api") == "blas" and Path(lib["filepath"]).parent.name in ("numpy.libs", "scipy.libs")]
+    # numpy's first: threadpoolctl's order moved once another wheel's OpenBLAS was loaded.
+    owned = sorted((lib for lib in threadpoolctl.threadpool_info()
+                    if lib.get("user_api") == "blas" and Path(lib["filepath"]).parent.name in ("numpy.libs", "scipy.libs")),
+                   key=lambda lib: Path(lib["filepath"]).parent.name)
+    blas = [{key: lib.get(key) for key in ("internal_api", "version", "architecture", "prefix")} for lib in owned]
     packages = {}
     for name in PACKAGES:
         try:
