@@ -10,12 +10,12 @@ from icadapt.metrics import wilson_interval
 from icadapt.plots import (
     Curve,
     LearningCurve,
-    _red_text,
     plot_learning_curves,
     plot_schedule_bars,
     plot_success_curves,
     shared_delta,
 )
+from icadapt.plots.curves import _red_text
 from icadapt.red import format_mean, red_from_counts
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
