@@ -201,9 +201,10 @@ def test_the_current_estimate_is_the_one_the_policy_acted_on():
         policy.current_estimate()
 
 
-def test_an_episode_memory_fits_every_transition_since_the_episode_began():
+@pytest.mark.parametrize("transition_steps", [1, 2])
+def test_an_episode_memory_fits_every_transition_since_the_episode_began(transition_steps):
     steps = 10
-    policy = _least_squares_policy(estimator_memory="episode")
+    policy = _least_squares_policy(estimator_memory="episode", transition_steps=transition_steps)
     states, commands, estimates = _point_mass_rollout(policy, steps)
     none_older = torch.zeros(2, 5, 2)
     for t in range(steps):

@@ -49,9 +49,7 @@ def estimates(policy, dataset: WindowDataset, windows: int, seed: int) -> tuple[
     denoiser, k = policy.denoiser, policy.config.history
     pairs, valid = denoiser._transitions(policy.prepare_context(batch, pixels=False))
     a = policy.action_dim
-    command = pairs[..., :a].float()
-    executed = denoiser.estimator_readout(denoiser.estimator_in(pairs[..., a:])).float()
-    ridge = torch.nn.functional.softplus(denoiser.estimator_ridge.float()) + 1e-3
+    command, executed, ridge = pairs[..., :a].float(), denoiser.read_executed(pairs), denoiser.fit_ridge()
     older = affine_fit_sums(command[:, :-k], executed[:, :-k], valid[:, :-k])
     raw = {"window": ridge_affine_fit(command[:, -k:], executed[:, -k:], valid[:, -k:], ridge),
            "all, unscaled": ridge_affine_fit(command[:, -k:], executed[:, -k:], valid[:, -k:], ridge, older),

@@ -61,9 +61,13 @@ class ContextBuffer:
             ctx[FIT_MEMORY] = self.fit_memory
         return ctx
 
+    def oldest(self, transitions: int) -> dict[str, torch.Tensor]:
+        """`acted` cut to its first ``transitions`` past commands and the observations around them: all that
+        the oldest transition's features read (the state changes of the ``transitions - 1`` steps after it)."""
+        past = {"past_actions", "past_action_mask"}
+        return {k: v[:, :transitions] if k in past else v[:, : transitions + 1]
+                for k, v in self.acted.items() if k != FIT_MEMORY}
+
     def context(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        ctx = {k: v[idx] for k, v in self.obs.items()}
-        ctx.update(obs_mask=self.obs_mask[idx], past_actions=self.actions[idx], past_action_mask=self.action_mask[idx])
-        if self.fit_memory is not None:
-            ctx[FIT_MEMORY] = self.fit_memory[idx]
-        return ctx
+        """The context of the slots ``idx``, copied."""
+        return {k: v[idx] for k, v in self.view().items()}

@@ -258,8 +258,16 @@ class Denoiser(nn.Module):
         context (zero where that slot holds none), the one the next step's context no longer holds."""
         pairs, valid = self._transitions(batch)
         a = self.estimator_readout.out_features
-        executed = self.estimator_readout(self.estimator_in(pairs[:, :1, a:])).float()
-        return affine_fit_sums(pairs[:, :1, :a].float(), executed, valid[:, :1])
+        return affine_fit_sums(pairs[:, :1, :a].float(), self.read_executed(pairs[:, :1]), valid[:, :1])
+
+    def read_executed(self, pairs: torch.Tensor) -> torch.Tensor:
+        """The least-squares estimator's read-out of each transition's executed action ``(B, K, A)``, from its
+        state changes and flags alone (never its command)."""
+        return self.estimator_readout(self.estimator_in(pairs[..., self.estimator_readout.out_features:])).float()
+
+    def fit_ridge(self) -> torch.Tensor:
+        """The least-squares fit's learned ridge per action dimension ``(A,)``, > 0."""
+        return nn.functional.softplus(self.estimator_ridge.float()) + 1e-3
 
     def _estimate(self, pairs: torch.Tensor, valid: torch.Tensor, memory: torch.Tensor | None = None,
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -271,10 +279,9 @@ class Denoiser(nn.Module):
         support = valid.float().sum(1, keepdim=True) / valid.shape[1]
         if self.config.estimator == "least-squares":
             a = self.estimator_readout.out_features
-            executed = self.estimator_readout(self.estimator_in(pairs[..., a:])).float()
-            ridge = nn.functional.softplus(self.estimator_ridge.float()) + 1e-3
+            executed = self.read_executed(pairs)
             evidence = None if memory is None else float(self.config.history)
-            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, ridge, memory, evidence)
+            fit = ridge_affine_fit(pairs[..., :a].float(), executed, valid, self.fit_ridge(), memory, evidence)
             return self.estimator_units(fit), support, executed
         feats = self.estimator_in(pairs)
         logits = self.estimator_weight(feats).squeeze(-1).float().masked_fill(~valid, float("-inf"))

@@ -323,7 +323,7 @@ class DiffusionPolicy(nn.Module):
             # The oldest transition leaves the context with this push: its sums carry on in the fit.
             # Out of place, so that `acted` keeps the memory this step acted with.
             buf.fit_memory = buf.fit_memory + self.denoiser.oldest_transition_sums(
-                self.prepare_context(buf.acted, pixels=False))
+                self.prepare_context(buf.oldest(cfg.transition_steps), pixels=False))
         buf.push_action(action)
         if cfg.command_units == "env":
             action = action / cfg.action_scale
