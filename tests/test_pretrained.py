@@ -70,7 +70,8 @@ def test_a_run_saved_pretrained_reads_back_as_load_policys_policy(run, tmp_path)
     assert card.startswith("---\nlibrary_name: icadapt\nlicense: mit\ntags:\n- robotics\n- diffusion-policy\n")
     assert "`train_dynamics` | `additive:x:U(-0.5,0.5)`" in card and "## Provenance" in card
     assert from_pretrained(out, n_act=4).config.n_act == 4  # inference settings override as load_policy's do
-    assert source_config(out)["train"] == source_config(run)["train"]
+    ours_cfg, theirs_cfg = source_config(out), source_config(run)
+    assert all(getattr(ours_cfg, part) == getattr(theirs_cfg, part) for part in ("train", "policy", "shapes"))
     in_memory = from_pretrained(save_pretrained(theirs, tmp_path / "from-memory"))  # a policy, not a run
     assert all(torch.equal(v, b[k]) for k, v in in_memory.state_dict().items())
     assert read_config(tmp_path / "from-memory")["weights"] == "model"

@@ -272,7 +272,7 @@ def test_keep_every_keeps_a_learning_curves_checkpoints_and_eval_reads_any_of_th
     assert kept == ["latest", "step_00000004", "step_00000006", "step_00000008"]  # the newest two, and every 4th
     early = run / "checkpoints" / "step_00000004"
     spec = PolicySpec(str(early))
-    assert spec.label == "run at step 4" and source_config(early)["train"] == source_config(run)["train"]
+    assert spec.label == "run at step 4" and source_config(early).train == source_config(run).train
     weights = {name: load_policy(p).state_dict() for name, p in (("early", early), ("last", run))}
     assert any(not torch.equal(weights["early"][k], weights["last"][k]) for k in weights["last"])
     assert all(torch.equal(x, y) for x, y in zip(spec.build(task=None).state_dict().values(),

@@ -38,11 +38,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from icadapt import fileio
-from icadapt.errors import IcadaptError
+from icadapt.errors import IcadaptError, InputError
 from icadapt.policy.config import PolicyConfig
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.policy import DiffusionPolicy
 from icadapt.provenance import record
+from icadapt.runconfig import RunConfig
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -103,10 +104,15 @@ def read_run_config(run_dir: Path) -> dict[str, Any]:
     if wrong:
         raise CheckpointError(f"{path}: {wrong} must each be a JSON object, got "
                               f"{[type(data[k]).__name__ for k in wrong]}")
-    for key in ("train_dynamics", "data"):
-        if not isinstance(data["train"].get(key, ""), str):
-            raise CheckpointError(f"{path}: train.{key} must be a string, got {data['train'][key]!r}")
     return data
+
+
+def read_run(run_dir: Path) -> RunConfig:
+    """``run_dir``'s config.json, typed (`icadapt.runconfig.RunConfig`); any problem is a CheckpointError."""
+    try:
+        return RunConfig.from_dict(read_run_config(run_dir), Path(run_dir) / CONFIG_FILE)
+    except InputError as exc:
+        raise CheckpointError(str(exc)) from None
 
 
 def run_of(path: str | Path) -> tuple[Path, Path | None]:
@@ -254,18 +260,6 @@ def read_normalizer(ckpt: Path) -> Normalizer:
         raise CheckpointError(str(exc)) from None
 
 
-def build_policy(run: dict[str, Any], normalizer: Normalizer, *, source: str) -> DiffusionPolicy:
-    """A fresh policy of the shape a run config describes."""
-    try:
-        config = PolicyConfig.from_dict(run["policy"], source=source)
-        shapes = run["shapes"]
-        image = shapes.get("image_shape")
-        return DiffusionPolicy(config, normalizer, int(shapes["action_dim"]), shapes.get("state_dim"),
-                               None if image is None else tuple(image))
-    except (ValueError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"{source}: cannot build the policy it describes ({exc})") from None
-
-
 def load_policy(run_dir: str | Path, use_ema: bool = True, device: str | torch.device = "cpu",
                 **inference: Any) -> DiffusionPolicy:
     """The run's newest checkpoint, or the checkpoint ``run_dir`` names (`run_of`), as a policy in eval mode.
@@ -275,12 +269,15 @@ def load_policy(run_dir: str | Path, use_ema: bool = True, device: str | torch.d
     (`icadapt.policy.config.INFERENCE_FIELDS`: ``sampler``, ``num_inference_steps``, ``n_act``, ...).
     """
     run_dir, ckpt = run_of(run_dir)
-    run = read_run_config(run_dir)
+    run = read_run(run_dir)
     ckpt = ckpt or latest_checkpoint(run_dir)
     if ckpt is None:
         raise CheckpointError(f"{run_dir / CHECKPOINTS}: no checkpoint yet")
     verify_checkpoint(ckpt)
-    policy = build_policy(run, read_normalizer(ckpt), source=str(run_dir / CONFIG_FILE))
+    try:
+        policy = run.build_policy(read_normalizer(ckpt))
+    except InputError as exc:
+        raise CheckpointError(str(exc)) from None
     name = "ema.safetensors" if use_ema and (ckpt / "ema.safetensors").exists() else "model.safetensors"
     policy.load_state_dict(read_tensors(ckpt / name, policy.state_dict()))
     if inference:

@@ -64,7 +64,7 @@ def _explicit(spec: PolicySpec, nominal: Policy, task: Task) -> Policy:
     if not data:
         from icadapt.pretrained import source_config
 
-        data = source_config(spec.source)["train"]["data"]
+        data = source_config(spec.source).require("data", "pass --adapter-data, the demonstrations to fit on")
     return ExplicitEstimator(nominal, InverseDynamics.fit(read_episodes(data).episodes), task.motion_dims,
                              forgetting=spec.options.forgetting)
 

@@ -32,6 +32,7 @@ from icadapt import __version__, fileio
 from icadapt.config import MAX_SHARD_SIZE, WEIGHTS, ExportPretrainedConfig
 from icadapt.errors import InputError, MissingError, StateError
 from icadapt.modelcard import model_card, read_sweep
+from icadapt.runconfig import RunConfig
 
 if TYPE_CHECKING:
     import torch
@@ -241,7 +242,6 @@ def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
 def from_pretrained(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
     """The pretrained policy at ``source`` (a directory, or a hub id ``owner/name[@revision]``) in eval mode, as
     `icadapt.checkpoint.load_policy` returns a run's; ``inference`` overrides its inference settings."""
-    from icadapt.checkpoint import CheckpointError, build_policy
     from icadapt.policy.normalizer import Normalizer
 
     path = resolve(source)
@@ -251,10 +251,7 @@ def from_pretrained(source: str | Path, device: str | torch.device = "cpu", **in
     stats = {k[len(NORMALIZER_PREFIX):]: v for k, v in tensors.items() if k.startswith(NORMALIZER_PREFIX)}
     where = path / (INDEX_FILE if (path / INDEX_FILE).exists() else WEIGHTS_FILE)
     normalizer = Normalizer.from_tensors(stats, source=f"{where} (tensors {NORMALIZER_PREFIX}*)")
-    try:
-        policy = build_policy(config, normalizer, source=str(path / CONFIG_FILE))
-    except CheckpointError as err:
-        raise InputError(str(err)) from None
+    policy = RunConfig.from_dict(config, path / CONFIG_FILE).build_policy(normalizer)
     expected = policy.state_dict()
     missing, unknown = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
     wrong = [f"{k}: file {tuple(weights[k].shape)}, model {tuple(v.shape)}"
@@ -294,10 +291,11 @@ def load_source(source: str | Path, device: str | torch.device = "cpu", **infere
     return load_policy(path, device=device, **inference)
 
 
-def source_config(source: str | Path) -> dict[str, Any]:
-    """What `icadapt.checkpoint.read_run_config` gives of a run (``train``, ``policy``, ``shapes``, provenance),
-    for a run directory, a pretrained directory or a hub id."""
-    from icadapt.checkpoint import read_run_config, run_of
+def source_config(source: str | Path) -> RunConfig:
+    """The config of the policy at ``source`` (a run directory or one of its checkpoints, a pretrained
+    directory or a hub id), typed: what ``--policy`` is asked of besides its weights."""
+    from icadapt.checkpoint import read_run, run_of
 
     path = resolve(source)
-    return read_config(path) if is_pretrained(path) else read_run_config(run_of(path)[0])
+    return RunConfig.from_dict(read_config(path), path / CONFIG_FILE) if is_pretrained(path) \
+        else read_run(run_of(path)[0])

@@ -38,7 +38,7 @@ import torch
 from icadapt.config import ProbeConfig, probe_dim
 from icadapt.data.windows import WindowDataset
 from icadapt.device import resolve_device
-from icadapt.dynamics import parse_dynamics, parse_sweep
+from icadapt.dynamics import parse_sweep
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError
@@ -316,10 +316,10 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     from icadapt.pretrained import load_source, source_config
 
     run_cfg = source_config(cfg.run)
-    train_cfg = run_cfg["train"]
+    data = cfg.data or Path(run_cfg.require("data", "pass --data, the demonstrations to probe on"))
+    run_cfg.require("train_dynamics", "the probe reads the dynamics the run was trained under")
+    dynamics = run_cfg.train_dynamics
     policy = load_source(cfg.run, device=resolve_device(cfg.device))
-    data = cfg.data or Path(train_cfg["data"])
-    dynamics = parse_dynamics(train_cfg["train_dynamics"])
     probe_dim(dynamics.spec)
     pc = policy.config
     dataset = WindowDataset(read_episodes(data, obs_keys=["state"]), dynamics, pc.history, pc.horizon,

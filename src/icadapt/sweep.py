@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 
 from icadapt.config import MAX_EPISODES, EvalConfig
 from icadapt.device import resolve_device
-from icadapt.dynamics import Additive, Dynamics, parse_dynamics, parse_grid
+from icadapt.dynamics import Dynamics, parse_dynamics, parse_grid
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError, StateError
 from icadapt.evaluate import record_videos
@@ -143,23 +143,14 @@ class SweepSpec:
 
 
 def training_delta(policy: PolicySpec) -> float | None:
-    """The half-width delta of a run's training dynamics ``additive:<dims>:U(-delta,delta)``, if it has one,
-    in the env's units, where sweeps perturb: a run with ``action_scale`` s met eps in its own units, s x the
-    env's, so its range in the env's is U(-delta / s, delta / s), unless its commands reach the env undivided
-    (``command_units`` ``model``), which makes its units the env's."""
+    """The half-width of the policy's training range in the env's units (`icadapt.runconfig.RunConfig.training_delta`),
+    under the spec's ``command_units``; None for the expert, a policy object, or a run not trained on
+    ``additive:<dims>:U(-delta,delta)``."""
     if policy.is_expert or policy.is_object:
         return None
     from icadapt.pretrained import source_config
 
-    config = source_config(policy.source)
-    spec = config["train"].get("train_dynamics")
-    if not isinstance(spec, str):
-        return None
-    dynamics = parse_dynamics(spec)
-    if isinstance(dynamics, Additive) and dynamics.low == -dynamics.high:
-        units = policy.command_units or config["policy"].get("command_units", "env")
-        return dynamics.high / (float(config["policy"].get("action_scale", 1.0)) if units == "env" else 1.0)
-    return None
+    return source_config(policy.source).training_delta(policy.command_units)
 
 
 def _select(cells: Sequence[Cell], wanted: Sequence[str]) -> list[Cell]:

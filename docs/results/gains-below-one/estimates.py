@@ -121,7 +121,7 @@ def main() -> None:
         return
     if not args.run:
         parser.error("--run is required unless --plot-only")
-    data = source_config(args.run)["train"]["data"]
+    data = source_config(args.run).data
     name = Path(args.run).name
     policies = {f"in-context, window ({name})": PolicySpec(args.run),
                 f"in-context, episode ({name})": PolicySpec(args.run, estimator_memory="episode"),

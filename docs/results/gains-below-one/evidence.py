@@ -71,7 +71,7 @@ def main() -> None:
     policy = load_policy(args.run)
     if policy.config.estimator != "least-squares":
         raise SystemExit(f"{args.run}: its estimator is {policy.config.estimator!r}, not least-squares")
-    episodes = read_episodes(source_config(args.run)["train"]["data"], obs_keys=["state"])
+    episodes = read_episodes(source_config(args.run).data, obs_keys=["state"])
     units, a = policy.denoiser.estimator_units.weight.detach(), policy.action_dim
     gain = policy.estimate_gain
     amplification = {"k": float(units[0, 0] / gain[0]), "b": float(units[a, a] / gain[a])}
