@@ -1,14 +1,15 @@
 """`make demo`'s wall time, at a baseline commit and at this checkout, one after the other in one sitting.
 
     python benchmarks/bench_demo.py [--baseline COMMIT] [--profile default] [--out benchmarks/results/demo.json]
-                                    [--smoke]
+                                    [--keep DIR] [--smoke]
 
 Each side runs ``icadapt demo --fresh`` (installation excluded) in a fresh interpreter: the baseline from
 a temporary git worktree of ``--baseline`` (its ``src`` first on ``PYTHONPATH``, the same virtual
 environment), then this checkout. Prints each side's wall time, the ratio, and each side's result bar
 (in context >= 80 % at every |eps| <= 0.5, reactive < 30 % at every |eps| >= 0.3), read from the cells
-its sweeps wrote; writes them as JSON. ``--smoke`` runs both at the demo's smoke profile, for tests:
-its numbers mean nothing.
+its sweeps wrote; writes them as JSON. ``--keep DIR`` keeps each side's demo output (``DIR/baseline``,
+``DIR/this-checkout``: runs, sweeps, report, videos) instead of removing it. ``--smoke`` runs both at the
+demo's smoke profile, for tests: its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ def main() -> None:
     parser.add_argument("--baseline", default=BASELINE, help=f"commit to compare with (default {BASELINE})")
     parser.add_argument("--profile", default="default", help="the demo's profile (default: default)")
     parser.add_argument("--out", type=Path, default=RESULTS / "demo.json")
+    parser.add_argument("--keep", type=Path, help="keep each side's demo output in this directory")
     parser.add_argument("--smoke", action="store_true", help="a test that it runs: both sides at the smoke profile")
     args = parser.parse_args()
     profile = "smoke" if args.smoke else args.profile
@@ -72,7 +74,8 @@ def main() -> None:
         git("worktree", "add", "--detach", str(tree), args.baseline)
         try:
             for name, src in (("baseline", tree / "src"), ("this checkout", ROOT / "src")):
-                out = Path(scratch) / f"demo-{name.replace(' ', '-')}"
+                out = (args.keep.resolve() if args.keep else Path(scratch) / "demos") / name.replace(" ", "-")
+                out.parent.mkdir(parents=True, exist_ok=True)
                 seconds = run_demo(src, out, profile)
                 sides[name] = {"seconds": seconds, "bar": result_bar(out)}
                 print(f"{name}: {seconds:.0f} s, result bar {'met' if sides[name]['bar']['met'] else 'NOT met'}",

@@ -70,7 +70,8 @@ def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
 @pytest.mark.slow
 def test_demo_benchmark_runs_the_baseline_and_this_checkout_and_reads_their_result_bars(tmp_path):
     # The baseline at HEAD: the same worktree path as the default commit's, at this code's smoke cost.
-    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", 900, "--baseline", "HEAD")
+    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", 900, "--baseline", "HEAD", "--keep",
+                           str(tmp_path / "kept"))
     head = subprocess.run(["git", "-C", str(BENCHMARKS.parent), "rev-parse", "HEAD"], capture_output=True, text=True,
                           check=True).stdout.strip()
     assert result["profile"] == "smoke" and result["baseline"] == head and result["speedup"] > 0
@@ -82,6 +83,7 @@ def test_demo_benchmark_runs_the_baseline_and_this_checkout_and_reads_their_resu
     trees = subprocess.run(["git", "-C", str(BENCHMARKS.parent), "worktree", "list", "--porcelain"],
                            capture_output=True, text=True, check=True).stdout
     assert not [line for line in trees.splitlines() if line.endswith("/baseline")]  # its worktree is removed
+    assert all((tmp_path / "kept" / side / "report.md").is_file() for side in ("baseline", "this-checkout"))
 
 
 def test_cli_benchmark_times_the_help_of_every_command(tmp_path):

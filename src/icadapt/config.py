@@ -378,6 +378,7 @@ class DemoProfile:
     episodes: int
     steps: int
     batch_size: int
+    lr: float
     estimator_lr_scale: float
     grid: str
     eval_episodes: int
@@ -386,14 +387,17 @@ class DemoProfile:
 
 
 PROFILES = {
-    # The estimator at 10x the learning rate, and 6000 steps at batch 32, which cost what 3000 at 64 do: the
-    # measurements that chose them are in docs/results/self-delusion/.
-    "default": DemoProfile(episodes=60, steps=6000, batch_size=32, estimator_lr_scale=10.0,
-                           grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4),
+    # 3000 steps at batch 32 and lr 1e-3, the estimator at 10x that, sampled in 5 DDIM steps: half the time of
+    # the 6000 steps at lr 3e-4 and 10 DDIM steps it had, with the same result bar (3000 steps at 3e-4 miss
+    # it); the measurements that chose them are in docs/results/demo-budget/ and docs/results/self-delusion/.
+    "default": DemoProfile(episodes=60, steps=3000, batch_size=32, lr=1e-3, estimator_lr_scale=10.0,
+                           grid="additive:x:-1.0..1.0:9", eval_episodes=10, video_eps=0.4,
+                           model={"num_inference_steps": 5}),
     # CI: the same code path on a budget of seconds, with a one-layer, width-32 model sampled in 2 DDIM steps;
     # its numbers mean nothing.
-    "smoke": DemoProfile(episodes=4, steps=20, batch_size=8, estimator_lr_scale=10.0, grid="additive:x:-0.5..0.5:3",
-                         eval_episodes=1, video_eps=None, model={"layers": 1, "width": 32, "num_inference_steps": 2}),
+    "smoke": DemoProfile(episodes=4, steps=20, batch_size=8, lr=3e-4, estimator_lr_scale=10.0,
+                         grid="additive:x:-0.5..0.5:3", eval_episodes=1, video_eps=None,
+                         model={"layers": 1, "width": 32, "num_inference_steps": 2}),
 }
 
 

@@ -47,9 +47,9 @@ def _policies(out: Path, data: Path, profile: DemoProfile) -> dict[str, TrainCon
     """The two runs by name, which also names their run and sweep directories and the report's rows."""
     steps = profile.steps
     common = TrainConfig(data=str(data), out=str(out / "runs"), preset="cpu", model=dict(profile.model),
-                         train_dynamics=TRAIN_DYNAMICS, steps=steps, batch_size=profile.batch_size, obs_encoder="state",
-                         estimator_lr_scale=profile.estimator_lr_scale, checkpoint_every=max(steps // 4, 1),
-                         log_every=max(steps // 50, 1), progress=False)
+                         train_dynamics=TRAIN_DYNAMICS, steps=steps, batch_size=profile.batch_size, lr=profile.lr,
+                         obs_encoder="state", estimator_lr_scale=profile.estimator_lr_scale,
+                         checkpoint_every=max(steps // 4, 1), log_every=max(steps // 50, 1), progress=False)
     return {
         "in-context": replace(common, out=str(out / "runs" / "in-context")),  # TrainConfig's defaults: icadapt's design
         "reactive": replace(common, out=str(out / "runs" / "reactive"), history=0),
@@ -89,7 +89,7 @@ def _train_and_sweep(runs: dict[str, tuple[TrainConfig, PolicyConfig]], sweeps: 
     The small transformer's steps are too small to keep two threads busy: on 2 cores, one thread
     each, the demo's two runs side by side took 9.1-11.3 min, one after the other 14.6. A run whose
     training ends while another still trains is swept on the core it freed; the last one to end is
-    swept on every core then free, in lanes (`icadapt.lanes`: inference is most of a sweep's time).
+    swept on every core, in lanes (`icadapt.lanes`: inference is most of a sweep's time).
     One bar follows the trainings through their logs. A run that fails stops the others at once
     (leaving the last checkpoint each wrote, and the cells each sweep wrote; a rerun resumes from them)
     and raises its error.
@@ -121,8 +121,9 @@ def _train_and_sweep(runs: dict[str, tuple[TrainConfig, PolicyConfig]], sweeps: 
         last = next(iter(training_left))
         print(f"train {last}: {training[last].get()} -> {runs[last][0].out}")
         spec, out = sweeps[last]
-        free = cores - sum(not r.ready() for r in sweeping.values())
-        lanes = max(1, min(free, len(spec.cells) * spec.episodes))
+        # Every core, even one a sweep still running beside it holds: they share it until that sweep ends,
+        # and then this one has them all (given only the cores free now, one would idle from then on).
+        lanes = max(1, min(cores, len(spec.cells) * spec.episodes))
         results = {last: run_sweep(spec, out, executor=LocalExecutor(workers=0, slots=SLOTS, lanes=lanes),
                                    progress=progress, print_results=False)}
         for name, r in sweeping.items():
@@ -164,8 +165,8 @@ def run_demo(cfg: DemoConfig) -> Path:
                         + "\n".join(f"- [{v.parent.name}]({v.relative_to(out)})" for v in videos))
 
     budget = (f"Profile `{cfg.profile}`: {profile.episodes} noisy-execution demonstrations, {profile.steps} training "
-              f"steps at batch {profile.batch_size} per policy, training dynamics `{TRAIN_DYNAMICS}`, "
-              f"{profile.eval_episodes} episodes per cell. "
+              f"steps at batch {profile.batch_size} and learning rate {profile.lr:g} per policy, training dynamics "
+              f"`{TRAIN_DYNAMICS}`, {profile.eval_episodes} episodes per cell. "
               f"Wall time {time.perf_counter() - start:.0f} s.")
     designs = "\n".join(f"- `{name}`: {_design(c)}" for name, c in policies.items())
     report = write_report(ReportConfig(dir=out / "sweeps", title=f"icadapt demo: {TASK}, in-context vs reactive",
