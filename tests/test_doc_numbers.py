@@ -378,7 +378,7 @@ def test_a_wrong_red_or_in_distribution_mean_is_caught():
     ("timevarying-libero-60", "| 83/100 (83% [74%, 89%]) |", "| 83/100 (83% [74%, 90%]) |"),
     ("timevarying-pick-place", "| **20/20** | **19/20** | **20/20** |", "| **20/20** | **20/20** | **19/20** |"),
     # A transposed table: rows are grid values, columns policies.
-    ("demo", "| +0.50 | 9/10 | 0/10 |", "| +0.50 | 10/10 | 0/10 |"),
+    ("demo", "| +0.50 | 8/10 | 0/10 |", "| +0.50 | 9/10 | 0/10 |"),
     # Rows named by a directory column, and a row mapped to another directory.
     ("self-delusion", "| `paper-k1` | 0/20 | 1/20 |", "| `paper-k1` | 1/20 | 0/20 |"),
     ("fig3-libero-60", "| 67/100 [57%, 75%] |", "| 80/100 [71%, 87%] |"),
