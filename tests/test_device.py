@@ -142,9 +142,12 @@ def test_probe_loads_the_policy_on_its_device(run, monkeypatch, no_cuda):
         raise Loaded(torch.device(device))
 
     monkeypatch.setattr(icadapt.checkpoint, "load_policy", spy)
+    # The run records no demonstrations: the probe says so before it loads anything.
+    with pytest.raises(InputError, match=r"run/config.json: records no train.data; pass --data"):
+        run_probe(ProbeConfig(run=run, task=TASK, device="cpu"))
     for name in ("cpu", "auto"):
         with pytest.raises(Loaded) as loaded:
-            run_probe(ProbeConfig(run=run, task=TASK, device=name))
+            run_probe(ProbeConfig(run=run, task=TASK, device=name, data=run / "demos.hdf5"))
         assert loaded.value.args == (torch.device("cpu"),)
 
 
