@@ -36,7 +36,8 @@ def test_building_every_commands_parser_imports_no_heavy_package():
     # The commands' own modules stay unimported too: only the configs and what they check with.
     assert set(loaded) <= {"icadapt.cli", "icadapt.config", "icadapt.device", "icadapt.errors", "icadapt.fields",
                            "icadapt.policy", "icadapt.policy.config", "icadapt.dynamics", "icadapt.dynamics.base",
-                           "icadapt.dynamics.builtin", "icadapt.dynamics.composite", "icadapt.dynamics.grammar"}, loaded
+                           "icadapt.dynamics.constant", "icadapt.dynamics.timevarying", "icadapt.dynamics.composite",
+                           "icadapt.dynamics.grammar"}, loaded
 
 
 def test_an_unknown_flag_exits_2_naming_it(capsys):

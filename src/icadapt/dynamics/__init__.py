@@ -37,8 +37,8 @@ The time-varying families are additive (``k = 1, b = -eps_t``). A sweep writes o
 spec as a grid ``lo..hi:n`` (``additive:x:-1.0..1.0:13``); see ``parse_sweep``. Each family
 class parses its own parameters and writes its own spec, and `register_dynamics` makes its name
 known to `parse_dynamics` (docs/architecture.md, "Adding a dynamics family"). The package holds the
-family API (`icadapt.dynamics.base`), the built-in families (`.builtin`), composites (`.composite`) and the spec grammar
-(`.grammar`); every public name is here.
+family API (`icadapt.dynamics.base`), the built-in families (`.constant`, `.timevarying`), composites
+(`.composite`) and the spec grammar (`.grammar`); every public name is here.
 """
 
 from icadapt.dynamics.base import (
@@ -52,18 +52,8 @@ from icadapt.dynamics.base import (
     format_number,
     register_dynamics,
 )
-from icadapt.dynamics.builtin import (
-    Additive,
-    AdditiveFixed,
-    Affine,
-    Gaussian,
-    NoDynamics,
-    PowerLaw,
-    RandomWalk,
-    Sinusoid,
-    Step,
-)
 from icadapt.dynamics.composite import Composite, compose
+from icadapt.dynamics.constant import Additive, AdditiveFixed, Affine, NoDynamics
 from icadapt.dynamics.grammar import (
     parse_dynamics,
     parse_grid,
@@ -73,6 +63,7 @@ from icadapt.dynamics.grammar import (
     parse_sweep,
     with_grid_points,
 )
+from icadapt.dynamics.timevarying import Gaussian, PowerLaw, RandomWalk, Sinusoid, Step
 
 __all__ = [
     "DIM_NAMES",

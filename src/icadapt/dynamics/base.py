@@ -53,6 +53,11 @@ def _float_like(t: Array, like: Array) -> Array:
     return t.to(like.dtype) if _is_tensor(t) else t.astype(like.dtype)
 
 
+def _full(shape: tuple[int, ...], values: list[float]) -> np.ndarray:
+    """``values`` repeated over ``shape``: a theta of fixed parameters for every draw."""
+    return np.broadcast_to(np.asarray(values, dtype=np.float64), shape + (len(values),)).copy()
+
+
 def _arange_like(n: int, like: Array) -> Array:
     return _torch().arange(n, device=like.device) if _is_tensor(like) else np.arange(n)
 

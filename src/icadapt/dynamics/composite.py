@@ -85,7 +85,7 @@ def compose(*parts: Dynamics) -> Dynamics:
     """The dynamics of ``parts`` together; composites among them are flattened, and ``none`` drops out."""
     flat = [q for p in parts for q in (p.parts if isinstance(p, Composite) else (p,)) if q.dims]
     if not flat:
-        from icadapt.dynamics.builtin import NoDynamics
+        from icadapt.dynamics.constant import NoDynamics
 
         return NoDynamics()
     return flat[0] if len(flat) == 1 else Composite(parts=tuple(flat))
