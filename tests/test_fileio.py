@@ -9,7 +9,16 @@ import signal
 import pytest
 
 from icadapt.errors import BusyError, InputError, MissingError
-from icadapt.fileio import LOCK_FILE, DirectoryLock, atomic_path, read_json, remove_temporaries, write_json_atomic
+from icadapt.fileio import (
+    LOCK_FILE,
+    DirectoryLock,
+    atomic_path,
+    read_json,
+    relative_path,
+    remove_temporaries,
+    resolve_path,
+    write_json_atomic,
+)
 
 
 def test_write_json_atomic_replaces_the_file_whole_and_leaves_no_temporary(tmp_path):
@@ -96,3 +105,14 @@ def test_the_lock_of_a_killed_process_blocks_nothing(tmp_path):
     assert (tmp_path / LOCK_FILE).exists()  # left behind, as after a crash
     with DirectoryLock(tmp_path):
         pass
+
+
+def test_a_path_recorded_relative_to_its_file_resolves_there_and_other_names_are_kept(tmp_path):
+    run = tmp_path / "runs" / "a"
+    assert relative_path(tmp_path / "demos.hdf5", run) == "../../demos.hdf5"
+    assert relative_path(run / "sub" / "x", run) == "./sub/x" and relative_path(run, run) == "."
+    assert resolve_path("../../demos.hdf5", run) == str(tmp_path / "demos.hdf5")
+    assert resolve_path("./sub/x", run) == str(run / "sub" / "x") and resolve_path(".", run) == str(run)
+    # A hub id, a built-in source and an absolute path are not relative to the file.
+    for name in ("owner/policy", "expert", "/data/demos.hdf5"):
+        assert resolve_path(name, run) == name

@@ -142,7 +142,8 @@ def test_a_recipe_edit_that_changes_no_config_or_adds_a_policy_resumes_a_copied_
     capsys.readouterr()
     run_reproduce(smoke(str(recipe), out))
     log = capsys.readouterr().out
-    assert "was written elsewhere" in log and log.count(": reused (10 steps)") == 5 and "3 cells run" not in log
+    assert log.count(": reused (10 steps)") == 5 and "3 cells run" not in log
+    # Each file names the demonstrations and runs relative to itself: none names the original directory.
     recorded = [*out.glob("runs/*/config.json"), *out.glob("sweeps/*/*/sweep.json")]
     assert len(recorded) > 5 and not any(str(runs["fig3"][0]) in p.read_text() for p in recorded)
     manifest = json.loads((out / "reproduce.json").read_text())

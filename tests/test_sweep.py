@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -177,15 +178,15 @@ def test_ray_executor_gives_the_local_table(reference, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_run_directory_policy_is_swept_with_the_delta_from_its_config(tmp_path):
+def untrained_run(run: Path) -> Path:
+    """A run directory holding an untrained policy for pick-place's state (its checkpoint at step 1)."""
     torch = pytest.importorskip("torch")
     from icadapt.checkpoint import save_checkpoint, write_run_config
     from icadapt.policy.config import PolicyConfig
     from icadapt.policy.normalizer import Normalizer
     from icadapt.policy.policy import DiffusionPolicy
 
-    run = tmp_path / "run"
-    run.mkdir()
+    run.mkdir(parents=True)
     config = PolicyConfig(history=1, horizon=4, n_act=2, width=16, layers=1, heads=2, num_inference_steps=2)
     normalizer = Normalizer(torch.full((4,), -1.5), torch.full((4,), 1.5), torch.full((21,), -1.0), torch.ones(21))
     policy = DiffusionPolicy(config, normalizer, 4, 21)
@@ -193,13 +194,43 @@ def test_a_run_directory_policy_is_swept_with_the_delta_from_its_config(tmp_path
     write_run_config(run, {"train_dynamics": "additive:x:U(-0.1,0.1)"}, config,
                      {"action_dim": 4, "state_dim": 21, "image_shape": None})
     save_checkpoint(run, 1, policy, None, optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0))
-    spec = tiny_sweep(task=make_task("metaworld/pick-place-v3", max_episode_steps=6),
-                      policy=PolicySpec(str(run)), episodes=2)
+    return run
+
+
+def run_sweep_spec(run: Path) -> SweepSpec:
+    return tiny_sweep(task=make_task("metaworld/pick-place-v3", max_episode_steps=6), policy=PolicySpec(str(run)),
+                      episodes=2)
+
+
+def test_a_run_directory_policy_is_swept_with_the_delta_from_its_config(tmp_path):
+    spec = run_sweep_spec(untrained_run(tmp_path / "run"))
     assert training_delta(spec.policy) == 0.1
     result = quiet(spec, tmp_path / "sweep", executor=LocalExecutor(workers=0, slots=2))
     assert [r.steps for c in result.cells for r in c.records] == [6] * 6
     red = json.loads((tmp_path / "sweep" / "red.json").read_text())
     assert red["delta"] == 0.1 and "undefined" in red["error"]  # an untrained policy never succeeds
+
+
+def test_a_sweep_moved_with_its_run_resumes_there_and_an_older_sweep_file_resumes_in_place(tmp_path):
+    from icadapt.results import read_description
+
+    first = tmp_path / "first"
+    spec = run_sweep_spec(untrained_run(first / "runs" / "a"))
+    quiet(spec, first / "sweeps" / "a", executor=LocalExecutor(workers=0, slots=2))
+    recorded = json.loads((first / "sweeps" / "a" / SWEEP_FILE).read_text())
+    assert recorded["format_version"] == 2 and recorded["policy"]["source"] == "../../runs/a"
+    moved = Path(shutil.move(first, tmp_path / "moved"))
+    assert read_description(moved / "sweeps" / "a")["policy"]["source"] == str(moved / "runs" / "a")
+    resumed = quiet(run_sweep_spec(moved / "runs" / "a"), moved / "sweeps" / "a")
+    assert resumed.skipped == 3
+    # Written before the format: the source as given, compared as given.
+    old = {k: v for k, v in recorded.items() if k != "format_version"}
+    (moved / "sweeps" / "a" / SWEEP_FILE).write_text(json.dumps({**old, "policy": {
+        **old["policy"], "source": str(moved / "runs" / "a")}}))
+    assert quiet(run_sweep_spec(moved / "runs" / "a"), moved / "sweeps" / "a").skipped == 3
+    assert read_description(moved / "sweeps" / "a")["policy"]["source"] == str(moved / "runs" / "a")
+    with pytest.raises(ValueError, match="describes a different sweep"):
+        quiet(run_sweep_spec(Path(shutil.copytree(moved / "runs" / "a", tmp_path / "b"))), moved / "sweeps" / "a")
 
 
 def test_the_training_range_is_in_env_units_for_a_run_with_scaled_actions(tmp_path):

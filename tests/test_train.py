@@ -22,6 +22,7 @@ from icadapt.checkpoint import (
     latest_checkpoint,
     load_policy,
     load_training_state,
+    read_run,
     read_run_config,
     save_checkpoint,
     write_run_config,
@@ -438,6 +439,31 @@ def test_a_copied_run_resumes_where_it_now_lies(data, run, tmp_path):
     assert latest_checkpoint(run).name == "step_00000010"  # the original is untouched
     with pytest.raises(CheckpointError, match="different config"):
         train(config(data, tmp_path / "b", steps=30, resume=True, lr=5e-4))
+
+
+def test_a_run_moved_with_its_demonstrations_resumes_there_and_names_them_relative_to_itself(data, tmp_path):
+    first = tmp_path / "first"
+    (first / "runs").mkdir(parents=True)
+    shutil.copy(data, first / "demos.hdf5")
+    train(config(first / "demos.hdf5", first / "runs" / "a", steps=10))
+    stored = json.loads((first / "runs" / "a" / CONFIG_FILE).read_text())
+    assert stored["format_version"] == 2 and stored["train"]["data"] == "../../demos.hdf5" and stored["train"]["out"] == "."
+    moved = Path(shutil.move(first, tmp_path / "moved"))
+    assert read_run(moved / "runs" / "a").data == moved / "demos.hdf5"
+    train(config(moved / "demos.hdf5", moved / "runs" / "a", steps=20, resume=True))
+    assert latest_checkpoint(moved / "runs" / "a").name == "step_00000020"
+    with pytest.raises(CheckpointError, match="train.data: saved"):  # the same file name elsewhere is other data
+        train(config(data, moved / "runs" / "a", steps=30, resume=True))
+
+
+def test_a_run_written_before_paths_were_stored_relative_loads_and_resumes(data, run):
+    saved = json.loads((run / CONFIG_FILE).read_text())
+    (run / CONFIG_FILE).write_text(json.dumps({**saved, "format_version": 1,
+                                               "train": {**saved["train"], "data": str(data), "out": str(run)}}))
+    assert read_run(run).data == data and load_policy(run).config.history == 1
+    train(config(data, run, steps=20, resume=True))  # and rewrites the file in today's format
+    assert latest_checkpoint(run).name == "step_00000020" and read_run_config(run)["format_version"] == 2
+    assert read_run(run).data == data
 
 
 def test_the_ema_lives_on_its_models_device_a_restored_state_included():

@@ -2,7 +2,8 @@
 
 Layout of a run directory::
 
-    config.json                      TrainConfig, resolved PolicyConfig, data shapes
+    config.json                      TrainConfig (its paths relative to the run), resolved PolicyConfig,
+                                     data shapes
     log.jsonl                        training log (training.py)
     checkpoints/latest               name of the newest complete checkpoint
     checkpoints/step_00001000/
@@ -45,7 +46,11 @@ from icadapt.policy.policy import DiffusionPolicy
 from icadapt.provenance import record
 from icadapt.runconfig import RunConfig
 
-FORMAT_VERSION = 1
+# 2: the run's paths (RUN_PATHS) are stored relative to the run directory, so that a run moved or copied with
+# its demonstrations resumes there; 1 (still read): as they were given.
+FORMAT_VERSION = 2
+READ_FORMATS = (1, 2)
+RUN_PATHS = ("data", "out")
 CONFIG_FILE = "config.json"
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
@@ -86,24 +91,42 @@ def write_run_config(run_dir: Path, train: dict[str, Any], policy: PolicyConfig,
     only where the kernels are the same). ``provenance`` (``git_commit``, ``environment``) defaults to this
     process's; a resumed run passes its first session's."""
     provenance = provenance or record()
-    fileio.write_json_atomic(Path(run_dir) / CONFIG_FILE, {
+    rewrite_run_config(run_dir, {
         "format_version": FORMAT_VERSION, "train": train, "policy": policy.to_dict(), "shapes": shapes,
         "git_commit": provenance.get("git_commit"), "environment": provenance.get("environment"),
     })
 
 
+def rewrite_run_config(run_dir: Path, config: dict[str, Any]) -> None:
+    """Write ``config`` (as `read_run_config` returns one) to ``run_dir``'s config.json, its paths stored as its
+    format stores them."""
+    if config["format_version"] != 1:
+        train = config["train"]
+        config = {**config, "train": {**train, **{k: fileio.relative_path(train[k], run_dir)
+                                                  for k in RUN_PATHS if train.get(k)}}}
+    fileio.write_json_atomic(Path(run_dir) / CONFIG_FILE, config)
+
+
 def read_run_config(run_dir: Path) -> dict[str, Any]:
+    """``run_dir``'s config.json, checked, with its paths (``train.data``, ``train.out``) as this process
+    names them: resolved against the run directory where the file stores them relative to it."""
     path = Path(run_dir) / CONFIG_FILE
     data = read_json(path)
     missing = [k for k in ("format_version", "train", "policy", "shapes") if k not in data]
     if missing:
         raise CheckpointError(f"{path}: lacks {missing}; is this a run directory written by icadapt train?")
-    if data["format_version"] != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: format_version {data['format_version']!r}, this code reads {FORMAT_VERSION!r}")
+    if data["format_version"] not in READ_FORMATS:
+        raise CheckpointError(f"{path}: format_version {data['format_version']!r}, this code reads {READ_FORMATS}")
     wrong = [k for k in ("train", "policy", "shapes") if not isinstance(data[k], dict)]
     if wrong:
         raise CheckpointError(f"{path}: {wrong} must each be a JSON object, got "
                               f"{[type(data[k]).__name__ for k in wrong]}")
+    if data["format_version"] != 1:
+        train = data["train"]
+        bad = [k for k in RUN_PATHS if not isinstance(train.get(k, ""), str)]
+        if bad:
+            raise CheckpointError(f"{path}: train.{bad[0]} must be a path (a string), got {train[bad[0]]!r}")
+        data["train"] = {**train, **{k: fileio.resolve_path(train[k], run_dir) for k in RUN_PATHS if train.get(k)}}
     return data
 
 
@@ -261,15 +284,16 @@ def read_normalizer(ckpt: Path) -> Normalizer:
 
 
 def load_policy(run_dir: str | Path, use_ema: bool = True, device: str | torch.device = "cpu",
-                **inference: Any) -> DiffusionPolicy:
+                run: RunConfig | None = None, **inference: Any) -> DiffusionPolicy:
     """The run's newest checkpoint, or the checkpoint ``run_dir`` names (`run_of`), as a policy in eval mode.
 
     ``use_ema`` takes the EMA weights when the run kept an EMA (``ema=False`` runs have only
-    the raw weights, which are then used). ``inference`` may override the inference-only settings
+    the raw weights, which are then used). ``run`` is the run's config where the caller has read it
+    already (`read_run`). ``inference`` may override the inference-only settings
     (`icadapt.policy.config.INFERENCE_FIELDS`: ``sampler``, ``num_inference_steps``, ``n_act``, ...).
     """
     run_dir, ckpt = run_of(run_dir)
-    run = read_run(run_dir)
+    run = run or read_run(run_dir)
     ckpt = ckpt or latest_checkpoint(run_dir)
     if ckpt is None:
         raise CheckpointError(f"{run_dir / CHECKPOINTS}: no checkpoint yet")

@@ -113,6 +113,22 @@ def read_json(path: str | Path, what: str = "a JSON object") -> dict[str, Any]:
     return data
 
 
+def relative_path(path: str | Path, start: str | Path) -> str:
+    """``path`` as a file in directory ``start`` records it: relative to ``start`` and beginning ``./`` or
+    ``../``, so that a directory moved or copied together with what it names still finds it, and so that
+    `resolve_path` tells it from a name that is not a path (a hub id)."""
+    rel = Path(os.path.relpath(os.path.abspath(path), os.path.abspath(start))).as_posix()
+    return rel if rel in (".", "..") or rel.startswith("../") else f"./{rel}"
+
+
+def resolve_path(recorded: str, start: str | Path) -> str:
+    """A path that a file in directory ``start`` recorded: one `relative_path` wrote, resolved against
+    ``start``; anything else (an absolute path, a hub id) as recorded."""
+    if recorded in (".", "..") or recorded.startswith(("./", "../")):
+        return os.path.normpath(os.path.join(os.path.abspath(start), recorded))
+    return recorded
+
+
 def remove_temporaries(directory: str | Path) -> list[Path]:
     """Delete what an interrupted writer left in ``directory``: ``.*.tmp[.SUFFIX]`` files and ``.tmp_*`` directories.
 

@@ -14,7 +14,7 @@
 
 `from_pretrained` reads such a directory, or a hub id (``owner/name[@revision]``, fetched with
 huggingface_hub's ``snapshot_download``), into the policy `icadapt.checkpoint.load_policy` returns.
-`load_source` and `source_config` are what ``--policy`` goes through: a training run directory, a
+`open_source` (and its shortcuts `load_source` and `source_config`) is what ``--policy`` goes through: a training run directory, a
 pretrained directory or a hub id. docs/pretrained.md has the layout and where it departs from lerobot's.
 """
 
@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
@@ -242,16 +243,20 @@ def read_weights(path: str | Path) -> dict[str, torch.Tensor]:
 def from_pretrained(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
     """The pretrained policy at ``source`` (a directory, or a hub id ``owner/name[@revision]``) in eval mode, as
     `icadapt.checkpoint.load_policy` returns a run's; ``inference`` overrides its inference settings."""
+    path = resolve(source)
+    return _load_pretrained(path, RunConfig.from_dict(read_config(path), path / CONFIG_FILE), device, inference)
+
+
+def _load_pretrained(path: Path, config: RunConfig, device: str | torch.device,
+                     inference: dict[str, Any]) -> DiffusionPolicy:
     from icadapt.policy.normalizer import Normalizer
 
-    path = resolve(source)
-    config = read_config(path)
     tensors = read_weights(path)
     weights = {k: v for k, v in tensors.items() if not k.startswith(NORMALIZER_PREFIX)}
     stats = {k[len(NORMALIZER_PREFIX):]: v for k, v in tensors.items() if k.startswith(NORMALIZER_PREFIX)}
     where = path / (INDEX_FILE if (path / INDEX_FILE).exists() else WEIGHTS_FILE)
     normalizer = Normalizer.from_tensors(stats, source=f"{where} (tensors {NORMALIZER_PREFIX}*)")
-    policy = RunConfig.from_dict(config, path / CONFIG_FILE).build_policy(normalizer)
+    policy = config.build_policy(normalizer)
     expected = policy.state_dict()
     missing, unknown = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
     wrong = [f"{k}: file {tuple(weights[k].shape)}, model {tuple(v.shape)}"
@@ -280,22 +285,41 @@ def recorded_actions(policy: DiffusionPolicy, states: np.ndarray, seed: int) -> 
 # --- what --policy goes through ------------------------------------------------------------
 
 
-def load_source(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
-    """The policy at ``source``: a training run directory or one of its checkpoints (`load_policy`), a pretrained
-    directory or a hub id."""
-    from icadapt.checkpoint import load_policy
+@dataclass(frozen=True)
+class PolicySource:
+    """What ``--policy`` names, resolved and read once: its local directory, its config (typed) and whether it is
+    a pretrained directory (or else a training run or one of its checkpoints)."""
 
-    path = resolve(source)
-    if is_pretrained(path):
-        return from_pretrained(path, device=device, **inference)
-    return load_policy(path, device=device, **inference)
+    path: Path
+    config: RunConfig
+    pretrained: bool
+
+    def load(self, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
+        """The policy, in eval mode on ``device``; ``inference`` overrides its inference settings."""
+        if self.pretrained:
+            return _load_pretrained(self.path, self.config, device, inference)
+        from icadapt.checkpoint import load_policy
+
+        return load_policy(self.path, device=device, run=self.config, **inference)
 
 
-def source_config(source: str | Path) -> RunConfig:
-    """The config of the policy at ``source`` (a run directory or one of its checkpoints, a pretrained
-    directory or a hub id), typed: what ``--policy`` is asked of besides its weights."""
+def open_source(source: str | Path) -> PolicySource:
+    """The policy at ``source``: a training run directory or one of its checkpoints, a pretrained directory or a
+    hub id."""
     from icadapt.checkpoint import read_run, run_of
 
     path = resolve(source)
-    return RunConfig.from_dict(read_config(path), path / CONFIG_FILE) if is_pretrained(path) \
-        else read_run(run_of(path)[0])
+    if is_pretrained(path):
+        return PolicySource(path, RunConfig.from_dict(read_config(path), path / CONFIG_FILE), True)
+    return PolicySource(path, read_run(run_of(path)[0]), False)
+
+
+def load_source(source: str | Path, device: str | torch.device = "cpu", **inference: Any) -> DiffusionPolicy:
+    """The policy at ``source`` (see `open_source`), in eval mode on ``device``."""
+    return open_source(source).load(device, **inference)
+
+
+def source_config(source: str | Path) -> RunConfig:
+    """The config of the policy at ``source`` (see `open_source`): what ``--policy`` is asked of besides its
+    weights."""
+    return open_source(source).config

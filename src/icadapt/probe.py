@@ -313,13 +313,14 @@ def plot_probe(report: ProbeReport, out_png: Path, title: str = "") -> Path:
 
 def run_probe(cfg: ProbeConfig) -> ProbeReport:
     from icadapt.data.episodes import read_episodes
-    from icadapt.pretrained import load_source, source_config
+    from icadapt.pretrained import open_source
 
-    run_cfg = source_config(cfg.run)
+    source = open_source(cfg.run)
+    run_cfg = source.config
     data = cfg.data or Path(run_cfg.require("data", "pass --data, the demonstrations to probe on"))
     run_cfg.require("train_dynamics", "the probe reads the dynamics the run was trained under")
     dynamics = run_cfg.train_dynamics
-    policy = load_source(cfg.run, device=resolve_device(cfg.device))
+    policy = source.load(device=resolve_device(cfg.device))
     probe_dim(dynamics.spec)
     pc = policy.config
     dataset = WindowDataset(read_episodes(data, obs_keys=["state"]), dynamics, pc.history, pc.horizon,

@@ -43,7 +43,7 @@ from icadapt.provenance import machine
 from icadapt.recipe import MANIFEST_FILE, SWEEPS_DIR, Recipe
 from icadapt.recipe_parse import parse_recipe
 from icadapt.red import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, REDResult, format_interval, format_mean, format_side
-from icadapt.results import load_red
+from icadapt.results import load_red, read_description
 from icadapt.sweep import sweep_cells, training_delta
 
 
@@ -76,7 +76,7 @@ def _bad_columns(row: dict[str, str]) -> list[str]:
 
 
 def _load(sub: Path) -> _Sweep:
-    description = read_json(sub / "sweep.json", "the description of a sweep (written by icadapt eval)")
+    description = read_description(sub)
     for key, kind in (("policy", dict), ("cells", list), ("schedules", list)):
         if not isinstance(description.get(key), kind):
             raise InputError(f"{sub / 'sweep.json'}: key {key!r} must be a JSON {kind.__name__}, "

@@ -15,14 +15,14 @@ seeds, the command and commit of every invocation, and each stage's wall time su
 invocations that ran it; it is rewritten atomically after every stage. A DIR that holds another
 recipe, profile or task, or a recipe that resolves to other configs, or that is not a reproduce
 directory at all, is refused; an edit of the recipe that changes no config resumes. A directory
-copied or moved elsewhere resumes too: its run configs and sweep files are first pointed at it.
+copied or moved elsewhere resumes too: its run configs and sweep files record the paths within it
+relative to themselves.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import shlex
 import shutil
 import time
 from collections.abc import Iterator
@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 from icadapt import __version__
-from icadapt.checkpoint import CONFIG_FILE
 from icadapt.config import ReproduceConfig
 from icadapt.data.collect import collect
 from icadapt.device import resolve_device
@@ -39,10 +38,9 @@ from icadapt.errors import InputError
 from icadapt.executors import LocalExecutor
 from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
 from icadapt.provenance import environment, git_commit
-from icadapt.recipe import MANIFEST_FILE, RUNS_DIR, SWEEPS_DIR, Plan, Recipe
+from icadapt.recipe import MANIFEST_FILE, Plan, Recipe
 from icadapt.recipe_parse import load_recipe, parse_recipe
 from icadapt.report import ReportConfig, write_report
-from icadapt.results import SWEEP_FILE
 from icadapt.sweep import run_sweep
 from icadapt.training import train_or_reuse
 
@@ -131,41 +129,6 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
     return have
 
 
-def _moved(value: Any, there: str, here: str) -> Any:
-    """``value`` with every path under ``there`` (strings, in nested dicts and lists) moved under ``here``."""
-    if isinstance(value, dict):
-        return {k: _moved(v, there, here) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_moved(v, there, here) for v in value]
-    if isinstance(value, str) and (value == there or value.startswith(there + "/")):
-        return here + value[len(there):]
-    return value
-
-
-def _relocate(out: Path, have: dict[str, Any]) -> int:
-    """Point a reproduce directory copied or moved from where ``have`` was written at ``out``.
-
-    Its run configs and sweep files record the paths of its runs and demonstrations, which train and
-    run_sweep compare; rewriting them (atomically) lets a copied directory resume. Returns how many
-    files changed.
-    """
-    there = have.get("out")
-    if there is None:  # written before the manifest recorded its directory: its command names it
-        words = shlex.split(have["command"])
-        there = words[words.index("--out") + 1]
-    there, here = str(Path(there)), str(out)
-    if there == here:
-        return 0
-    changed = 0
-    for path in [*out.glob(f"{RUNS_DIR}/*/{CONFIG_FILE}"), *out.glob(f"{SWEEPS_DIR}/*/*/{SWEEP_FILE}")]:
-        data = read_json(path)
-        moved = _moved(data, there, here)
-        if moved != data:
-            write_json_atomic(path, moved)
-            changed += 1
-    return changed
-
-
 class _Manifest:
     """``DIR/reproduce.json``, rewritten atomically after every stage."""
 
@@ -224,8 +187,6 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan, run
     records the whole plan either way, so that a later full run extends it."""
     identity = _identity(recipe, cfg)
     have = _prepare(out, recipe, identity, cfg.fresh)
-    if have is not None and (moved := _relocate(out, have)):
-        _say(f"{out} was written elsewhere: {moved} run and sweep files now point at it")
     manifest = _Manifest.open(out, identity, have, plan, cfg)
     trains, evals = plan.trains, plan.evals
     if runs is not None:

@@ -26,7 +26,7 @@ import numpy as np
 
 from icadapt import __version__
 from icadapt.errors import ExistsError, InputError
-from icadapt.fileio import read_json, write_text_atomic
+from icadapt.fileio import read_json, relative_path, resolve_path, write_text_atomic
 from icadapt.metrics import SuccessRate
 from icadapt.policies import PolicySpec
 from icadapt.provenance import environment, kernel_differences, record
@@ -41,6 +41,10 @@ SWEEP_FILE = "sweep.json"
 CELLS_FILE = "cells.jsonl"
 CSV_FILE = "cells.csv"
 RED_FILE = "red.json"
+# 2: the policy's local paths (POLICY_PATHS) are recorded relative to the sweep directory, so that a sweep moved
+# or copied with its runs resumes there; absent (still read): as they were given.
+SWEEP_FORMAT = 2
+POLICY_PATHS = ("source", "data")
 _CSV_HEADER = (
     "cell", "value", "successes", "episodes", "rate", "ci_low", "ci_high", "mean_steps", "errors", "wall_time",
 )
@@ -114,17 +118,39 @@ class SweepResult:
 # --- files ---------------------------------------------------------------------------------
 
 
+def _recorded(description: dict[str, Any], out: Path) -> dict[str, Any]:
+    """``description`` as ``out``'s sweep.json records it: a policy path that names a local file or directory
+    relative to ``out`` (a hub id, or ``expert``, as it is)."""
+    policy = description["policy"]
+    return {**description, "policy": {**policy, **{k: relative_path(policy[k], out) for k in POLICY_PATHS
+                                                   if policy.get(k) and Path(policy[k]).exists()}}}
+
+
+def read_description(out: Path) -> dict[str, Any]:
+    """``out``'s sweep.json, its policy's paths as this process names them (resolved against ``out``)."""
+    path = out / SWEEP_FILE
+    data = read_json(path, f"the description of the sweep in {out} (written by icadapt eval)")
+    policy = data.get("policy")
+    if data.get("format_version") == SWEEP_FORMAT and isinstance(policy, dict):
+        data["policy"] = {**policy, **{k: resolve_path(policy[k], out) for k in POLICY_PATHS
+                                       if isinstance(policy.get(k), str)}}
+    return data
+
+
 def _check_sweep_file(out: Path, spec: SweepSpec) -> bool:
     """Write ``sweep.json``, or check that the one there describes ``spec``; returns whether it was written."""
     path = out / SWEEP_FILE
-    want = spec.describe()
+    want = _recorded(spec.describe(), out)
     if not path.exists():
         if (out / CELLS_FILE).exists():
             raise ExistsError(f"{out / CELLS_FILE} exists without {path}; refusing to mix it with a new sweep")
-        write_text_atomic(path, json.dumps({**want, **record(), "icadapt": __version__,
+        write_text_atomic(path, json.dumps({"format_version": SWEEP_FORMAT, **want, **record(),
+                                            "icadapt": __version__,
                                             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, indent=2) + "\n")
         return True
     have = read_json(path, f"the description of the sweep in {out}")
+    if have.get("format_version") != SWEEP_FORMAT:
+        want = spec.describe()  # written before paths were recorded relative to the sweep: as they were given
     if isinstance(have.get("policy"), dict):
         # Written before PolicySpec grew a field: compare it with that field at its default.
         try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -20,14 +21,16 @@ from typing import Any
 from icadapt.checkpoint import (
     CHECKPOINTS,
     CONFIG_FILE,
+    RUN_PATHS,
     CheckpointError,
     latest_checkpoint,
     read_run_config,
+    rewrite_run_config,
     verify_checkpoint,
 )
 from icadapt.config import TrainConfig
 from icadapt.errors import ExistsError, InputError, MissingError
-from icadapt.fileio import write_json_atomic, write_text_atomic
+from icadapt.fileio import write_text_atomic
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
 from icadapt.provenance import environment, kernel_differences
 
@@ -42,6 +45,10 @@ INFERENCE_TRAIN_FIELDS = ("n_act", "n_act_warmup")
 LOG_FILE = "log.jsonl"
 
 
+def _absolute(train: dict[str, Any]) -> dict[str, Any]:
+    return {**train, **{k: os.path.abspath(train[k]) for k in RUN_PATHS if isinstance(train.get(k), str) and train[k]}}
+
+
 def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: PolicyConfig) -> list[str]:
     """How a run's saved config (``config.json``) differs from ``cfg`` and ``policy_cfg``, resumable changes aside.
 
@@ -52,6 +59,9 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
     """
     # Through JSON, as config.json holds them (a tuple reads back as a list).
     now = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
+    # Paths are compared as the files they name: the saved ones are resolved against the run directory.
+    saved = {**saved, "train": _absolute(saved["train"])}
+    now["train"] = _absolute(now["train"])
     defaults = json.loads(json.dumps({part: {f.name: f.default_factory() if f.default is dataclasses.MISSING
                                              else f.default for f in dataclasses.fields(kind)}
                                       for part, kind in (("train", TrainConfig), ("policy", PolicyConfig))}))
@@ -77,7 +87,7 @@ def update_inference_settings(run: Path, saved: dict[str, Any], cfg: TrainConfig
                                                        if was[k] != policy[k]}},
                "policy": {**saved["policy"], **kept}}
     if updated != saved:
-        write_json_atomic(run / CONFIG_FILE, updated)
+        rewrite_run_config(run, updated)
     return ", ".join(f"{k} {was[k]} -> {policy[k]}" for k in INFERENCE_FIELDS if was[k] != policy[k])
 
 
