@@ -34,7 +34,9 @@ def test_building_every_commands_parser_imports_no_heavy_package():
     loaded = json.loads(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
     assert [m for m in loaded if not m.startswith("icadapt.")] == []
     # The commands' own modules stay unimported too: only the configs and what they check with.
-    assert set(loaded) <= {"icadapt.cli", "icadapt.config", "icadapt.device", "icadapt.errors", "icadapt.fields",
+    assert set(loaded) <= {"icadapt.cli", "icadapt.config", "icadapt.config.data", "icadapt.config.train",
+                           "icadapt.config.evaluate", "icadapt.config.reproduction", "icadapt.device", "icadapt.errors",
+                           "icadapt.fields",
                            "icadapt.policy", "icadapt.policy.config", "icadapt.dynamics", "icadapt.dynamics.base",
                            "icadapt.dynamics.constant", "icadapt.dynamics.timevarying", "icadapt.dynamics.composite",
                            "icadapt.dynamics.grammar"}, loaded
