@@ -13,7 +13,6 @@ from icadapt.claims import (
     CellCounts,
     ClaimBinding,
     Evaluated,
-    PaperNumber,
     beats,
     does_not_beat,
     judge_target,
@@ -21,6 +20,7 @@ from icadapt.claims import (
 )
 from icadapt.errors import InputError
 from icadapt.metrics import SuccessRate
+from icadapt.papernumbers import PaperNumber
 from icadapt.red import red_from_counts
 
 GRID = [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]

@@ -1,8 +1,9 @@
-"""The paper's numbers and qualitative claims, judged on the sweeps of a reproduction.
+"""The paper's qualitative claims, judged on the sweeps of a reproduction.
 
 A recipe (``icadapt.recipe``) binds the claims it can test, ``[claims.<id>]``, and the paper's
-numbers it can put beside its own, ``[[paper]]``, to its sweeps and policies. This module holds
-each claim's statement, what the paper shows for it, and the rule that judges it on cell counts.
+numbers it can put beside its own, ``[[paper]]`` (`icadapt.papernumbers`), to its sweeps and
+policies. This module holds each claim's statement, what the paper shows for it, the rule that
+judges it on cell counts, and the cell counts and pooled rates both read.
 
 Every judgement compares 95% Wilson intervals of success pooled over the cells a claim names
 (pooling cells of equal episode counts gives the interval of their mean success). For
@@ -30,9 +31,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from icadapt.dynamics import parse_dynamics
 from icadapt.errors import InputError
-from icadapt.fields import build, read_fields, typed
+from icadapt.fields import typed
 from icadapt.metrics import SuccessRate
 from icadapt.red import REDResult
 
@@ -117,7 +117,7 @@ def all_of(outcomes: Iterable[str]) -> str:
     return REPRODUCED if outcomes and all(o == REPRODUCED for o in outcomes) else INCONCLUSIVE
 
 
-def _in_distribution(value: float | None, delta: float) -> bool:
+def in_distribution(value: float | None, delta: float) -> bool:
     return value is not None and abs(value) <= delta + _TOL
 
 
@@ -145,7 +145,7 @@ def judge_target(low: float, high: float, target: float) -> str:
     return INCONCLUSIVE
 
 
-def _percent(x: float) -> str:
+def percent(x: float) -> str:
     return "∞" if math.isinf(x) else f"{100 * x:.0f}%"
 
 
@@ -283,7 +283,7 @@ def _judge_range(p: NarrowVsWide, results: Results) -> Verdict:
     else:
         outcome = INCONCLUSIVE
     evidence = "; ".join(
-        f"RED {name} (delta {results[p.sweep][name].delta:g}) {_percent(pt)} [{_percent(lo)}, {_percent(hi)}]"
+        f"RED {name} (delta {results[p.sweep][name].delta:g}) {percent(pt)} [{percent(lo)}, {percent(hi)}]"
         for name, (pt, lo, hi) in ranges.items()) + " (bootstrap 95% intervals over episodes)"
     return Verdict(outcome, evidence)
 
@@ -364,73 +364,3 @@ class ClaimBinding:
 
     def judge(self, results: Results) -> Verdict:
         return self.claim.judge(self.params, results)
-
-
-# --- the paper's numbers ---------------------------------------------------------------------
-
-METRICS = ("in_distribution", "red", "cell")
-
-
-@dataclass(frozen=True)
-class PaperNumber:
-    """A number the paper reports, and where the reproduction measures the same thing.
-
-    ``metric``: ``in_distribution`` (success pooled over the grid cells inside the policy's training
-    range), ``red`` (relative extrapolation distance, mean of both sides) or ``cell`` (success in the
-    one cell ``cell`` of the sweep, e.g. a schedule). ``value`` is a fraction (0.4 for 40%).
-    """
-
-    what: str
-    sweep: str
-    policy: str
-    metric: str
-    value: float
-    quote: str
-    cell: str = ""
-
-    def __post_init__(self) -> None:
-        if self.metric not in METRICS:
-            raise InputError(f"metric must be one of {METRICS}, got {self.metric!r}")
-        if (self.metric == "cell") != bool(self.cell):
-            raise InputError("cell names the measured cell exactly when metric is 'cell'")
-        if not (math.isfinite(self.value) and self.value >= 0):
-            raise InputError(f"value must be a fraction >= 0 (0.4 for 40%), got {self.value!r}")
-        if self.cell:
-            object.__setattr__(self, "cell", parse_dynamics(self.cell).spec)  # the sweep's own label
-
-    @classmethod
-    def parse(cls, data: Any, where: str) -> PaperNumber:
-        return build(cls, read_fields(cls, data, where, complete=True), where)
-
-    def _needs(self, result: Evaluated, label: str, value: float | None) -> bool:
-        """Whether the cell ``label`` (grid value ``value``) is one this number is measured on."""
-        if self.metric == "red":
-            return True
-        if self.metric == "cell":
-            return label == self.cell
-        return result.delta is not None and _in_distribution(value, result.delta)
-
-    def measure(self, results: Results) -> tuple[str, str]:
-        """Our measurement as text, and whether the paper's value lies in our 95% range (yes / no / —)."""
-        result = results.get(self.sweep, {}).get(self.policy)
-        if result is None:
-            return "not evaluated", "—"
-        if pending := sum(self._needs(result, label, value) for label, value in result.missing):
-            return f"not evaluated (yet): {pending} of its cells", "—"
-        if self.metric == "red":
-            red = red_range(result)
-            if red is None:
-                return "undefined (no in-distribution success or no training range)", "—"
-            point, lo, hi = red
-            return f"{_percent(point)} [{_percent(lo)}, {_percent(hi)}]", "yes" if lo <= self.value <= hi else "no"
-        if self.metric == "cell":
-            cells = [c for c in result.cells if c.label == self.cell]
-        elif result.delta is None:
-            return "n/a (no additive training range)", "—"
-        else:
-            cells = [c for c in result.cells if _in_distribution(c.value, result.delta)]
-        rate = pooled(cells)
-        if rate.episodes == 0:
-            return "no such cell", "—"
-        lo, hi = rate.interval
-        return rate.text(), "yes" if lo <= self.value <= hi else "no"

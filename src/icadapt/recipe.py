@@ -28,11 +28,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from icadapt.claims import ClaimBinding, PaperNumber
+from icadapt.claims import ClaimBinding
 from icadapt.data.collect import CollectConfig
 from icadapt.dynamics import with_grid_points
 from icadapt.envs import Task, make_task
 from icadapt.errors import InputError
+from icadapt.papernumbers import PaperNumber
 from icadapt.policies import ADAPTERS, EXPERT, PolicySpec, adapter_options
 from icadapt.policy.config import PolicyConfig
 from icadapt.sweep import SweepSpec

@@ -13,10 +13,11 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
-from icadapt.claims import ClaimBinding, PaperNumber
+from icadapt.claims import ClaimBinding
 from icadapt.config import MODEL_RESERVED
 from icadapt.data.collect import CollectConfig
 from icadapt.fields import read_fields
+from icadapt.papernumbers import PaperNumber
 from icadapt.policies import ADAPTERS, EXPERT
 from icadapt.policy.config import COMMAND_UNITS, PolicyConfig
 from icadapt.recipe import (
