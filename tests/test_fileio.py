@@ -111,6 +111,7 @@ def test_a_path_recorded_relative_to_its_file_resolves_there_and_other_names_are
     run = tmp_path / "runs" / "a"
     assert relative_path(tmp_path / "demos.hdf5", run) == "../../demos.hdf5"
     assert relative_path(run / "sub" / "x", run) == "./sub/x" and relative_path(run, run) == "."
+    assert relative_path("/elsewhere/demos.hdf5", run) == "/elsewhere/demos.hdf5"  # only the root in common
     assert resolve_path("../../demos.hdf5", run) == str(tmp_path / "demos.hdf5")
     assert resolve_path("./sub/x", run) == str(run / "sub" / "x") and resolve_path(".", run) == str(run)
     # A hub id, a built-in source and an absolute path are not relative to the file.

@@ -116,8 +116,13 @@ def read_json(path: str | Path, what: str = "a JSON object") -> dict[str, Any]:
 def relative_path(path: str | Path, start: str | Path) -> str:
     """``path`` as a file in directory ``start`` records it: relative to ``start`` and beginning ``./`` or
     ``../``, so that a directory moved or copied together with what it names still finds it, and so that
-    `resolve_path` tells it from a name that is not a path (a hub id)."""
-    rel = Path(os.path.relpath(os.path.abspath(path), os.path.abspath(start))).as_posix()
+    `resolve_path` tells it from a name that is not a path (a hub id). Two places that share no directory
+    but the root are unlikely to move together: there the path is absolute."""
+    target, base = os.path.abspath(path), os.path.abspath(start)
+    common = os.path.commonpath([target, base])
+    if common == os.path.dirname(common):  # only the root is its own parent
+        return target
+    rel = Path(os.path.relpath(target, base)).as_posix()
     return rel if rel in (".", "..") or rel.startswith("../") else f"./{rel}"
 
 
