@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 import torch
 
+from icadapt.data.collect import expert_episodes
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.envs.metaworld import MetaWorldTask
-from icadapt.evaluate import evaluate, record_videos, rollout
+from icadapt.evaluate import evaluate, record_videos
 from icadapt.policies import PolicySpec
 from icadapt.records import EpisodeResult, episode_jobs
+from icadapt.rollout import rollout
 from icadapt.sweep import LocalExecutor, SweepSpec, run_sweep
 
 PICK = "metaworld/pick-place-v3"
@@ -125,6 +127,40 @@ def test_an_env_that_raises_fails_that_episode_with_its_reason_and_the_run_goes_
     assert not bad.success and bad.steps == 4
     assert bad.error is not None and "RuntimeError: simulated simulator fault" in bad.error and "step 4" in bad.error
     assert all(r.success and r.error is None for r in (results[0], results[2]))
+
+
+class StepRecorder:
+    """A `Recorder` that keeps what it is shown."""
+
+    def __init__(self) -> None:
+        self.resets: list[tuple[int, int]] = []
+        self.steps: dict[int, list[tuple[np.ndarray, float, dict | None]]] = {}
+
+    def on_reset(self, slot, job, reply) -> None:
+        self.resets.append((slot, job.index))
+        self.steps[job.index] = []
+
+    def on_step(self, slot, job, action, reply) -> None:
+        self.steps[job.index].append((action, reply.reward, reply.info))
+
+
+def test_a_recorder_sees_every_reset_and_step_with_the_info_asked_for_and_max_steps_ends_an_episode():
+    task = make_task(PICK)
+    recorder = StepRecorder()
+    results = rollout(task, task.make_expert(), episode_jobs(parse_dynamics("none"), 3), slots=2, workers=1,
+                      recorder=recorder, info_keys=("success",), max_steps=7)
+    assert sorted(job for _, job in recorder.resets) == [0, 1, 2] and [r.steps for r in results] == [7, 7, 7]
+    for r in results:
+        steps = recorder.steps[r.index]
+        assert len(steps) == 7 and all(set(info) == {"success"} and isinstance(reward, float)
+                                       for _, reward, info in steps)
+
+
+def test_expert_episodes_record_every_step_and_one_that_faults_is_a_failure_naming_its_error():
+    task = FaultyTask(PICK, fault="raise", fault_seed=1, fault_step=5)
+    (good, ok), (bad, failed), _ = expert_episodes(task, task.make_expert(noise=0.1, seed=0), [0, 1, 2])
+    assert ok.success and len(good) == ok.steps and good.labels is not None and good.attrs["seed"] == 0
+    assert not failed.success and "simulated simulator fault" in failed.error and len(bad) == 5
 
 
 def test_a_non_finite_observation_fails_that_episode():

@@ -19,11 +19,11 @@ from icadapt.anypolicy import sweep_policy
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.errors import InputError, StateError
-from icadapt.evaluate import rollout
 from icadapt.policies import PolicySpec
 from icadapt.records import episode_jobs
 from icadapt.report import ReportConfig, write_report
 from icadapt.results import CELLS_FILE, RED_FILE, SWEEP_FILE
+from icadapt.rollout import rollout
 from icadapt.sweep import CURVE_FILE, EvalConfig, run_eval
 
 PICK_PLACE = "icadapt/metaworld-pick-place-v3"

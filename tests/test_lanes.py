@@ -10,10 +10,10 @@ import pytest
 from icadapt.dynamics import parse_dynamics
 from icadapt.envs import make_task
 from icadapt.errors import InputError, MissingError, StateError
-from icadapt.evaluate import rollout
 from icadapt.lanes import rollout_lanes
 from icadapt.policies import PolicySpec
 from icadapt.records import episode_jobs
+from icadapt.rollout import rollout
 from icadapt.sweep import LocalExecutor, SweepSpec, load_cells, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -25,7 +25,7 @@ import pytest
 from official_libero import write_official_file
 
 from icadapt.cli import main
-from icadapt.data.collect import rollout_expert
+from icadapt.data.collect import expert_episodes
 from icadapt.data.libero_import import ImportConfig
 from icadapt.envs import make_task
 from icadapt.envs.libero import configure_libero
@@ -85,10 +85,10 @@ def shrink(args: list[str]) -> list[str]:
 def write_official_stand_in(path: Path, task_name: str) -> None:
     """One scripted demonstration of the task, in the layout of LIBERO's official files, at ``path``."""
     task = make_task(task_name)
+    (episode, result), = expert_episodes(task, task.make_expert(), [0])
+    assert result.success, f"the scripted expert of {task_name} failed from initial state 0 ({result.error})"
     env = task.make_env()
     try:
-        episode, success = rollout_expert(task, env, task.make_expert(), seed=0)
-        assert success, f"the scripted expert of {task_name} failed from initial state 0"
         states = episode.states.copy()
         states[0] = env.init_states[0]  # LIBERO records the state before the settle steps; the replay starts there
         write_official_file(path, env, [(episode.actions, states)])

@@ -1,6 +1,6 @@
 """Any policy under icadapt's dynamics: `sweep_policy` sweeps an object with ``reset()`` and ``select_action(obs)``.
 
-The sweep is `icadapt.sweep.run_sweep`'s, with the engine of `icadapt.evaluate.rollout`: the cells, the
+The sweep is `icadapt.sweep.run_sweep`'s, with the engine of `icadapt.rollout.rollout`: the cells, the
 episode seeds (episode k of every cell: env seed ``seed + k``, theta drawn from it), the result files,
 the Wilson intervals, RED and the plot of ``icadapt eval``. Only where the policy comes from differs: the
 caller's object runs in the caller's process (it need not be picklable), while the envs may run in
@@ -25,12 +25,12 @@ import numpy as np
 
 from icadapt.envs import Policy, Task, make_task
 from icadapt.errors import InputError
-from icadapt.evaluate import rollout
 from icadapt.executors import sweep_jobs
 from icadapt.gym import NAMESPACE, task_name
 from icadapt.policies import OBJECT, PolicySpec
 from icadapt.records import EpisodeResult
 from icadapt.results import SweepResult
+from icadapt.rollout import rollout
 from icadapt.sweep import Cell, SweepSpec, run_sweep
 
 
@@ -54,7 +54,7 @@ class SingleEnvPolicy:
 
 @dataclass(frozen=True)
 class ObjectExecutor:
-    """Runs a sweep's episodes with a policy object held here, over `icadapt.evaluate.rollout`'s slots and workers."""
+    """Runs a sweep's episodes with a policy object held here, over `icadapt.rollout.rollout`'s slots and workers."""
 
     policy: Policy
     slots: int = 1

@@ -1,7 +1,8 @@
 """The env side of a rollout: the envs of some slots, in spawned worker processes or in-process.
 
 Each slot's env is built lazily from the picklable `Task`, wrapped in `DynamicsWrapper`, and rebuilt
-after a fault; a slot replies to a reset or a step with what happened (`Reply`). `Pool` puts slot s in
+after a fault; a slot replies to a reset or a step with what happened (`Reply`), the ``info`` entries
+it was asked for included (a replayable simulator's ``sim_state``, which collect records). `Pool` puts slot s in
 worker ``s % workers`` (``workers=0``: in this process) and replaces a worker that dies, whose slots
 then reply ``worker_died``. Workers exit with the process that started them (Linux's parent-death
 signal), and each uses one thread.
@@ -52,6 +53,8 @@ class Reply:
     executed: np.ndarray | None = None
     frame: np.ndarray | None = None
     worker_died: bool = False
+    reward: float = 0.0
+    info: dict[str, Any] | None = None  # the entries of the env's info the pool was asked for (`Pool.info_keys`)
 
 
 def _non_finite_key(obs: dict[str, np.ndarray]) -> str | None:
@@ -73,9 +76,11 @@ def _describe(err: BaseException) -> str:
 class _Slots:
     """The envs of some slots, built lazily and rebuilt after a fault."""
 
-    def __init__(self, task: Task, render: bool) -> None:
+    def __init__(self, task: Task, render: bool, info_keys: tuple[str, ...], max_steps: int) -> None:
         self.task = task
         self.render = render
+        self.info_keys = info_keys
+        self.max_steps = max_steps
         self._raw: dict[int, Any] = {}
         self._env: dict[int, DynamicsWrapper] = {}
         self._steps: dict[int, int] = {}
@@ -86,6 +91,9 @@ class _Slots:
         if "pixels" in obs:
             return np.asarray(obs["pixels"])
         return np.asarray(self._env[slot].render())
+
+    def _info(self, info: dict[str, Any]) -> dict[str, Any] | None:
+        return {k: info[k] for k in self.info_keys if k in info} if self.info_keys else None
 
     def _discard(self, slot: int) -> None:
         raw = self._raw.pop(slot, None)
@@ -108,7 +116,7 @@ class _Slots:
             if bad is not None:
                 self._discard(slot)
                 return Reply(None, done=True, theta=theta, error=f"non-finite observation {bad!r} at reset")
-            return Reply(obs, theta=theta, frame=self._frame(slot, obs))
+            return Reply(obs, theta=theta, frame=self._frame(slot, obs), info=self._info(info))
         except Exception as err:
             self._discard(slot)
             return Reply(None, done=True, error=f"{_describe(err)} (at reset)")
@@ -118,7 +126,7 @@ class _Slots:
         if not np.all(np.isfinite(action)):
             return Reply(None, done=True, t=t, error=f"non-finite commanded action at step {t}")
         try:
-            obs, _, terminated, truncated, info = self._env[slot].step(action)
+            obs, reward, terminated, truncated, info = self._env[slot].step(action)
             self._steps[slot] = t + 1
             bad = _non_finite_key(obs)
             if bad is not None:
@@ -126,12 +134,14 @@ class _Slots:
                 return Reply(None, done=True, t=t, error=f"non-finite observation {bad!r} at step {t}")
             return Reply(
                 obs,
-                done=bool(terminated or truncated) or t + 1 >= self.task.max_episode_steps,
+                done=bool(terminated or truncated) or t + 1 >= self.max_steps,
                 success=bool(info.get("success", False)),
                 t=int(info["t"]),
                 commanded=np.asarray(info["commanded"], dtype=np.float64),
                 executed=np.asarray(info["executed"], dtype=np.float64),
                 frame=self._frame(slot, obs),
+                reward=float(reward),
+                info=self._info(info),
             )
         except Exception as err:
             self._discard(slot)
@@ -161,13 +171,13 @@ def exit_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _worker_main(conn: Any, task: Task, render: bool, parent: int) -> None:
+def _worker_main(conn: Any, task: Task, render: bool, info_keys: tuple[str, ...], max_steps: int, parent: int) -> None:
     exit_with_parent(parent)
     # OMP_NUM_THREADS=1 is already in this process's environment (set before spawn, so it
     # held when numpy loaded); torch reads its own setting, if a policy module pulled it in.
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
-    slots = _Slots(task, render)
+    slots = _Slots(task, render, info_keys, max_steps)
     conn.send(_READY)
     try:
         while True:
@@ -197,10 +207,11 @@ def one_thread_environ() -> Iterator[None]:
 
 
 class _Worker:
-    def __init__(self, task: Task, render: bool) -> None:
+    def __init__(self, task: Task, render: bool, info_keys: tuple[str, ...], max_steps: int) -> None:
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker_main, args=(child, task, render, os.getpid()), daemon=True)
+        self.process = ctx.Process(target=_worker_main, args=(child, task, render, info_keys, max_steps, os.getpid()),
+                                   daemon=True)
         with one_thread_environ():
             self.process.start()
         child.close()
@@ -231,14 +242,16 @@ class _Worker:
 
 class Pool:
     """Slot s lives in worker ``s % workers``; a worker that dies is replaced, and its slots reply
-    ``worker_died``."""
+    ``worker_died``. ``render`` keeps each step's frame, ``info_keys`` names the env's info entries each
+    reply carries, and an episode ends after ``max_steps`` steps (default: the task's)."""
 
-    def __init__(self, task: Task, slots: int, workers: int, render: bool) -> None:
+    def __init__(self, task: Task, slots: int, workers: int, render: bool, info_keys: tuple[str, ...] = (),
+                 max_steps: int | None = None) -> None:
         self.task = task
-        self.render = render
+        self._settings = (render, tuple(info_keys), max_steps or task.max_episode_steps)
         self.workers = min(workers, slots)
-        self._local = _Slots(task, render) if self.workers == 0 else None
-        self._procs = [_Worker(task, render) for _ in range(self.workers)]
+        self._local = _Slots(task, *self._settings) if self.workers == 0 else None
+        self._procs = [_Worker(task, *self._settings) for _ in range(self.workers)]
         try:
             for proc in self._procs:
                 proc.wait_ready()
@@ -272,7 +285,7 @@ class Pool:
         dead.process.join(_JOIN_TIMEOUT)
         reason = f"worker process died (exit code {dead.process.exitcode})"
         dead.close()
-        self._procs[w] = _Worker(self.task, self.render)
+        self._procs[w] = _Worker(self.task, *self._settings)
         self._procs[w].wait_ready()
         return {slot: Reply(None, done=True, error=reason, worker_died=True) for slot in group}
 

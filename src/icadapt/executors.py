@@ -11,9 +11,9 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 from icadapt.device import resolve_device
 from icadapt.errors import InputError, StateError
-from icadapt.evaluate import rollout
 from icadapt.lanes import rollout_lanes
 from icadapt.records import EpisodeJob, EpisodeResult, episode_jobs
+from icadapt.rollout import rollout
 
 if TYPE_CHECKING:  # types only: icadapt.sweep imports this module
     from icadapt.envs import Task

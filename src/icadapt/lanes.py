@@ -1,6 +1,6 @@
 """Rollouts in several processes, each with its own copy of the policy (its "lane").
 
-`icadapt.evaluate.rollout` runs the policy in one process: env workers step beside it, but inference,
+`icadapt.rollout.rollout` runs the policy in one process: env workers step beside it, but inference,
 most of a learned policy's time on a CPU (measurements: ``benchmarks/README.md``), stays on one core.
 A lane is a spawned process that rebuilds the policy from its `PolicySpec` and runs `rollout` over its
 share of the episodes, with its own ``slots`` and env ``workers``; while one lane samples a chunk, the
@@ -32,9 +32,9 @@ import torch
 from icadapt.envpool import exit_with_parent, one_thread_environ
 from icadapt.envs import Task
 from icadapt.errors import InputError, StateError
-from icadapt.evaluate import rollout
 from icadapt.policies import PolicySpec
 from icadapt.records import EpisodeJob, EpisodeResult
+from icadapt.rollout import rollout
 
 _JOIN_TIMEOUT = 5.0
 

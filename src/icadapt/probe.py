@@ -39,10 +39,12 @@ from icadapt.config import ProbeConfig, probe_dim
 from icadapt.data.windows import WindowDataset
 from icadapt.device import resolve_device
 from icadapt.dynamics import parse_sweep
+from icadapt.envpool import Reply
 from icadapt.envs import ScriptedExpert, Task, make_task
-from icadapt.envs.wrappers import DynamicsWrapper
 from icadapt.errors import InputError
 from icadapt.fileio import atomic_path, write_text_atomic
+from icadapt.records import EpisodeJob
+from icadapt.rollout import rollout
 
 # The gap (teacher-forced R² minus closed-loop R², averaged over the first steps) above which a
 # policy is called self-deluded: it reads eps from demonstrations but not from its own history.
@@ -176,51 +178,72 @@ class ClosedLoop:
     embedding: Readout | None = None
 
 
+class _ClosedLoopRecorder:
+    """The probed policy as the rollout's policy (it passes neither `EpisodeSeeded` nor `DynamicsAware` on,
+    so that the sampler draws from torch's generator, seeded once, as it did before the probe ran on the
+    rollout engine), keeping each call's read-outs, and the rollout's `Recorder`, keeping each stepped
+    slot's row of them."""
+
+    def __init__(self, policy: ProbedPolicy, expert: ScriptedExpert, dim: int) -> None:
+        self.policy, self.expert, self.dim = policy, expert, dim
+        config = getattr(policy, "config", None)
+        self.has_estimator = (hasattr(policy, "current_estimate")
+                              and getattr(config, "history_encoding", "estimator") == "estimator")
+        self.has_embedding = hasattr(policy, "context_embedding") and getattr(config, "history", 0) > 0
+        self.scale = getattr(config, "action_scale", 1.0)
+        self._call: dict[str, np.ndarray] = {}
+        self._eps: dict[int, float] = {}
+        self._t: dict[int, int] = {}
+        self.rows: dict[str, list[Any]] = {k: [] for k in ("job", "step", "true", "implied", "internal", "embedded")}
+
+    def reset(self, indices: Sequence[int] | None = None) -> None:
+        self.policy.reset(indices)
+
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        commanded = self.policy.select_action(obs)
+        reference = self.expert.clean_action(obs)
+        self._call = {"implied": commanded[:, self.dim] - reference[:, self.dim]}
+        if self.has_estimator:
+            self._call["internal"] = -self.policy.current_estimate()[:, commanded.shape[1] + self.dim] / self.scale
+        if self.has_embedding:
+            self._call["embedded"] = self.policy.context_embedding()
+        return commanded
+
+    def on_reset(self, slot: int, job: EpisodeJob, reply: Reply) -> None:
+        self._eps[job.index] = reply.theta[0] if reply.theta else float("nan")
+        self._t[job.index] = 0
+
+    def on_step(self, slot: int, job: EpisodeJob, action: np.ndarray, reply: Reply) -> None:
+        self.rows["job"].append(job.index)
+        self.rows["step"].append(self._t[job.index])
+        self.rows["true"].append(self._eps[job.index])
+        self._t[job.index] += 1
+        for key, values in self._call.items():
+            self.rows[key].append(values[slot])
+
+
 def closed_loop(task: Task, policy: ProbedPolicy, expert: ScriptedExpert, grid: str, episodes: int,
                 max_steps: int, seed: int = 0) -> ClosedLoop:
     """Read-outs on the policy's own rollouts: ``episodes`` per eps of ``grid`` (fixed additive values).
 
-    All episodes run in lockstep in this process for ``max_steps`` steps (the read-out concerns the
-    start of an episode); episode k of every cell uses env seed ``seed + k``. The linear probe is
-    fitted on the even-numbered episodes of every cell and scored on the odd ones.
+    All episodes run at once in this process (`icadapt.rollout.rollout`, a slot each) for their first
+    ``max_steps`` steps (the read-out concerns the start of an episode); episode k of every cell uses env
+    seed ``seed + k``. The linear probe is fitted on the even-numbered episodes of every cell and scored
+    on the odd ones.
     """
     cells = parse_sweep(grid)
     dim = probe_dim(cells[0].spec)
-    jobs = [(cell, seed + k) for cell in cells for k in range(episodes)]
-    envs = [DynamicsWrapper(task.make_env(), cell) for cell, _ in jobs]
-    try:
-        obs = [env.reset(seed=s)[0] for env, (_, s) in zip(envs, jobs)]
-        eps = np.array([env.theta[0] for env in envs])
-        policy.reset()
-        torch.manual_seed(seed)  # the sampler's noise, so that a rerun repeats the rollouts
-        config = getattr(policy, "config", None)
-        has_estimator = (hasattr(policy, "current_estimate")
-                         and getattr(config, "history_encoding", "estimator") == "estimator")
-        has_embedding = hasattr(policy, "context_embedding") and getattr(config, "history", 0) > 0
-        scale = getattr(config, "action_scale", 1.0)
-        steps, true, implied, internal, embedded = [], [], [], [], []
-        for t in range(max_steps):
-            batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-            commanded = policy.select_action(batch)
-            reference = expert.clean_action(batch)
-            steps.append(np.full(len(envs), t))
-            true.append(eps)
-            implied.append(commanded[:, dim] - reference[:, dim])
-            if has_estimator:
-                internal.append(-policy.current_estimate()[:, commanded.shape[1] + dim] / scale)
-            if has_embedding:
-                embedded.append(policy.context_embedding())
-            obs = [env.step(a)[0] for env, a in zip(envs, commanded)]
-    finally:
-        for env in envs:
-            env.close()
-    steps, true = np.concatenate(steps), np.concatenate(true)
-    estimator = _readout(steps, true, np.concatenate(internal), max_steps) if internal else None
+    jobs = [EpisodeJob(index=c * episodes + k, seed=seed + k, dynamics=cell, cell=c)
+            for c, cell in enumerate(cells) for k in range(episodes)]
+    recorder = _ClosedLoopRecorder(policy, expert, dim)
+    rollout(task, recorder, jobs, slots=len(jobs), workers=0, recorder=recorder, max_steps=max_steps)
+    rows = {k: np.asarray(v) for k, v in recorder.rows.items() if v}
+    steps, true = rows["step"], rows["true"]
+    estimator = _readout(steps, true, rows["internal"], max_steps) if "internal" in rows else None
     embedding = None
-    if embedded and episodes >= 2:
-        even = np.tile(np.arange(len(jobs)) % episodes % 2 == 0, max_steps)  # rows run step-major over jobs
-        embedding = linear_probe(np.concatenate(embedded), true, steps, even, max_steps)
-    return ClosedLoop(_readout(steps, true, np.concatenate(implied), max_steps), estimator, embedding)
+    if "embedded" in rows and episodes >= 2:
+        embedding = linear_probe(rows["embedded"], true, steps, rows["job"] % episodes % 2 == 0, max_steps)
+    return ClosedLoop(_readout(steps, true, rows["implied"], max_steps), estimator, embedding)
 
 
 @dataclass(frozen=True)

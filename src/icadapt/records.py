@@ -1,6 +1,6 @@
 """What a rollout is asked to run and what it reports: an episode job, its result and its per-step trace.
 
-Plain picklable records: the rollout engine (`icadapt.evaluate`), its env workers (`icadapt.envpool`),
+Plain picklable records: the rollout engine (`icadapt.rollout`), its env workers (`icadapt.envpool`),
 the sweep's files (`icadapt.results`) and Ray tasks all pass them around.
 """
 

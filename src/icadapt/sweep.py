@@ -16,7 +16,7 @@ episodes, here or on a Ray cluster, are `icadapt.executors`'s.
 Resume: rerunning the same sweep into the same directory skips the cells already
 in ``cells.jsonl``; a ``sweep.json`` that describes another sweep is refused.
 Every cell uses the same episode seeds (episode k: env seed ``seed + k``, which
-also seeds a sampling policy's noise: `icadapt.evaluate`), so the cells of a
+also seeds a sampling policy's noise: `icadapt.rollout`), so the cells of a
 sweep, and two policies swept with the same seed, meet the same initial states,
 and a resumed sweep's cells are those an uninterrupted run would have given.
 """

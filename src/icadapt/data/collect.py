@@ -13,18 +13,24 @@ actions are stored as ``labels`` beside the executed ``actions``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from icadapt.config import CollectConfig
 from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
-from icadapt.envs import Task, make_task
+from icadapt.dynamics import NoDynamics
+from icadapt.envpool import Reply
+from icadapt.envs import ScriptedExpert, Task, make_task
 from icadapt.errors import StateError
 from icadapt.progress import progress_bar
 from icadapt.provenance import record
+from icadapt.records import EpisodeJob, EpisodeResult
+from icadapt.rollout import rollout
 
 
 @dataclass(frozen=True)
@@ -48,34 +54,93 @@ class CollectReport:
         )
 
 
-def rollout_expert(task: Task, env, expert, seed: int) -> tuple[Episode, bool]:
-    """One expert episode as an `Episode` (before filtering) and whether it succeeded."""
-    obs, info = env.reset(seed=seed)
-    expert.reset()
-    frames: dict[str, list[np.ndarray]] = {k: [] for k in obs if k != "privileged"}
-    actions, labels, rewards, states = [], [], [], []
-    success = False
-    attrs = {"seed": seed}
-    if "init_state_index" in info:
-        attrs["init_state_index"] = int(info["init_state_index"])
-    for _ in range(task.max_episode_steps):
-        executed, label = expert.act({k: v[None] for k, v in obs.items()})
-        for k in frames:
-            frames[k].append(obs[k])
-        if "sim_state" in info:  # simulators that can replay (LIBERO) report the state before each action
-            states.append(info["sim_state"])
-        actions.append(executed[0])
-        labels.append(label[0])
-        obs, reward, terminated, truncated, info = env.step(executed[0])
-        rewards.append(reward)
-        success = bool(info.get("success", False))
-        if terminated or truncated:
-            break
-    episode = episode_from_steps(
-        actions, frames, rewards, labels=labels if expert.noise > 0 else None,
-        states=states or None, attrs={**attrs, "success": success},
-    )
-    return episode, success
+@dataclass
+class _Steps:
+    """One expert episode so far: each step's observation (before its action), executed and clean action,
+    reward, and a replayable simulator's state before the action."""
+
+    seed: int
+    init_state_index: int | None
+    obs: dict[str, np.ndarray]
+    info: dict[str, Any]
+    frames: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    actions: list[np.ndarray] = field(default_factory=list)
+    labels: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+
+
+class _ExpertEpisodes:
+    """The expert as the rollout's policy (keeping the clean labels of the actions it sends) and as its
+    `Recorder`, building each episode from its steps."""
+
+    def __init__(self, expert: ScriptedExpert) -> None:
+        self.expert = expert
+        self._labels = np.zeros((0, 0), np.float32)
+        self._running: dict[int, _Steps] = {}
+
+    def reset(self, indices: Sequence[int] | None = None) -> None:
+        self.expert.reset(indices)
+
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        executed, self._labels = self.expert.act(obs)
+        return executed
+
+    def on_reset(self, slot: int, job: EpisodeJob, reply: Reply) -> None:
+        self._running.pop(job.index, None)
+        if reply.obs is not None:
+            info = reply.info or {}
+            self._running[job.index] = _Steps(job.seed, info.get("init_state_index"), reply.obs, info,
+                                              {k: [] for k in reply.obs if k != "privileged"})
+
+    def on_step(self, slot: int, job: EpisodeJob, action: np.ndarray, reply: Reply) -> None:
+        steps = self._running[job.index]
+        for key, frames in steps.frames.items():
+            frames.append(steps.obs[key])
+        if "sim_state" in steps.info:  # simulators that can replay (LIBERO) report the state before each action
+            steps.states.append(steps.info["sim_state"])
+        steps.actions.append(action)
+        steps.labels.append(self._labels[slot])
+        steps.rewards.append(reply.reward)
+        if reply.obs is not None:
+            steps.obs, steps.info = reply.obs, reply.info or {}
+
+    def episode(self, result: EpisodeResult) -> Episode | None:
+        """The finished episode of ``result``, as recorded (before filtering); None for one that faulted
+        before its first step."""
+        steps = self._running.pop(result.index, None)
+        if steps is None or not steps.actions:
+            return None
+        attrs: dict[str, Any] = {"seed": steps.seed}
+        if steps.init_state_index is not None:
+            attrs["init_state_index"] = int(steps.init_state_index)
+        return episode_from_steps(steps.actions, steps.frames, steps.rewards,
+                                  labels=steps.labels if self.expert.noise > 0 else None,
+                                  states=steps.states or None, attrs={**attrs, "success": result.success})
+
+
+Finished = tuple[Episode | None, EpisodeResult]  # an expert episode (None: it faulted before a step) and its outcome
+
+
+def expert_episodes(task: Task, expert: ScriptedExpert, seeds: Sequence[int],
+                    on_episode: Callable[[Episode | None, EpisodeResult], None] | None = None) -> list[Finished]:
+    """The expert's episodes from env seeds ``seeds``, run in turn on one env in this process (its noise
+    is one stream across them), each as an `Episode` (before filtering; None where it faulted before its
+    first step) with its `EpisodeResult` (success, or the fault's error); ``on_episode`` sees each as it
+    finishes."""
+    recorder = _ExpertEpisodes(expert)
+    episodes: list[Finished] = []
+
+    def finished(result: EpisodeResult) -> None:
+        episode = recorder.episode(result)
+        episodes.append((episode, result))
+        if on_episode is not None:
+            on_episode(episode, result)
+
+    jobs = [EpisodeJob(index=k, seed=seed, dynamics=NoDynamics()) for k, seed in enumerate(seeds)]
+    rollout(task, recorder, jobs, slots=1, workers=0, on_result=finished, recorder=recorder,
+            info_keys=("sim_state", "init_state_index"))
+    return episodes
 
 
 def drop_noops(task: Task, episode: Episode) -> tuple[Episode, int]:
@@ -106,31 +171,38 @@ def collect(cfg: CollectConfig) -> CollectReport:
     start = time.perf_counter()
     kept = removed = 0
     lengths: list[int] = []
-    env = task.make_env()
-    expert = task.make_expert(noise=cfg.noise, seed=cfg.seed)
-    try:
-        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
-        provenance = record()  # noisy rollouts are machine-bound
-        with EpisodeWriter(cfg.out, task=task.name, settings=settings, attrs=provenance,
-                           overwrite=cfg.overwrite) as writer:
-            bar = progress_bar(range(cfg.episodes), desc=f"collect {task.name}", unit="ep", disable=not cfg.progress)
-            for k in bar:
-                episode, success = rollout_expert(task, env, expert, cfg.seed + k)
-                if not success:
-                    continue
-                n = 0
-                if cfg.drop_noops:
-                    episode, n = drop_noops(task, episode)
-                writer.add(episode)
-                kept += 1
-                removed += n
-                lengths.append(len(episode))
-                bar.set_postfix(kept=kept)
-            if kept == 0:
-                raise StateError(f"the expert of {task.name} succeeded in none of {cfg.episodes} episodes"
-                                 + (f" with --noise {cfg.noise}; try less noise or more --episodes" if cfg.noise else ""))
-    finally:
-        env.close()
+    errors: list[str] = []
+    Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+    provenance = record()  # noisy rollouts are machine-bound
+    with EpisodeWriter(cfg.out, task=task.name, settings=settings, attrs=provenance,
+                       overwrite=cfg.overwrite) as writer:
+        bar = progress_bar(total=cfg.episodes, desc=f"collect {task.name}", unit="ep", disable=not cfg.progress)
+
+        def keep(episode: Episode | None, result: EpisodeResult) -> None:
+            nonlocal kept, removed
+            bar.update()
+            if result.error is not None:
+                errors.append(f"seed {result.seed}: {result.error}")
+            if episode is None or not result.success:
+                return
+            n = 0
+            if cfg.drop_noops:
+                episode, n = drop_noops(task, episode)
+            writer.add(episode)
+            kept += 1
+            removed += n
+            lengths.append(len(episode))
+            bar.set_postfix(kept=kept)
+
+        with bar:
+            expert_episodes(task, task.make_expert(noise=cfg.noise, seed=cfg.seed),
+                            range(cfg.seed, cfg.seed + cfg.episodes), keep)
+        if errors:
+            warnings.warn(f"{task.name}: {len(errors)} of {cfg.episodes} expert episodes faulted and were dropped "
+                          f"(first, {errors[0]})", stacklevel=2)
+        if kept == 0:
+            raise StateError(f"the expert of {task.name} succeeded in none of {cfg.episodes} episodes"
+                             + (f" with --noise {cfg.noise}; try less noise or more --episodes" if cfg.noise else ""))
     return CollectReport(
         path=Path(cfg.out),
         attempted=cfg.episodes,
@@ -141,4 +213,4 @@ def collect(cfg: CollectConfig) -> CollectReport:
     )
 
 
-__all__ = ["CollectConfig", "CollectReport", "collect", "rollout_expert", "drop_noops"]
+__all__ = ["CollectConfig", "CollectReport", "collect", "expert_episodes", "drop_noops"]
