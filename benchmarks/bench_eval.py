@@ -33,11 +33,11 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
-from icadapt.evaluate import rollout  # noqa: E402
 from icadapt.fileio import atomic_path  # noqa: E402
 from icadapt.lanes import rollout_lanes  # noqa: E402
 from icadapt.policies import PolicySpec  # noqa: E402
 from icadapt.records import episode_jobs  # noqa: E402
+from icadapt.rollout import rollout  # noqa: E402
 from icadapt.sweep import grid_cells  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
