@@ -1,10 +1,10 @@
 """The env side of a rollout: the envs of some slots, in spawned worker processes or in-process.
 
 Each slot's env is built lazily from the picklable `Task`, wrapped in `DynamicsWrapper`, and rebuilt
-after a fault; a slot replies to a reset or a step with what happened (`Reply`), the ``info`` entries
-it was asked for included (a replayable simulator's ``sim_state``, which collect records). `Pool` puts slot s in
-worker ``s % workers`` (``workers=0``: in this process) and replaces a worker that dies, whose slots
-then reply ``worker_died``. Workers exit with the process that started them (Linux's parent-death
+after a fault; a slot replies to a reset or a step with what happened (`Reply`), the ``info``
+entries it was asked for included (a replayable simulator's ``sim_state``, which collect records).
+`Pool` puts slot s in worker ``s % workers`` (``workers=0``: in this process) and replaces a worker
+that dies, whose slots then reply ``worker_died``. Workers exit with the process that started them (Linux's parent-death
 signal), and each uses one thread.
 """
 

@@ -14,8 +14,8 @@
 
 `from_pretrained` reads such a directory, or a hub id (``owner/name[@revision]``, fetched with
 huggingface_hub's ``snapshot_download``), into the policy `icadapt.checkpoint.load_policy` returns.
-`open_source` (and its shortcuts `load_source` and `source_config`) is what ``--policy`` goes through: a training run directory, a
-pretrained directory or a hub id. docs/pretrained.md has the layout and where it departs from lerobot's.
+`open_source` (and its shortcuts `load_source` and `source_config`) is what ``--policy`` goes through:
+a training run directory, a pretrained directory or a hub id. docs/pretrained.md has the layout and where it departs from lerobot's.
 """
 
 from __future__ import annotations
@@ -244,7 +244,11 @@ def from_pretrained(source: str | Path, device: str | torch.device = "cpu", **in
     """The pretrained policy at ``source`` (a directory, or a hub id ``owner/name[@revision]``) in eval mode, as
     `icadapt.checkpoint.load_policy` returns a run's; ``inference`` overrides its inference settings."""
     path = resolve(source)
-    return _load_pretrained(path, RunConfig.from_dict(read_config(path), path / CONFIG_FILE), device, inference)
+    return _load_pretrained(path, _pretrained_config(path), device, inference)
+
+
+def _pretrained_config(path: Path) -> RunConfig:
+    return RunConfig.from_dict(read_config(path), path / CONFIG_FILE)
 
 
 def _load_pretrained(path: Path, config: RunConfig, device: str | torch.device,
@@ -310,7 +314,7 @@ def open_source(source: str | Path) -> PolicySource:
 
     path = resolve(source)
     if is_pretrained(path):
-        return PolicySource(path, RunConfig.from_dict(read_config(path), path / CONFIG_FILE), True)
+        return PolicySource(path, _pretrained_config(path), True)
     return PolicySource(path, read_run(run_of(path)[0]), False)
 
 
