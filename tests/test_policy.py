@@ -267,6 +267,27 @@ def test_image_policy_trains_and_selects_actions():
     assert a.shape == (3, 2) and np.isfinite(a).all()
 
 
+def test_the_observation_token_shows_only_the_state_dims_asked_for():
+    from icadapt.policy.encoders import ObsEncoder
+
+    torch.manual_seed(0)
+    config = TINY.replace(obs_encoder="conv", pixels_with_state=True, state_dims=(0, 1))
+    encoder = ObsEncoder(config, state_dim=4, image_shape=(20, 20, 3)).eval()
+    pixels = torch.randint(0, 256, (2, 1, 20, 20, 3), dtype=torch.uint8)
+    state = torch.randn(2, 1, 4)
+    moved_object = state.clone()
+    moved_object[..., 2:] += 5.0  # an entry the token must not show (an object's pose, beside an image)
+    moved_robot = state.clone()
+    moved_robot[..., 0] += 5.0
+    token = encoder({"pixels": pixels, "state": state})
+    assert torch.equal(token, encoder({"pixels": pixels, "state": moved_object}))
+    assert not torch.allclose(token, encoder({"pixels": pixels, "state": moved_robot}))
+    with pytest.raises(ValueError, match=r"state_dims \(0, 1\) index past the state's 1 entries"):
+        ObsEncoder(config, state_dim=1, image_shape=(20, 20, 3))
+    with pytest.raises(ValueError, match="PolicyConfig.state_dims must be distinct state indices"):
+        PolicyConfig(state_dims=(1, 1))
+
+
 @pytest.mark.slow
 def test_history_lets_the_policy_read_theta_that_a_reactive_policy_cannot(tmp_path):
     """The paper's claim in miniature: the right x action is a + eps, and eps shows only in history."""

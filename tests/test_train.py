@@ -351,6 +351,27 @@ def test_defaults_are_icadapts_design_and_the_papers_recipe_is_exact():
         TrainConfig(data="x", n_act=0)
 
 
+def test_an_image_policy_sees_the_robots_own_state_beside_the_pixels_unless_told_all():
+    proprio = (0, 1, 2, 3)
+    beside = TrainConfig(data="x", model={"pixels_with_state": True})
+    assert resolve_policy_config(beside, has_pixels=True, proprio_dims=proprio).state_dims == proprio
+    everything = dataclasses.replace(beside, obs_state="all")
+    assert resolve_policy_config(everything, has_pixels=True, proprio_dims=proprio).state_dims == ()
+    # State policies see all of it; the robot's own entries alone only when asked.
+    assert resolve_policy_config(TrainConfig(data="x"), has_pixels=False, proprio_dims=proprio).state_dims == ()
+    asked = TrainConfig(data="x", obs_state="proprio")
+    assert resolve_policy_config(asked, has_pixels=False, proprio_dims=proprio).state_dims == proprio
+    # Pixels alone: no state to choose entries of.
+    alone = TrainConfig(data="x", history=1, history_encoding="actions", compensation="learned")
+    assert resolve_policy_config(alone, has_pixels=True).state_dims == ()
+    with pytest.raises(ValueError, match="obs_state='proprio' needs the robot's own state entries.*--obs-state all"):
+        resolve_policy_config(dataclasses.replace(alone, model={"pixels_with_state": True}), has_pixels=True)
+    with pytest.raises(ValueError, match="transition_state='proprio' needs.*--transition-state all"):
+        resolve_policy_config(TrainConfig(data="x"), has_pixels=False)
+    with pytest.raises(ValueError, match="TrainConfig.obs_state must be 'auto', 'all' or 'proprio'"):
+        TrainConfig(data="x", obs_state="robot")
+
+
 def test_each_policy_field_has_one_owner_model_sets_the_shape_and_n_act_applies_to_any_history():
     from icadapt.config import MODEL_HELP, MODEL_RESERVED
 

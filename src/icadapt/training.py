@@ -75,8 +75,8 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
                           proprio_dims: tuple[int, ...] = ()) -> PolicyConfig:
     """The preset (or ``base``) with ``cfg.model`` over it, then the run's history, ablations, action scale,
     observation encoder and chunking; ``proprio_dims`` are the data's task's (`Task.proprio_dims`), for
-    ``transition_state="proprio"``. Without transitions to read (`reads_transitions`) the history is the
-    paper's: action tokens."""
+    ``transition_state="proprio"`` and ``obs_state``'s proprio. Without transitions to read
+    (`reads_transitions`) the history is the paper's: action tokens."""
     try:
         preset = (PRESETS[cfg.preset] if base is None else base).replace(**cfg.model)
     except InputError as err:
@@ -90,13 +90,26 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
     if reads_transitions(cfg):
         history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation, estimator=cfg.estimator,
                        transition_steps=cfg.transition_steps,
-                       transition_dims=tuple(proprio_dims) if cfg.transition_state == "proprio" else ())
+                       transition_dims=() if cfg.transition_state == "all"
+                       else _proprio(proprio_dims, "transition_state"))
         chunking = dict(n_act=TRANSITIONS_N_ACT, n_act_warmup=TRANSITIONS_N_ACT)
     chunking = {k: v if getattr(cfg, k) is None else getattr(cfg, k) for k, v in chunking.items()}
-    return preset.replace(history=cfg.history, obs_encoder=encoder, drop_past_actions=cfg.drop_past_actions,
-                          drop_past_obs=cfg.drop_past_obs, action_scale=cfg.action_scale,
+    shows_state = encoder == "state" or preset.pixels_with_state
+    obs_state = cfg.obs_state if cfg.obs_state != "auto" else "all" if encoder == "state" else "proprio"
+    state_dims = _proprio(proprio_dims, "obs_state") if shows_state and obs_state == "proprio" else ()
+    return preset.replace(history=cfg.history, obs_encoder=encoder, state_dims=state_dims,
+                          drop_past_actions=cfg.drop_past_actions, drop_past_obs=cfg.drop_past_obs,
+                          action_scale=cfg.action_scale,
                           theta_loss_weight=cfg.theta_loss_weight, history_dropout=cfg.history_dropout,
                           **history, **chunking)
+
+
+def _proprio(dims: tuple[int, ...], flag: str) -> tuple[int, ...]:
+    if not dims:
+        raise InputError(f"TrainConfig.{flag}='proprio' needs the robot's own state entries (Task.proprio_dims), "
+                         "and the data's task is not one icadapt can build, so none are known; "
+                         f"pass --{flag.replace('_', '-')} all")
+    return tuple(dims)
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:
@@ -239,11 +252,7 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
     episodes = read_episodes(cfg.data)
     has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
     task = _data_task(cfg.data, episodes.task)
-    if task is None and reads_transitions(cfg) and cfg.transition_state == "proprio":
-        raise InputError(f"{cfg.data}: its task {episodes.task!r} is not one icadapt can build, so it has no "
-                         "proprioceptive state to read transitions from; pass --transition-state all")
-    proprio = task.proprio_dims if task is not None and reads_transitions(cfg) and cfg.transition_state == "proprio" else ()
-    policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, proprio)
+    policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, task.proprio_dims if task is not None else ())
     provenance = check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
     obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
     dataset = WindowDataset(episodes, parse_dynamics(cfg.train_dynamics), policy_cfg.history, policy_cfg.horizon,

@@ -31,7 +31,7 @@ MODEL_HELP = {
     "heads": "attention heads per layer",
     "dropout": "dropout in the transformer",
     "cond_layers": "self-attention layers over the context before the chunk reads it (0: Diffusion Policy's MLP)",
-    "pixels_with_state": "image policies also see the state vector",
+    "pixels_with_state": "image policies also see the state vector (which entries: obs_state)",
     "crop_ratio": "random-crop side as a fraction of the image (1 = no crop)",
     "causal": "causal attention within the chunk, as Diffusion Policy's transformer",
     "num_train_timesteps": "diffusion steps in training (DDPM's chain length)",
@@ -39,7 +39,7 @@ MODEL_HELP = {
     "sampler": "ddim or ddpm",
     "ddim_eta": "DDIM's noise (1 adds DDPM's posterior noise, 0 is deterministic)",
 }
-_OWNERS = {"transition_dims": "is set by transition_state",
+_OWNERS = {"transition_dims": "is set by transition_state", "state_dims": "is set by obs_state",
            "command_units": "is an evaluation setting (icadapt eval --command-units)",
            "estimator_memory": "is an evaluation setting (icadapt eval --estimator-memory)"}
 # Why each other PolicyConfig field is not set through TrainConfig.model.
@@ -86,6 +86,8 @@ class TrainConfig:
                            "least-squares (a learned read-out of each executed action, fitted to the commands in closed form)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
+    obs_state: str = _help("auto", "state entries the observation token shows: proprio (the robot's own) or all; "
+                           "auto is proprio beside an image (--model.pixels-with-state), which shows the rest, else all")
     n_act: int | None = _help(None, f"actions executed per chunk before replanning (unset: {TRANSITIONS_N_ACT} where "
                               "transitions are read, so that the compensation follows the freshest estimate; "
                               "else the preset's, Diffusion Policy's 8)")
@@ -143,6 +145,7 @@ class TrainConfig:
         need(self.keep_every >= 0, "keep_every", ">= 0 (0 keeps only the newest two checkpoints)")
         need(self.log_every >= 1, "log_every", ">= 1")
         need(self.transition_state in ("all", "proprio"), "transition_state", "'all' or 'proprio'")
+        need(self.obs_state in ("auto", "all", "proprio"), "obs_state", "'auto', 'all' or 'proprio'")
         need(self.estimator_lr_scale > 0, "estimator_lr_scale", "> 0")
         need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
         need(self.n_act is None or self.n_act >= 1, "n_act", ">= 1")

@@ -57,6 +57,9 @@ class PolicyConfig:
     robot's own (``Task.proprio_dims``) are where a command's effect lies, while an object's change
     (a slip, a drop, a push) is evidence of contact, not of the dynamics, and in closed loop takes
     values no demonstration showed.
+    ``state_dims`` are the state entries the observation token shows (empty: all of them); beside an
+    image, the robot's own, since the pixels show the rest and a privileged object pose would let the
+    denoiser ignore them.
     ``estimator`` (estimator encoding only) is how it reads them: ``deepsets`` pools learned
     per-transition features and maps the pool to the estimate with an MLP; ``least-squares`` reads
     each transition's executed action from its state changes alone (never its command, which the
@@ -103,6 +106,7 @@ class PolicyConfig:
     compensation: str = "learned"
     transition_steps: int = 1
     transition_dims: tuple[int, ...] = ()
+    state_dims: tuple[int, ...] = ()
     estimator: str = "deepsets"
     command_units: str = "env"
     estimator_memory: str = "window"
@@ -146,6 +150,9 @@ class PolicyConfig:
         need(all(isinstance(d, int) and d >= 0 for d in self.transition_dims)
              and len(set(self.transition_dims)) == len(self.transition_dims), "transition_dims",
              "distinct state indices >= 0")
+        object.__setattr__(self, "state_dims", tuple(self.state_dims))
+        need(all(isinstance(d, int) and d >= 0 for d in self.state_dims)
+             and len(set(self.state_dims)) == len(self.state_dims), "state_dims", "distinct state indices >= 0")
         need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
         if self.estimator != "deepsets":
             need(self.history_encoding == "estimator", "estimator", "'deepsets' unless history_encoding is 'estimator'")

@@ -102,12 +102,13 @@ class ImageEncoder(nn.Module):
 class ObsEncoder(nn.Module):
     """The observation token of each step: ``{"state": (B,T,D), "pixels": (B,T,H,W,3)} -> (B, T, width)``.
 
-    ``state`` is expected already normalized.
+    ``state`` is expected already normalized; the token shows its ``config.state_dims`` entries (all if none).
     """
 
     def __init__(self, config: PolicyConfig, state_dim: int | None, image_shape: tuple[int, int, int] | None) -> None:
         super().__init__()
         self.uses_state = config.uses_state
+        self.state_dims = list(config.state_dims)
         self.image = None
         features = 0
         if config.uses_pixels:
@@ -118,7 +119,9 @@ class ObsEncoder(nn.Module):
         if self.uses_state:
             if not state_dim:
                 raise InputError(f"obs_encoder={config.obs_encoder!r} needs state observations ('state')")
-            features += state_dim
+            if any(d >= state_dim for d in self.state_dims):
+                raise InputError(f"state_dims {config.state_dims} index past the state's {state_dim} entries")
+            features += len(self.state_dims) or state_dim
         self.mlp = nn.Sequential(nn.Linear(features, config.width), nn.GELU(), nn.Linear(config.width, config.width))
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -126,5 +129,5 @@ class ObsEncoder(nn.Module):
         if self.image is not None:
             parts.append(self.image(obs["pixels"]))
         if self.uses_state:
-            parts.append(obs["state"])
+            parts.append(obs["state"][..., self.state_dims] if self.state_dims else obs["state"])
         return self.mlp(torch.cat(parts, dim=-1))
