@@ -162,6 +162,27 @@ def test_a_recipe_edit_that_changes_no_config_or_adds_a_policy_resumes_a_copied_
     assert "eval additive/A2: 3 cells run" in log and log.count("3 cells run") == 1
 
 
+def test_a_reproduction_is_checked_against_the_configs_it_recorded_wherever_it_was_written(runs, tmp_path, capsys):
+    out = tmp_path / "recorded"
+    shutil.copytree(runs["fig3"][0], out)
+    manifest_path = out / "reproduce.json"
+    manifest = json.loads(manifest_path.read_text())
+    assert manifest["resolved"]["collect"]["out"] == "DIR/demos.hdf5"
+    # As older manifests recorded it: under the absolute directory it was written in, elsewhere.
+    legacy = json.loads(json.dumps(manifest["resolved"]).replace('"DIR/', '"/elsewhere/fig3/'))
+    manifest_path.write_text(json.dumps({**manifest, "resolved": legacy}))
+    capsys.readouterr()
+    run_reproduce(smoke("fig3", out))
+    assert capsys.readouterr().out.count(": reused (10 steps)") == 5
+    # A default that changed since the run, and that the recipe does not pin, is named; the recipe's text
+    # is the same, so only the recorded configs can tell.
+    manifest = json.loads(manifest_path.read_text())
+    manifest["resolved"]["train"]["A"]["lr"] = 3e-4
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"resolves to other configs than that run's \(train.A.lr: 0.0003 there, 0.001 now\)"):
+        run_reproduce(smoke("fig3", out))
+
+
 def test_only_runs_the_chosen_entries_and_the_trainings_they_evaluate(runs, tmp_path, capsys):
     out = tmp_path / "only"
     capsys.readouterr()

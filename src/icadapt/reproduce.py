@@ -39,10 +39,13 @@ from icadapt.executors import LocalExecutor
 from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
 from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, Plan, Recipe
-from icadapt.recipe_parse import load_recipe, parse_recipe
+from icadapt.recipe_parse import load_recipe
 from icadapt.report import ReportConfig, write_report
+from icadapt.resume import INFERENCE_TRAIN_FIELDS, RESUMABLE_CHANGES
 from icadapt.sweep import run_sweep
 from icadapt.training import train_or_reuse
+
+PLACEHOLDER = "DIR"  # where a manifest's resolved plan writes: the reproduction's directory, wherever it is now
 
 
 def _identity(recipe: Recipe, cfg: ReproduceConfig) -> dict[str, Any]:
@@ -54,7 +57,25 @@ def _identity(recipe: Recipe, cfg: ReproduceConfig) -> dict[str, Any]:
 
 def _resolved(recipe: Recipe, task: str, profile: str) -> dict[str, Any]:
     # Paths under a placeholder, so that a copy of the directory resolves as the original did.
-    return json.loads(json.dumps(recipe.plan(task, profile, "DIR").describe()))
+    return json.loads(json.dumps(recipe.plan(task, profile, PLACEHOLDER).describe()))
+
+
+def _recorded(resolved: dict[str, Any]) -> dict[str, Any]:
+    """A manifest's resolved plan with its paths under the placeholder; manifests written before it was
+    recorded that way name the directory they were written in, the parent of the demonstrations."""
+    root = str(Path(resolved["collect"]["out"]).parent)
+    if root == PLACEHOLDER:
+        return resolved
+    text = json.dumps(resolved).replace(json.dumps(root + "/")[:-1], json.dumps(PLACEHOLDER + "/")[:-1])
+    return json.loads(text.replace(json.dumps(root), json.dumps(PLACEHOLDER)))
+
+
+def _compared(resolved: dict[str, Any]) -> dict[str, Any]:
+    """A resolved plan without the training settings the train stage lets differ (`icadapt.resume`): how
+    long and how verbosely a run goes on, and how the trained policy acts."""
+    free = RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS
+    return {**resolved, "train": {name: {k: v for k, v in train.items() if k not in free}
+                                  for name, train in resolved["train"].items()}}
 
 
 def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:
@@ -66,8 +87,11 @@ def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:
 
 
 def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
+    """The first entry that differs, as text; a key only ``now`` has is a setting added to icadapt since
+    ``there`` was recorded, whose default is what that run ran (the train stage still compares each run's
+    whole config before it reuses it)."""
     if isinstance(there, dict) and isinstance(now, dict):
-        for k in sorted(set(there) | set(now), key=str):
+        for k in sorted(there, key=str):
             found = _first_difference(there.get(k), now.get(k), f"{key}.{k}" if key else str(k))
             if found:
                 return found
@@ -85,9 +109,10 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
 def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds.
 
-    The recipe recorded there must resolve, for its task and profile, to configs the recipe still
-    resolves to now; its text may differ (a comment, a claim, a policy spelled with ``like``, a policy or
-    a sweep added), so such an edit resumes the run instead of refusing it.
+    The configs recorded there (its resolved plan) must be those the recipe resolves to now, for its task
+    and profile; the recipe's text may differ (a comment, a claim, a policy spelled with ``like``, a policy
+    or a sweep added, a default of icadapt's pinned where it changed), so such an edit resumes the run
+    instead of refusing it.
     """
     path = out / MANIFEST_FILE
     entries = [p for p in out.iterdir() if p.name != LOCK_FILE] if out.exists() else []
@@ -104,7 +129,7 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
                 entry.unlink()
         return None
     have = read_json(path, "a reproduction's manifest (pass --fresh to start over)")
-    for key, kind in (("recipe", dict), ("stages", dict), ("invocations", list)):
+    for key, kind in (("recipe", dict), ("resolved", dict), ("stages", dict), ("invocations", list)):
         if not isinstance(have.get(key), kind):
             raise InputError(f"{path}: key {key!r} must be a JSON {kind.__name__}, got {have.get(key)!r}; "
                              "pass --fresh to start over")
@@ -113,14 +138,14 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
               for k in ("profile", "task") if have.get(k) != identity[k]]
     if recorded.get("name") != want["name"]:
         differ.insert(0, f"recipe {recorded.get('name')!r} there, {want['name']!r} now")
-    elif not differ and recorded.get("contents") != want["contents"]:
+    elif not differ:
         try:
-            there = _resolved(parse_recipe(recorded["contents"], name=want["name"], source=str(path)),
-                              identity["task"], identity["profile"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise InputError(f"{path}: the recipe it records no longer resolves ({err}); "
+            there = _compared(_recorded(have["resolved"]))
+            now = _compared(_resolved(recipe, identity["task"], identity["profile"]))
+            change = _first_difference(there, _within(now, there))
+        except (KeyError, TypeError) as err:
+            raise InputError(f"{path}: its resolved plan is not one icadapt wrote ({err!r} missing or mistyped); "
                              "pass --fresh to start over, or choose another --out") from None
-        change = _first_difference(there, _within(_resolved(recipe, identity["task"], identity["profile"]), there))
         if change:
             differ.append(f"recipe {want['name']!r} resolves to other configs than that run's ({change})")
     if differ:
@@ -138,14 +163,14 @@ class _Manifest:
         self.save()
 
     @classmethod
-    def open(cls, out: Path, identity: dict[str, Any], have: dict[str, Any] | None, plan: Plan,
+    def open(cls, out: Path, identity: dict[str, Any], have: dict[str, Any] | None, recipe: Recipe, plan: Plan,
              cfg: ReproduceConfig) -> _Manifest:
         now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         # A resumed run records the recipe as it reads now, whose claims the report judges.
         data = {**have, **identity} if have else {**identity, "created": now, "stages": {}, "invocations": []}
         commit = git_commit()
         data.update(command=cfg.command, out=str(out), git_commit=commit, icadapt=__version__, seeds=plan.seeds(),
-                    resolved=plan.describe())
+                    resolved=_resolved(recipe, cfg.task, cfg.profile))
         data["invocations"].append({"started": now, "command": cfg.command, "git_commit": commit,
                                     "environment": environment()})
         out.mkdir(parents=True, exist_ok=True)
@@ -187,7 +212,7 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan, run
     records the whole plan either way, so that a later full run extends it."""
     identity = _identity(recipe, cfg)
     have = _prepare(out, recipe, identity, cfg.fresh)
-    manifest = _Manifest.open(out, identity, have, plan, cfg)
+    manifest = _Manifest.open(out, identity, have, recipe, plan, cfg)
     trains, evals = plan.trains, plan.evals
     if runs is not None:
         trains = tuple(j for j in plan.trains if j.name in runs)

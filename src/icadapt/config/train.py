@@ -95,11 +95,12 @@ class TrainConfig:
                                      f"unset: {TRANSITIONS_N_ACT} where transitions are read, else the preset's 0)")
     compensation: str = _help("inverse", "inverse (the denoiser models nominal actions, commands invert the estimate; "
                               "estimator only) or learned (the denoiser outputs compensated commands, the paper)")
-    # 6000 at batch 64: past the learning curve's knee on the tasks measured, and the budget of every
-    # published icadapt-design result (docs/results/mt10/README.md#how-success-grows-with-training-push-and-reach).
-    steps: int = _help(6000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
+    # 3000 steps at batch 64 and lr 1e-3 scored as 6000 at 3e-4 (the budget of every earlier published
+    # icadapt-design result, pinned in the recipes) on push, pick-place, reach and drawer-open under an x bias
+    # and window-open under a y bias, in half the time (docs/results/half-budget/).
+    steps: int = _help(3000, "optimizer steps (may be raised on resume; the cosine schedule follows)")
     batch_size: int = _help(64, "windows per optimizer step and process")
-    lr: float = _help(3e-4, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
+    lr: float = _help(1e-3, "peak learning rate (Diffusion Policy uses 1e-4 for its 3000-epoch runs)")
     weight_decay: float = _help(1e-3, "AdamW weight decay, on Linear and attention weights only")
     warmup_steps: int = _help(200, "linear warm-up steps before the cosine decay")
     grad_clip: float = _help(1.0, "clip the gradient's global norm to this (0 = no clipping)")
