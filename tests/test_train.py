@@ -398,7 +398,8 @@ def test_each_policy_field_has_one_owner_model_sets_the_shape_and_n_act_applies_
 def test_a_run_written_before_a_field_existed_compares_at_its_default(data, tmp_path):
     from icadapt.resume import config_differences
 
-    cfg = config(data, tmp_path / "run", history=4, history_encoding="estimator", compensation="inverse")
+    cfg = config(data, tmp_path / "run", history=4, history_encoding="estimator", compensation="inverse",
+                 transition_state="all")
     policy_cfg = resolve_policy_config(cfg, has_pixels=False)
     saved = json.loads(json.dumps({"train": cfg.to_dict(), "policy": policy_cfg.to_dict()}))
     del saved["train"]["estimator_lr_scale"]
