@@ -150,7 +150,7 @@ def test_a_recipe_edit_that_changes_no_config_or_adds_a_policy_resumes_a_copied_
     assert manifest["recipe"]["contents"]["description"].startswith("Edited.") and len(manifest["invocations"]) >= 2
 
     recipe.write_text(text.replace(reactive, reactive.replace("history = 0", "history = 2")))
-    with pytest.raises(ValueError, match=r"resolves to other configs than that run's \(train.reactive.history: 0 there, 2 now\)"):
+    with pytest.raises(ValueError, match=r"resolves to other configs than that run's \(policies.reactive.history: 0 there, 2 now\)"):
         run_reproduce(smoke(str(recipe), out))
 
     # A policy added to the recipe extends the reproduction: only it is trained and swept.
@@ -181,6 +181,18 @@ def test_a_reproduction_is_checked_against_the_configs_it_recorded_wherever_it_w
     manifest_path.write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match=r"resolves to other configs than that run's \(train.A.lr: 0.0003 there, 0.001 now\)"):
         run_reproduce(smoke("fig3", out))
+    # A field added to icadapt since is compared at its default, and a model override as the policy it makes.
+    manifest["resolved"]["train"]["A"]["lr"] = 1e-3
+    del manifest["resolved"]["train"]["A"]["obs_state"], manifest["resolved"]["policies"]["A"]["state_dims"]
+    manifest_path.write_text(json.dumps(manifest))
+    capsys.readouterr()
+    run_reproduce(smoke("fig3", out))
+    assert capsys.readouterr().out.count(": reused (10 steps)") == 5
+    recipe = tmp_path / "fig3.toml"
+    recipe.write_text(find_recipe("fig3").read_text().replace('[[policies]]\nname = "A"\n',
+                                                              '[[policies]]\nname = "A"\nmodel = { sampler = "ddpm" }\n'))
+    with pytest.raises(ValueError, match=r"other configs than that run's \(policies.A.sampler: 'ddim' there, 'ddpm' now\)"):
+        run_reproduce(smoke(str(recipe), out))
 
 
 def test_only_runs_the_chosen_entries_and_the_trainings_they_evaluate(runs, tmp_path, capsys):

@@ -364,10 +364,22 @@ def test_an_image_policy_sees_the_robots_own_state_beside_the_pixels_unless_told
     # Pixels alone: no state to choose entries of.
     alone = TrainConfig(data="x", history=1, history_encoding="actions", compensation="learned")
     assert resolve_policy_config(alone, has_pixels=True).state_dims == ()
-    with pytest.raises(ValueError, match="obs_state='proprio' needs the robot's own state entries.*--obs-state all"):
+    # Without the data's task no entry is known to be the robot's: every flag that needs them is named at once.
+    with pytest.raises(ValueError, match=r"TrainConfig obs_state='auto' reads the robot's own state.*--obs-state all$"):
         resolve_policy_config(dataclasses.replace(alone, model={"pixels_with_state": True}), has_pixels=True)
-    with pytest.raises(ValueError, match="transition_state='proprio' needs.*--transition-state all"):
-        resolve_policy_config(TrainConfig(data="x"), has_pixels=False)
+    with pytest.raises(ValueError, match=r"transition_state='proprio', obs_state='auto' reads.*"
+                                         r"pass --transition-state all and --obs-state all"):
+        resolve_policy_config(beside, has_pixels=True)
+    # An image policy trained before obs_state existed saw all of the state: resuming it says which flag keeps that.
+    from icadapt.resume import config_differences
+
+    now = resolve_policy_config(beside, has_pixels=True, proprio_dims=proprio)
+    saved = json.loads(json.dumps({"train": beside.to_dict(), "policy": now.to_dict()}))
+    del saved["train"]["obs_state"], saved["policy"]["state_dims"]
+    assert config_differences(saved, beside, now) == [
+        "policy.state_dims (set by obs_state): saved [], now [0, 1, 2, 3]"]
+    assert config_differences(saved, everything, resolve_policy_config(everything, has_pixels=True,
+                                                                        proprio_dims=proprio)) == []
     with pytest.raises(ValueError, match="TrainConfig.obs_state must be 'auto', 'all' or 'proprio'"):
         TrainConfig(data="x", obs_state="robot")
 

@@ -9,6 +9,7 @@ field's type (`icadapt.cli`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import types
 import typing
 from collections.abc import Mapping
@@ -59,6 +60,12 @@ def typed(value: Any, annotation: Any, where: str, error: type[InputError] = Inp
         name = getattr(annotation, "__name__", str(annotation))
         raise error(f"{where}: expected {name}, got {type(value).__name__} {value!r}")
     return value
+
+
+def json_defaults(cls: type) -> dict[str, Any]:
+    """Each field's default as its JSON form (a tuple as a list), as a config file records it."""
+    return json.loads(json.dumps({f.name: f.default_factory() if f.default is dataclasses.MISSING else f.default
+                                  for f in dataclasses.fields(cls)}))
 
 
 def read_fields(cls: type, table: Any, where: str, error: type[InputError] = InputError,

@@ -132,6 +132,7 @@ class Plan:
         return {
             "collect": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(self.collect).items()},
             "train": {j.name: j.config.to_dict() for j in self.trains},
+            "policies": {j.name: j.policy.to_dict() for j in self.trains},
             "eval": dataclasses.asdict(self.eval),
             "task": {"name": self.task.name, "settings": self.task.settings()},
             "sweeps": [{"sweep": j.sweep, "policy": j.entry, "grid": j.spec.grid, "schedules": list(j.spec.schedules),

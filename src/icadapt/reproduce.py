@@ -31,12 +31,14 @@ from pathlib import Path
 from typing import Any
 
 from icadapt import __version__
-from icadapt.config import ReproduceConfig
+from icadapt.config import ReproduceConfig, TrainConfig
 from icadapt.data.collect import collect
 from icadapt.device import resolve_device
 from icadapt.errors import InputError
 from icadapt.executors import LocalExecutor
+from icadapt.fields import json_defaults
 from icadapt.fileio import LOCK_FILE, DirectoryLock, read_json, write_json_atomic
+from icadapt.policy.config import PolicyConfig
 from icadapt.provenance import environment, git_commit
 from icadapt.recipe import MANIFEST_FILE, Plan, Recipe
 from icadapt.recipe_parse import load_recipe
@@ -70,12 +72,22 @@ def _recorded(resolved: dict[str, Any]) -> dict[str, Any]:
     return json.loads(text.replace(json.dumps(root), json.dumps(PLACEHOLDER)))
 
 
-def _compared(resolved: dict[str, Any]) -> dict[str, Any]:
-    """A resolved plan without the training settings the train stage lets differ (`icadapt.resume`): how
-    long and how verbosely a run goes on, and how the trained policy acts."""
-    free = RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS
-    return {**resolved, "train": {name: {k: v for k, v in train.items() if k not in free}
-                                  for name, train in resolved["train"].items()}}
+def _compared(there: dict[str, Any], now: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Two resolved plans as they are compared. Each config has the fields added to icadapt since it was
+    recorded at their defaults (a new field's default does what the code did before it). A training's
+    config goes without the settings the train stage lets differ (`icadapt.resume`: how verbosely a run
+    goes on, how the trained policy acts; not the step count, which only grows on resume) and without
+    ``model``, which is compared as the policy it resolves to, where the manifest recorded that."""
+    free = set(RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS + ("model",)) - {"steps"}
+
+    def plan(resolved: dict[str, Any]) -> dict[str, Any]:
+        train = {name: {k: v for k, v in {**json_defaults(TrainConfig), **cfg}.items() if k not in free}
+                 for name, cfg in resolved["train"].items()}
+        policies = {name: {**json_defaults(PolicyConfig), **cfg} for name, cfg in resolved.get("policies", {}).items()}
+        return {**resolved, "train": train, "policies": policies}
+
+    there, now = plan(there), plan(now)
+    return there, {**now, "policies": {k: v for k, v in now["policies"].items() if k in there["policies"]}}
 
 
 def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:
@@ -87,11 +99,8 @@ def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:
 
 
 def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
-    """The first entry that differs, as text; a key only ``now`` has is a setting added to icadapt since
-    ``there`` was recorded, whose default is what that run ran (the train stage still compares each run's
-    whole config before it reuses it)."""
     if isinstance(there, dict) and isinstance(now, dict):
-        for k in sorted(there, key=str):
+        for k in sorted(set(there) | set(now), key=str):
             found = _first_difference(there.get(k), now.get(k), f"{key}.{k}" if key else str(k))
             if found:
                 return found
@@ -106,7 +115,7 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
     return None if there == now else f"{key}: {there!r} there, {now!r} now"
 
 
-def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
+def _prepare(out: Path, identity: dict[str, Any], resolved: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds.
 
     The configs recorded there (its resolved plan) must be those the recipe resolves to now, for its task
@@ -140,11 +149,10 @@ def _prepare(out: Path, recipe: Recipe, identity: dict[str, Any], fresh: bool) -
         differ.insert(0, f"recipe {recorded.get('name')!r} there, {want['name']!r} now")
     elif not differ:
         try:
-            there = _compared(_recorded(have["resolved"]))
-            now = _compared(_resolved(recipe, identity["task"], identity["profile"]))
+            there, now = _compared(_recorded(have["resolved"]), resolved)
             change = _first_difference(there, _within(now, there))
-        except (KeyError, TypeError) as err:
-            raise InputError(f"{path}: its resolved plan is not one icadapt wrote ({err!r} missing or mistyped); "
+        except (AttributeError, KeyError, TypeError) as err:
+            raise InputError(f"{path}: its resolved plan is not one icadapt wrote ({type(err).__name__}: {err}); "
                              "pass --fresh to start over, or choose another --out") from None
         if change:
             differ.append(f"recipe {want['name']!r} resolves to other configs than that run's ({change})")
@@ -163,14 +171,14 @@ class _Manifest:
         self.save()
 
     @classmethod
-    def open(cls, out: Path, identity: dict[str, Any], have: dict[str, Any] | None, recipe: Recipe, plan: Plan,
-             cfg: ReproduceConfig) -> _Manifest:
+    def open(cls, out: Path, identity: dict[str, Any], have: dict[str, Any] | None, resolved: dict[str, Any],
+             plan: Plan, cfg: ReproduceConfig) -> _Manifest:
         now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         # A resumed run records the recipe as it reads now, whose claims the report judges.
         data = {**have, **identity} if have else {**identity, "created": now, "stages": {}, "invocations": []}
         commit = git_commit()
         data.update(command=cfg.command, out=str(out), git_commit=commit, icadapt=__version__, seeds=plan.seeds(),
-                    resolved=_resolved(recipe, cfg.task, cfg.profile))
+                    resolved=resolved)
         data["invocations"].append({"started": now, "command": cfg.command, "git_commit": commit,
                                     "environment": environment()})
         out.mkdir(parents=True, exist_ok=True)
@@ -211,8 +219,9 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan, run
     """The stages, all of them or (``runs``, from ``--only``) those the chosen entries need; the manifest
     records the whole plan either way, so that a later full run extends it."""
     identity = _identity(recipe, cfg)
-    have = _prepare(out, recipe, identity, cfg.fresh)
-    manifest = _Manifest.open(out, identity, have, recipe, plan, cfg)
+    resolved = _resolved(recipe, cfg.task, cfg.profile)  # the plan's configs, its paths under the placeholder
+    have = _prepare(out, identity, resolved, cfg.fresh)
+    manifest = _Manifest.open(out, identity, have, resolved, plan, cfg)
     trains, evals = plan.trains, plan.evals
     if runs is not None:
         trains = tuple(j for j in plan.trains if j.name in runs)

@@ -10,7 +10,6 @@ settings writes.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -29,7 +28,9 @@ from icadapt.checkpoint import (
     verify_checkpoint,
 )
 from icadapt.config import TrainConfig
+from icadapt.config.train import FIELD_OWNERS
 from icadapt.errors import ExistsError, InputError, MissingError
+from icadapt.fields import json_defaults
 from icadapt.fileio import write_text_atomic
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
 from icadapt.provenance import environment, kernel_differences
@@ -62,13 +63,14 @@ def config_differences(saved: dict[str, Any], cfg: TrainConfig, policy_cfg: Poli
     # Paths are compared as the files they name: the saved ones are resolved against the run directory.
     saved = {**saved, "train": _absolute(saved["train"])}
     now["train"] = _absolute(now["train"])
-    defaults = json.loads(json.dumps({part: {f.name: f.default_factory() if f.default is dataclasses.MISSING
-                                             else f.default for f in dataclasses.fields(kind)}
-                                      for part, kind in (("train", TrainConfig), ("policy", PolicyConfig))}))
-    # ``model`` is compared as the policy it resolves to: a run written before it existed took the same
-    # shape from a base config.
-    pairs = [("train", RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS + ("model",)), ("policy", INFERENCE_FIELDS)]
-    return [f"{part}.{k}: saved {saved[part].get(k, defaults[part].get(k))!r}, now {now[part].get(k)!r}"
+    defaults = {"train": json_defaults(TrainConfig), "policy": json_defaults(PolicyConfig)}
+    # ``model`` and ``obs_state`` are compared as the policy they resolve to: a run written before ``model``
+    # existed took the same shape from a base config, and one written before ``obs_state`` showed an image
+    # policy all of the state (``state_dims`` empty, as ``--obs-state all`` resolves now).
+    pairs = [("train", RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS + ("model", "obs_state")), ("policy", INFERENCE_FIELDS)]
+    owner = {f"policy.{k}": f"policy.{k} ({why.removeprefix('is ')})" for k, why in FIELD_OWNERS.items()}
+    return [f"{owner.get(f'{part}.{k}', f'{part}.{k}')}: saved {saved[part].get(k, defaults[part].get(k))!r}, "
+            f"now {now[part].get(k)!r}"
             for part, free in pairs for k in sorted(set(saved[part]) | set(now[part]))
             if k not in free and saved[part].get(k, defaults[part].get(k)) != now[part].get(k)]
 

@@ -85,31 +85,31 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
     encoder = cfg.obs_encoder
     if encoder == "auto":
         encoder = preset.obs_encoder if has_pixels else "state"
+    # The robot's own state entries, where transitions read them and where the observation token shows them.
+    obs_state = cfg.obs_state
+    if obs_state == "auto":
+        obs_state = "all" if encoder == "state" else "proprio"  # beside an image, which shows the rest
+    wants = {"transition_state": reads_transitions(cfg) and cfg.transition_state == "proprio",
+             "obs_state": preset.replace(obs_encoder=encoder).uses_state and obs_state == "proprio"}
+    wanted = [f"{flag}={getattr(cfg, flag)!r}" for flag, want in wants.items() if want]
+    if wanted and not proprio_dims:
+        flags = " and ".join(f"--{flag.replace('_', '-')} all" for flag, want in wants.items() if want)
+        raise InputError(f"TrainConfig {', '.join(wanted)} reads the robot's own state entries (Task.proprio_dims), "
+                         f"and the data's task is not one icadapt can build, so none are known; pass {flags}")
+    proprio = tuple(proprio_dims)
     history = dict(history_encoding="actions", compensation="learned")
     chunking = dict(n_act=preset.n_act, n_act_warmup=preset.n_act_warmup)
     if reads_transitions(cfg):
         history = dict(history_encoding=cfg.history_encoding, compensation=cfg.compensation, estimator=cfg.estimator,
                        transition_steps=cfg.transition_steps,
-                       transition_dims=() if cfg.transition_state == "all"
-                       else _proprio(proprio_dims, "transition_state"))
+                       transition_dims=proprio if wants["transition_state"] else ())
         chunking = dict(n_act=TRANSITIONS_N_ACT, n_act_warmup=TRANSITIONS_N_ACT)
     chunking = {k: v if getattr(cfg, k) is None else getattr(cfg, k) for k, v in chunking.items()}
-    shows_state = encoder == "state" or preset.pixels_with_state
-    obs_state = cfg.obs_state if cfg.obs_state != "auto" else "all" if encoder == "state" else "proprio"
-    state_dims = _proprio(proprio_dims, "obs_state") if shows_state and obs_state == "proprio" else ()
-    return preset.replace(history=cfg.history, obs_encoder=encoder, state_dims=state_dims,
+    return preset.replace(history=cfg.history, obs_encoder=encoder, state_dims=proprio if wants["obs_state"] else (),
                           drop_past_actions=cfg.drop_past_actions, drop_past_obs=cfg.drop_past_obs,
                           action_scale=cfg.action_scale,
                           theta_loss_weight=cfg.theta_loss_weight, history_dropout=cfg.history_dropout,
                           **history, **chunking)
-
-
-def _proprio(dims: tuple[int, ...], flag: str) -> tuple[int, ...]:
-    if not dims:
-        raise InputError(f"TrainConfig.{flag}='proprio' needs the robot's own state entries (Task.proprio_dims), "
-                         "and the data's task is not one icadapt can build, so none are known; "
-                         f"pass --{flag.replace('_', '-')} all")
-    return tuple(dims)
 
 
 def fit_normalizer(dataset: WindowDataset, generator: np.random.Generator, num_windows: int) -> Normalizer:

@@ -39,11 +39,11 @@ MODEL_HELP = {
     "sampler": "ddim or ddpm",
     "ddim_eta": "DDIM's noise (1 adds DDPM's posterior noise, 0 is deterministic)",
 }
-_OWNERS = {"transition_dims": "is set by transition_state", "state_dims": "is set by obs_state",
-           "command_units": "is an evaluation setting (icadapt eval --command-units)",
-           "estimator_memory": "is an evaluation setting (icadapt eval --estimator-memory)"}
+FIELD_OWNERS = {"transition_dims": "is set by transition_state", "state_dims": "is set by obs_state",
+                "command_units": "is an evaluation setting (icadapt eval --command-units)",
+                "estimator_memory": "is an evaluation setting (icadapt eval --estimator-memory)"}
 # Why each other PolicyConfig field is not set through TrainConfig.model.
-MODEL_RESERVED = {f.name: _OWNERS.get(f.name, "is set by the TrainConfig field of the same name")
+MODEL_RESERVED = {f.name: FIELD_OWNERS.get(f.name, "is set by the TrainConfig field of the same name")
                   for f in dataclasses.fields(PolicyConfig) if f.name not in MODEL_HELP}
 
 
@@ -86,8 +86,9 @@ class TrainConfig:
                            "least-squares (a learned read-out of each executed action, fitted to the commands in closed form)")
     transition_steps: int = _help(2, "consecutive state changes each transition token sees (2 covers a one-step lag)")
     transition_state: str = _help("proprio", "state entries a transition token shows: proprio (the robot's own), or all")
-    obs_state: str = _help("auto", "state entries the observation token shows: proprio (the robot's own) or all; "
-                           "auto is proprio beside an image (--model.pixels-with-state), which shows the rest, else all")
+    obs_state: str = _help("auto", "state entries the observation token shows, where it shows the state: proprio (the "
+                           "robot's own) or all; auto is proprio beside an image (--model.pixels-with-state), which "
+                           "shows the rest, else all")
     n_act: int | None = _help(None, f"actions executed per chunk before replanning (unset: {TRANSITIONS_N_ACT} where "
                               "transitions are read, so that the compensation follows the freshest estimate; "
                               "else the preset's, Diffusion Policy's 8)")

@@ -120,7 +120,8 @@ class ObsEncoder(nn.Module):
             if not state_dim:
                 raise InputError(f"obs_encoder={config.obs_encoder!r} needs state observations ('state')")
             if any(d >= state_dim for d in self.state_dims):
-                raise InputError(f"state_dims {config.state_dims} index past the state's {state_dim} entries")
+                raise InputError(f"state_dims {config.state_dims} (set by --obs-state proprio) index past the "
+                                 f"state's {state_dim} entries; pass --obs-state all")
             features += len(self.state_dims) or state_dim
         self.mlp = nn.Sequential(nn.Linear(features, config.width), nn.GELU(), nn.Linear(config.width, config.width))
 
