@@ -282,10 +282,35 @@ def test_the_observation_token_shows_only_the_state_dims_asked_for():
     token = encoder({"pixels": pixels, "state": state})
     assert torch.equal(token, encoder({"pixels": pixels, "state": moved_object}))
     assert not torch.allclose(token, encoder({"pixels": pixels, "state": moved_robot}))
-    with pytest.raises(ValueError, match=r"state_dims \(0, 1\) index past the state's 1 entries"):
+    with pytest.raises(ValueError, match=r"state_dims \(0, 1\) \(set by --obs-state proprio\) index past the state's 1 entries"):
         ObsEncoder(config, state_dim=1, image_shape=(20, 20, 3))
     with pytest.raises(ValueError, match="PolicyConfig.state_dims must be distinct state indices"):
         PolicyConfig(state_dims=(1, 1))
+
+
+def test_only_the_newest_image_steps_are_encoded_from_their_pixels():
+    from icadapt.policy.encoders import ObsEncoder
+
+    torch.manual_seed(0)
+    config = TINY.replace(history=3, obs_encoder="conv", pixels_with_state=True, image_steps=1)
+    encoder = ObsEncoder(config, state_dim=4, image_shape=(20, 20, 3)).eval()
+    pixels = torch.randint(0, 256, (2, 4, 20, 20, 3), dtype=torch.uint8)
+    state = torch.randn(2, 4, 4)
+    token = encoder({"pixels": pixels, "state": state})
+    older = pixels.clone()
+    older[:, :3] = 255 - older[:, :3]
+    newest = pixels.clone()
+    newest[:, 3] = 255 - newest[:, 3]
+    assert torch.equal(token, encoder({"pixels": older, "state": state}))  # older frames are never read
+    changed = encoder({"pixels": newest, "state": state})
+    assert torch.equal(changed[:, :3], token[:, :3]) and not torch.allclose(changed[:, 3], token[:, 3])
+    moved = state.clone()
+    moved[:, 0] += 5.0
+    assert not torch.allclose(encoder({"pixels": pixels, "state": moved})[:, 0], token[:, 0])  # their state is
+    every = ObsEncoder(config.replace(image_steps=0), state_dim=4, image_shape=(20, 20, 3)).eval()
+    assert "no_image" not in dict(every.named_parameters())  # a config without image_steps keeps its weights' layout
+    with pytest.raises(ValueError, match="PolicyConfig.image_steps must be an int >= 0"):
+        PolicyConfig(image_steps=-1)
 
 
 @pytest.mark.slow

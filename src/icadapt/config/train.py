@@ -33,6 +33,7 @@ MODEL_HELP = {
     "cond_layers": "self-attention layers over the context before the chunk reads it (0: Diffusion Policy's MLP)",
     "pixels_with_state": "image policies also see the state vector (which entries: obs_state)",
     "crop_ratio": "random-crop side as a fraction of the image (1 = no crop)",
+    "image_steps": "the newest observation steps whose image the policy sees; older ones show the state alone (0 = all)",
     "causal": "causal attention within the chunk, as Diffusion Policy's transformer",
     "num_train_timesteps": "diffusion steps in training (DDPM's chain length)",
     "num_inference_steps": "DDIM steps per chunk",

@@ -57,6 +57,9 @@ class PolicyConfig:
     robot's own (``Task.proprio_dims``) are where a command's effect lies, while an object's change
     (a slip, a drop, a push) is evidence of contact, not of the dynamics, and in closed loop takes
     values no demonstration showed.
+    ``image_steps`` are how many of the newest observation steps show their image (0: all of them); the
+    older ones show the state alone, which is all the estimator reads of them, so that an image policy
+    with a long history encodes two frames per sample, as Diffusion Policy does, rather than K + 1.
     ``state_dims`` are the state entries the observation token shows (empty: all of them); beside an
     image, the robot's own, since the pixels show the rest and a privileged object pose would let the
     denoiser ignore them.
@@ -92,6 +95,7 @@ class PolicyConfig:
     obs_encoder: str = "state"
     pixels_with_state: bool = False
     crop_ratio: float = 0.9
+    image_steps: int = 0
     causal: bool = True
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
@@ -130,6 +134,7 @@ class PolicyConfig:
         need(0.0 <= self.dropout < 1.0, "dropout", "in [0, 1)")
         need(self.obs_encoder in OBS_ENCODERS, "obs_encoder", f"one of {OBS_ENCODERS}")
         need(0.0 < self.crop_ratio <= 1.0, "crop_ratio", "in (0, 1]")
+        need(isinstance(self.image_steps, int) and self.image_steps >= 0, "image_steps", "an int >= 0 (0: every step)")
         need(isinstance(self.num_train_timesteps, int) and self.num_train_timesteps >= 2, "num_train_timesteps",
              "an int >= 2")
         need(

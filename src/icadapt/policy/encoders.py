@@ -103,6 +103,8 @@ class ObsEncoder(nn.Module):
     """The observation token of each step: ``{"state": (B,T,D), "pixels": (B,T,H,W,3)} -> (B, T, width)``.
 
     ``state`` is expected already normalized; the token shows its ``config.state_dims`` entries (all if none).
+    Only the newest ``config.image_steps`` steps (all if 0) are encoded from their image; an older step shows
+    a learned stand-in for it beside its state.
     """
 
     def __init__(self, config: PolicyConfig, state_dim: int | None, image_shape: tuple[int, int, int] | None) -> None:
@@ -116,6 +118,9 @@ class ObsEncoder(nn.Module):
                 raise InputError(f"obs_encoder={config.obs_encoder!r} needs image observations ('pixels')")
             self.image = ImageEncoder(config.obs_encoder, image_shape, config.crop_ratio)
             features += self.image.out_dim
+            self.image_steps = config.image_steps
+            if self.image_steps:
+                self.no_image = nn.Parameter(torch.zeros(self.image.out_dim))
         if self.uses_state:
             if not state_dim:
                 raise InputError(f"obs_encoder={config.obs_encoder!r} needs state observations ('state')")
@@ -128,7 +133,13 @@ class ObsEncoder(nn.Module):
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         parts = []
         if self.image is not None:
-            parts.append(self.image(obs["pixels"]))
+            pixels = obs["pixels"]
+            older = pixels.shape[1] - self.image_steps if self.image_steps else 0
+            features = self.image(pixels[:, older:] if older > 0 else pixels)
+            if older > 0:
+                stand_in = self.no_image.to(features.dtype).expand(pixels.shape[0], older, -1)
+                features = torch.cat([stand_in, features], dim=1)
+            parts.append(features)
         if self.uses_state:
             parts.append(obs["state"][..., self.state_dims] if self.state_dims else obs["state"])
         return self.mlp(torch.cat(parts, dim=-1))
