@@ -94,13 +94,14 @@ ICADAPT_MODELS = {
 }
 # Pixels as `icadapt train` builds them on Meta-World's pixels mode (its 64-px upright frames): the cpu preset
 # with each image encoder, icadapt's default history, and the state beside the image, where the estimator
-# reads the robot's transitions (the recipes' `pixels_with_state`).
+# reads the robot's transitions (the recipes' `pixels_with_state`); each with the image of every one of the
+# K + 1 observation steps encoded, and of the newest 2 only (`image_steps`, "-i2").
 IMAGE_SIZE = 64
 PIXEL_MODELS = {
-    encoder: resolve_policy_config(dataclasses.replace(TRAIN, obs_encoder=encoder), has_pixels=True,
-                                   base=PRESETS[TRAIN.preset].replace(pixels_with_state=True),
-                                   proprio_dims=PROPRIO_DIMS)
-    for encoder in ("conv", "resnet18")
+    encoder + ("-i2" if image_steps else ""): resolve_policy_config(
+        dataclasses.replace(TRAIN, obs_encoder=encoder), has_pixels=True,
+        base=PRESETS[TRAIN.preset].replace(pixels_with_state=True, image_steps=image_steps), proprio_dims=PROPRIO_DIMS)
+    for encoder in ("conv", "resnet18") for image_steps in (0, 2)
 }
 # What icadapt's paper preset aims at, relative to the reference: (ratio, comparison, bound).
 TARGETS = (("train_throughput", ">=", 1.0), ("step_cost", "<=", 1.0), ("chunk_default_b1", "<=", 1 / 20))
@@ -268,8 +269,8 @@ def preset_row(preset: str, budget: Budget, device: torch.device) -> dict[str, o
 
 
 def pixel_rows(budget: Budget, device: torch.device) -> list[dict[str, object]]:
-    """Training samples/s (fp32) and DDIM chunk latency at batch 1 of each `PIXEL_MODELS` encoder, the
-    encoders taking turns, and each one's cost as a ratio to the small conv net's."""
+    """Training samples/s (fp32) and DDIM chunk latency at batch 1 of each `PIXEL_MODELS` model, the
+    models taking turns, and each one's cost as a ratio to the small conv net's on every frame."""
     train = timed_rounds({name: icadapt_train_step(*build(config, device), budget.train_batch, False, device)
                           for name, config in PIXEL_MODELS.items()}, budget.train_steps, budget, device)
     chunks = timed_rounds({name: icadapt_chunk(*build(config, device), config.sampler, 1, device)

@@ -36,7 +36,7 @@ def test_policy_benchmark_runs_and_sets_icadapt_against_the_reference(tmp_path):
     for row in result["rows"]:
         assert set(row) - {"preset"} == {"train_samples_per_s_fp32", "train_samples_per_s_bf16"} | chunks
         assert all(value > 0 for key, value in row.items() if key != "preset")
-    assert [row["encoder"] for row in result["pixels"]] == ["conv", "resnet18"]
+    assert [row["encoder"] for row in result["pixels"]] == ["conv", "conv-i2", "resnet18", "resnet18-i2"]
     for row in result["pixels"]:
         assert {"train_samples_per_s_fp32", "chunk_ms_ddim10_b1", "train_step_cost_vs_conv",
                 "chunk_cost_vs_conv"} <= set(row) and all(row[k] > 0 for k in row if k != "encoder")
