@@ -1,6 +1,7 @@
 """Recipes: every shipped recipe (icadapt/recipes/) resolves for both simulators at every profile; bad ones are named."""
 
 import dataclasses
+import json
 import re
 from pathlib import Path
 
@@ -14,10 +15,12 @@ from icadapt.policies import ExplicitOptions, NoOptions
 from icadapt.policy.config import PolicyConfig
 from icadapt.recipe import RecipeError
 from icadapt.recipe_parse import available_recipes, find_recipe, load_recipe
+from icadapt.reproduce import plan_difference, resolved_plan
 from icadapt.training import TrainConfig, train_or_reuse
 
 TASKS = ("metaworld/pick-place-v3", "libero/libero_90/60")
 RECIPES = ("fig3", "fig4", "fig5", "fig6", "mt10", "timevarying")
+PUBLISHED = sorted((Path(__file__).resolve().parents[1] / "docs" / "results").glob("**/reproduce.json"))
 
 
 def test_the_six_recipes_are_shipped():
@@ -57,6 +60,13 @@ def test_every_recipe_resolves_for_both_simulators_at_every_profile(name):
                 assert plan.collect.obs_mode == "pixels" and plan.eval.episodes == 50
                 assert {j.config.preset for j in runs.values()} == {"paper"}
                 assert all(j.policy.uses_pixels for j in runs.values())
+
+
+@pytest.mark.parametrize("manifest", PUBLISHED, ids=lambda p: p.parent.name)
+def test_every_published_reproduction_resolves_to_the_configs_it_ran(manifest):
+    """A changed default of icadapt's is pinned in the recipes, so that each published directory resumes."""
+    have = json.loads(manifest.read_text())
+    assert plan_difference(have, resolved_plan(load_recipe(have["recipe"]["name"]), have["task"], have["profile"])) is None
 
 
 def test_the_paper_recipe_is_the_default_history():

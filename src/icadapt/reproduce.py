@@ -57,8 +57,9 @@ def _identity(recipe: Recipe, cfg: ReproduceConfig) -> dict[str, Any]:
     return {"recipe": {"name": recipe.name, "contents": contents}, "profile": cfg.profile, "task": cfg.task}
 
 
-def _resolved(recipe: Recipe, task: str, profile: str) -> dict[str, Any]:
-    # Paths under a placeholder, so that a copy of the directory resolves as the original did.
+def resolved_plan(recipe: Recipe, task: str, profile: str) -> dict[str, Any]:
+    """The recipe's configs for ``task`` and ``profile`` as ``reproduce.json`` records them, JSON-able; paths
+    under a placeholder, so that a copy of the directory resolves as the original did."""
     return json.loads(json.dumps(recipe.plan(task, profile, PLACEHOLDER).describe()))
 
 
@@ -115,6 +116,13 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
     return None if there == now else f"{key}: {there!r} there, {now!r} now"
 
 
+def plan_difference(manifest: dict[str, Any], resolved: dict[str, Any]) -> str | None:
+    """The first config in which a reproduction's manifest (its recorded plan) differs from ``resolved``
+    (`resolved_plan` now), as text; None where a rerun would run what the reproduction ran."""
+    there, now = _compared(_recorded(manifest["resolved"]), resolved)
+    return _first_difference(there, _within(now, there))
+
+
 def _prepare(out: Path, identity: dict[str, Any], resolved: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """Check (or clear, with ``fresh``) the output directory; returns the manifest it already holds.
 
@@ -149,8 +157,7 @@ def _prepare(out: Path, identity: dict[str, Any], resolved: dict[str, Any], fres
         differ.insert(0, f"recipe {recorded.get('name')!r} there, {want['name']!r} now")
     elif not differ:
         try:
-            there, now = _compared(_recorded(have["resolved"]), resolved)
-            change = _first_difference(there, _within(now, there))
+            change = plan_difference(have, resolved)
         except (AttributeError, KeyError, TypeError) as err:
             raise InputError(f"{path}: its resolved plan is not one icadapt wrote ({type(err).__name__}: {err}); "
                              "pass --fresh to start over, or choose another --out") from None
@@ -219,7 +226,7 @@ def _run_stages(cfg: ReproduceConfig, recipe: Recipe, out: Path, plan: Plan, run
     """The stages, all of them or (``runs``, from ``--only``) those the chosen entries need; the manifest
     records the whole plan either way, so that a later full run extends it."""
     identity = _identity(recipe, cfg)
-    resolved = _resolved(recipe, cfg.task, cfg.profile)  # the plan's configs, its paths under the placeholder
+    resolved = resolved_plan(recipe, cfg.task, cfg.profile)  # the plan's configs, its paths under the placeholder
     have = _prepare(out, identity, resolved, cfg.fresh)
     manifest = _Manifest.open(out, identity, have, resolved, plan, cfg)
     trains, evals = plan.trains, plan.evals
