@@ -73,29 +73,27 @@ def _recorded(resolved: dict[str, Any]) -> dict[str, Any]:
     return json.loads(text.replace(json.dumps(root), json.dumps(PLACEHOLDER)))
 
 
-def _compared(there: dict[str, Any], now: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Two resolved plans as they are compared. Each config has the fields added to icadapt since it was
-    recorded at their defaults (a new field's default does what the code did before it). A training's
-    config goes without the settings the train stage lets differ (`icadapt.resume`: how verbosely a run
-    goes on, how the trained policy acts; not the step count, which only grows on resume) and without
-    ``model``, which is compared as the policy it resolves to, where the manifest recorded that."""
+def _compared(resolved: dict[str, Any]) -> dict[str, Any]:
+    """A resolved plan as it is compared. Each config has the fields added to icadapt since it was recorded
+    at their defaults (a new field's default does what the code did before it). A training's config goes
+    without the settings the train stage lets differ (`icadapt.resume`: how verbosely a run goes on, how the
+    trained policy acts; not the step count, which only grows on resume) and without ``model``, which is
+    compared as the policy it resolves to, where the manifest recorded that."""
     free = set(RESUMABLE_CHANGES + INFERENCE_TRAIN_FIELDS + ("model",)) - {"steps"}
-
-    def plan(resolved: dict[str, Any]) -> dict[str, Any]:
-        train = {name: {k: v for k, v in {**json_defaults(TrainConfig), **cfg}.items() if k not in free}
-                 for name, cfg in resolved["train"].items()}
-        policies = {name: {**json_defaults(PolicyConfig), **cfg} for name, cfg in resolved.get("policies", {}).items()}
-        return {**resolved, "train": train, "policies": policies}
-
-    there, now = plan(there), plan(now)
-    return there, {**now, "policies": {k: v for k, v in now["policies"].items() if k in there["policies"]}}
+    train_defaults, policy_defaults = json_defaults(TrainConfig), json_defaults(PolicyConfig)
+    train = {name: {k: v for k, v in {**train_defaults, **cfg}.items() if k not in free}
+             for name, cfg in resolved["train"].items()}
+    policies = {name: {**policy_defaults, **cfg} for name, cfg in resolved.get("policies", {}).items()}
+    return {**resolved, "train": train, "policies": policies}
 
 
 def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:
     """``now``'s resolved plan without the trainings and sweeps ``there`` lacks: a policy or a sweep added to
-    a recipe extends its reproduction (each stage still checks its own config before it reuses anything)."""
+    a recipe extends its reproduction (each stage still checks its own config before it reuses anything), and
+    a manifest written before the resolved policies were recorded is compared without them."""
     have = {(s["sweep"], s["policy"]) for s in there["sweeps"]}
     return {**now, "train": {k: v for k, v in now["train"].items() if k in there["train"]},
+            "policies": {k: v for k, v in now["policies"].items() if k in there["policies"]},
             "sweeps": [s for s in now["sweeps"] if (s["sweep"], s["policy"]) in have]}
 
 
@@ -119,8 +117,8 @@ def _first_difference(there: Any, now: Any, key: str = "") -> str | None:
 def plan_difference(manifest: dict[str, Any], resolved: dict[str, Any]) -> str | None:
     """The first config in which a reproduction's manifest (its recorded plan) differs from ``resolved``
     (`resolved_plan` now), as text; None where a rerun would run what the reproduction ran."""
-    there, now = _compared(_recorded(manifest["resolved"]), resolved)
-    return _first_difference(there, _within(now, there))
+    there = _compared(_recorded(manifest["resolved"]))
+    return _first_difference(there, _within(_compared(resolved), there))
 
 
 def _prepare(out: Path, identity: dict[str, Any], resolved: dict[str, Any], fresh: bool) -> dict[str, Any] | None:

@@ -91,10 +91,11 @@ def resolve_policy_config(cfg: TrainConfig, has_pixels: bool, base: PolicyConfig
         obs_state = "all" if encoder == "state" else "proprio"  # beside an image, which shows the rest
     wants = {"transition_state": reads_transitions(cfg) and cfg.transition_state == "proprio",
              "obs_state": preset.replace(obs_encoder=encoder).uses_state and obs_state == "proprio"}
-    wanted = [f"{flag}={getattr(cfg, flag)!r}" for flag, want in wants.items() if want]
-    if wanted and not proprio_dims:
-        flags = " and ".join(f"--{flag.replace('_', '-')} all" for flag, want in wants.items() if want)
-        raise InputError(f"TrainConfig {', '.join(wanted)} reads the robot's own state entries (Task.proprio_dims), "
+    asked = [flag for flag, want in wants.items() if want]
+    if asked and not proprio_dims:
+        settings = ", ".join(f"{flag}={getattr(cfg, flag)!r}" for flag in asked)
+        flags = " and ".join(f"--{flag.replace('_', '-')} all" for flag in asked)
+        raise InputError(f"TrainConfig {settings} reads the robot's own state entries (Task.proprio_dims), "
                          f"and the data's task is not one icadapt can build, so none are known; pass {flags}")
     proprio = tuple(proprio_dims)
     history = dict(history_encoding="actions", compensation="learned")

@@ -151,13 +151,11 @@ class PolicyConfig:
         need(0.0 <= self.history_dropout < 1.0, "history_dropout", "in [0, 1)")
         need(self.compensation in COMPENSATIONS, "compensation", f"one of {COMPENSATIONS}")
         need(isinstance(self.transition_steps, int) and self.transition_steps >= 1, "transition_steps", "an int >= 1")
-        object.__setattr__(self, "transition_dims", tuple(self.transition_dims))  # JSON gives a list
-        need(all(isinstance(d, int) and d >= 0 for d in self.transition_dims)
-             and len(set(self.transition_dims)) == len(self.transition_dims), "transition_dims",
-             "distinct state indices >= 0")
-        object.__setattr__(self, "state_dims", tuple(self.state_dims))
-        need(all(isinstance(d, int) and d >= 0 for d in self.state_dims)
-             and len(set(self.state_dims)) == len(self.state_dims), "state_dims", "distinct state indices >= 0")
+        for dims in ("transition_dims", "state_dims"):
+            object.__setattr__(self, dims, tuple(getattr(self, dims)))  # JSON gives a list
+            value = getattr(self, dims)
+            need(all(isinstance(d, int) and d >= 0 for d in value) and len(set(value)) == len(value), dims,
+                 "distinct state indices >= 0")
         need(self.estimator in ESTIMATORS, "estimator", f"one of {ESTIMATORS}")
         if self.estimator != "deepsets":
             need(self.history_encoding == "estimator", "estimator", "'deepsets' unless history_encoding is 'estimator'")
