@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 from icadapt.config import MAX_EPISODES, EvalConfig
 from icadapt.device import resolve_device
 from icadapt.dynamics import Dynamics, parse_dynamics, parse_grid
-from icadapt.envs import Task, make_task
+from icadapt.envs import Task, make_task, parse_task_options
 from icadapt.errors import InputError, StateError
 from icadapt.evaluate import record_videos
 from icadapt.executors import Executor, LocalExecutor, RayExecutor
@@ -294,7 +294,7 @@ def _adapter_options(cfg: EvalConfig) -> Any:
 
 
 def run_eval(cfg: EvalConfig) -> SweepResult:
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode)
+    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **parse_task_options(cfg.task, cfg.task_options))
     policy = PolicySpec(cfg.policy, adapter=cfg.adapter, options=_adapter_options(cfg), n_act=cfg.n_act,
                         n_act_warmup=cfg.n_act_warmup, num_inference_steps=cfg.num_inference_steps,
                         command_units=cfg.command_units, estimator_memory=cfg.estimator_memory)

@@ -21,6 +21,8 @@ class CollectConfig:
     episodes: int = field(default=50, metadata={"help": "expert episodes to roll out (failed ones are dropped)"})
     seed: int = field(default=0, metadata={"help": "episode k uses env seed seed+k"})
     obs_mode: str = field(default="state", metadata={"help": "state or pixels"})
+    task_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "the task's settings as KEY=VALUE, e.g. camera=workspace image_size=96 (Meta-World pixels)"})
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on executed expert actions (DART); labels stay clean"})
     drop_noops: bool = field(default=True, metadata={"help": "remove no-op steps (OpenVLA's rule)"})
     overwrite: bool = field(default=False, metadata={"help": "replace an existing output file"})

@@ -53,6 +53,8 @@ class EvalConfig:
     episodes: int = field(default=20, metadata={"help": "episodes per cell; episode k uses seed seed+k in every cell"})
     seed: int = field(default=0, metadata={"help": "base seed"})
     obs_mode: str = field(default="state", metadata={"help": "state or pixels"})
+    task_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "the task's settings as KEY=VALUE, e.g. camera=workspace image_size=96 (Meta-World pixels)"})
     workers: int = field(default=2, metadata={"help": "env worker processes (0 steps envs in this process)"})
     slots: int = field(default=4, metadata={"help": "envs run at once per lane; the policy's inference is batched "
                                                     "over them"})

@@ -25,7 +25,7 @@ from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps
 from icadapt.data.filtering import remove_noops
 from icadapt.dynamics import NoDynamics
 from icadapt.envpool import Reply
-from icadapt.envs import ScriptedExpert, Task, make_task
+from icadapt.envs import ScriptedExpert, Task, make_task, parse_task_options
 from icadapt.errors import StateError
 from icadapt.progress import progress_bar
 from icadapt.provenance import record
@@ -166,7 +166,7 @@ def drop_noops(task: Task, episode: Episode) -> tuple[Episode, int]:
 
 
 def collect(cfg: CollectConfig) -> CollectReport:
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode)
+    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **parse_task_options(cfg.task, cfg.task_options))
     settings = {**task.settings(), "expert_noise": cfg.noise, "seed": cfg.seed, "drop_noops": cfg.drop_noops}
     start = time.perf_counter()
     kept = removed = 0

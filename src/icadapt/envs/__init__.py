@@ -11,8 +11,9 @@ import os
 # Headless by default: MuJoCo reads MUJOCO_GL when it is first imported. Set it to osmesa to render without EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import typing
 from dataclasses import fields
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpert, Task
 from icadapt.envs.libero import LiberoTask
@@ -51,4 +52,31 @@ def make_task(name: str, **settings: Any) -> Task:
     return factory(name=name, **settings)
 
 
-__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "register_family", "task_families"]
+def parse_task_options(name: str, items: Sequence[str], where: str = "--task-options") -> dict[str, Any]:
+    """``KEY=VALUE`` texts as settings of task ``name``, each read by its field's type, e.g.
+    ``("camera=workspace", "image_size=96")`` for a Meta-World task. ``name`` and ``obs_mode`` have flags of
+    their own and are refused here."""
+    prefix = name.partition("/")[0]
+    factory = _FAMILIES.get(prefix)
+    if not isinstance(factory, type):
+        if items:
+            raise InputError(f"{where}: task {name!r} takes no options (unknown or unregistered simulator)")
+        return {}
+    hints = {k: v for k, v in typing.get_type_hints(factory).items()
+             if k in {f.name for f in fields(factory)} - {"name", "obs_mode"}}
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in hints:
+            raise InputError(f"{where}: expected KEY=VALUE with KEY one of {sorted(hints)} for task {name!r}, "
+                             f"got {item!r}")
+        kind = hints[key]
+        try:
+            values[key] = {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int,
+                           float: float}.get(kind, str)(text)
+        except (KeyError, ValueError):
+            raise InputError(f"{where}: {key} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+    return values
+
+
+__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "parse_task_options", "register_family", "task_families"]

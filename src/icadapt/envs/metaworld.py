@@ -22,6 +22,15 @@ from icadapt.errors import InputError
 STATE_SLICES = (slice(0, 18), slice(36, 39))
 PROPRIO = slice(0, 4)  # hand xyz and gripper opening
 
+# The model's own cameras, and icadapt's ``workspace`` view. Meta-World's cameras sit a metre or more from
+# the table, where pick-place's puck is one or two pixels wide at 64 px (measured on ``corner``) and a
+# pixel policy cannot find it; ``workspace`` is a free camera that looks at the middle of the objects'
+# and goals' ranges from the front left, close enough that the puck spans three or four pixels while the
+# hand stays in view at the highest goal.
+MODEL_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
+WORKSPACE_VIEW = {"lookat": (0.0, 0.75, 0.15), "distance": 1.0, "azimuth": 150.0, "elevation": -30.0}
+CAMERAS = (*MODEL_CAMERAS, "workspace")
+
 
 def _env_classes() -> dict[str, type]:
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
@@ -86,6 +95,12 @@ class MetaWorldEnv(gym.Env):
             self.sim.seed(seed)
         raw, _ = self.sim.reset()
         self._steps = 0
+        if self.obs_mode == "pixels":
+            import mujoco
+
+            # The reset moves the goal's marker without recomputing positions, so the first frame would
+            # show it where the last episode left it.
+            mujoco.mj_forward(self.sim.model, self.sim.data)
         return self._observe(raw), {"success": False}
 
     def step(self, action):
@@ -100,7 +115,7 @@ class MetaWorldEnv(gym.Env):
         """An upright ``image_size`` square RGB frame from ``camera``.
 
         Meta-World's cameras render upside down (checked by eye on ``corner``),
-        so the frame is flipped vertically.
+        so their frames are flipped vertically; the free ``workspace`` view renders upright.
         """
         import mujoco
 
@@ -113,8 +128,16 @@ class MetaWorldEnv(gym.Env):
             self._renderer = mujoco.Renderer(model, self.image_size, self.image_size)
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        self._renderer.update_scene(self.sim.data, camera=self.camera)
-        return np.ascontiguousarray(self._renderer.render()[::-1])
+        if self.camera != "workspace":
+            self._renderer.update_scene(self.sim.data, camera=self.camera)
+            return np.ascontiguousarray(self._renderer.render()[::-1])
+        view = mujoco.MjvCamera()
+        view.type = mujoco.mjtCamera.mjCAMERA_FREE
+        view.lookat[:] = WORKSPACE_VIEW["lookat"]
+        for name in ("distance", "azimuth", "elevation"):
+            setattr(view, name, WORKSPACE_VIEW[name])
+        self._renderer.update_scene(self.sim.data, camera=view)
+        return self._renderer.render()
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -160,6 +183,8 @@ class MetaWorldTask(Task):
         super().__post_init__()
         if self.image_size < 8:
             raise InputError(f"task {self.name!r}: image_size must be >= 8, got {self.image_size}")
+        if self.camera not in CAMERAS:
+            raise InputError(f"task {self.name!r}: camera must be one of {', '.join(CAMERAS)}, got {self.camera!r}")
         classes = _env_classes()  # imports Meta-World here, not at import: listing tasks stays cheap
         if self.env_name not in classes:
             raise InputError(f"unknown Meta-World task {self.env_name!r}; known: {', '.join(sorted(classes))}")
