@@ -334,3 +334,36 @@ def test_a_new_simulator_is_one_task_class_and_one_registration(monkeypatch):
     # action unit against x (executed = commanded - eps) keeps the reactive expert from ever arriving.
     assert all(r.success for r in evaluate(task, spec, parse_dynamics("none"), 3, workers=0, slots=2))
     assert not any(r.success for r in evaluate(task, spec, parse_dynamics("additive:x:=1"), 3, workers=0, slots=2))
+
+
+def test_a_pixel_run_is_swept_in_the_view_its_data_was_recorded_in(tmp_path):
+    """Collected from the ``workspace`` camera at 16 px, trained, swept with no task options: the sweep
+    renders what the policy learned from, and says so in sweep.json; --task-options still overrides it."""
+    from icadapt.config import CollectConfig, EvalConfig, TrainConfig
+    from icadapt.data.collect import collect
+    from icadapt.policy import PolicyConfig
+    from icadapt.pretrained import save_pretrained, source_config
+    from icadapt.sweep import run_eval
+    from icadapt.training import train
+
+    data = tmp_path / "demos.hdf5"
+    collect(CollectConfig(task=PICK, out=data, episodes=2, obs_mode="pixels", progress=False,
+                          task_options=("camera=workspace", "image_size=16")))
+    tiny = PolicyConfig(history=1, horizon=4, n_act=2, width=32, layers=1, heads=2, obs_encoder="conv")
+    run = train(TrainConfig(data=str(data), out=str(tmp_path / "run"), steps=2, batch_size=4, warmup_steps=1,
+                            checkpoint_every=2, log_every=1, normalizer_windows=50, history=1,
+                            history_encoding="actions", compensation="learned", progress=False), base_policy=tiny)
+    recorded = {"camera": "workspace", "image_size": 16, "max_episode_steps": 200}
+    assert source_config(str(run)).shapes.task_settings == recorded
+    pretrained = save_pretrained(run, tmp_path / "pretrained")
+    assert source_config(str(pretrained)).shapes.task_settings == recorded
+
+    def sweep(out: str, *options: str) -> dict:
+        result = run_eval(EvalConfig(policy=str(run), task=PICK, out=tmp_path / out, schedules=("none",),
+                                     episodes=1, obs_mode="pixels", workers=0, progress=False, task_options=options))
+        return result.spec.task.settings()
+
+    short = "max_episode_steps=4"  # each option given replaces its own recorded setting only
+    assert sweep("as-recorded", short) == {**recorded, "obs_mode": "pixels", "max_episode_steps": 4}
+    assert sweep("corner", short, "camera=corner") == {**recorded, "obs_mode": "pixels", "max_episode_steps": 4,
+                                                       "camera": "corner"}

@@ -113,6 +113,63 @@ def test_pixels_mode_renders_an_upright_frame_plus_proprio():
     env.close()
 
 
+def puck_pixels(camera: str, seeds) -> list[int]:
+    """How many pixels of each reset frame show pick-place's puck, read from a segmentation render."""
+    import mujoco
+
+    env = make_task("metaworld/pick-place-v3", obs_mode="pixels", camera=camera).make_env()
+    counts = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        env._renderer.enable_segmentation_rendering()
+        segments = env.render()
+        env._renderer.disable_segmentation_rendering()
+        model = env.sim.model
+        puck = np.flatnonzero(model.geom_bodyid == model.body("obj").id)
+        counts.append(int((np.isin(segments[..., 0], puck) & (segments[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)).sum()))
+    env.close()
+    return counts
+
+
+def test_the_workspace_camera_shows_the_puck_that_corner_barely_does():
+    corner, workspace = puck_pixels("corner", range(4)), puck_pixels("workspace", range(4))
+    assert max(corner) <= 8 and min(workspace) >= 10, (corner, workspace)
+    frame = make_task("metaworld/pick-place-v3", obs_mode="pixels", camera="workspace").make_env().reset(seed=0)[0]
+    r, g, b = (frame["pixels"][..., i].astype(int) for i in range(3))
+    wood = (r > g + 15) & (g > b + 10) & (r < 220)
+    assert wood[40:].mean() > 0.5 > wood[:16].mean()  # upright: the table top below, the wall above
+
+
+def test_a_reset_frame_shows_the_goal_its_observation_reports():
+    """The reset moves the goal's marker without recomputing world positions: the first frame showed the
+    marker where an earlier draw of the reset had put it, away from the goal the state reports."""
+    env = make_task("metaworld/pick-place-v3", obs_mode="pixels").make_env()
+    for seed in (5, 6):
+        obs, _ = env.reset(seed=seed)
+        marker = env.sim.data.site_xpos[env.sim.model.site("goal").id]  # what the frame was rendered from
+        np.testing.assert_allclose(marker, obs["state"][18:21], atol=1e-6)
+    env.close()
+
+
+def test_task_options_are_read_by_their_types_and_refused_by_name():
+    from icadapt.envs import parse_task_options, recorded_settings
+    from icadapt.errors import InputError
+
+    assert parse_task_options("metaworld/reach-v3", ["camera=workspace", "image_size=96"]) == {
+        "camera": "workspace", "image_size": 96}
+    for bad, says in (("obs_mode=pixels", "KEY one of"), ("image_size=big", "image_size must be int"),
+                      ("camera", "expected KEY=VALUE")):
+        with pytest.raises(InputError, match=says):
+            parse_task_options("metaworld/reach-v3", [bad])
+    with pytest.raises(InputError, match="camera must be one of corner.*workspace, got 'side'"):
+        make_task("metaworld/reach-v3", camera="side")
+    with pytest.raises(InputError, match="takes no options"):
+        parse_task_options("toy/task", ["camera=corner"])
+    # An episode file's settings also hold its noise and seed; only the task's own rebuild it.
+    assert recorded_settings("metaworld/reach-v3", {"camera": "corner4", "expert_noise": 0.3, "obs_mode": "pixels",
+                                                   "seed": 1}) == {"camera": "corner4"}
+
+
 def test_a_process_that_renders_can_then_import_the_training_stack():
     """Mesa's LLVM, loaded by the first GL context, crashed a later ``import triton`` (diffusers imports it):
     collecting pixel demonstrations and then training in one process died with SIGSEGV."""

@@ -320,7 +320,8 @@ def test_run_directory_records_both_configs_and_bf16_runs(data, tmp_path):
     run = train(config(data, tmp_path / "bf16", steps=3, bf16=True, checkpoint_every=3, log_every=1))
     saved = read_run_config(run)
     assert saved["train"]["bf16"] is True and saved["policy"]["width"] == 128  # the cpu preset
-    assert saved["shapes"] == {"action_dim": 2, "state_dim": 3, "image_shape": None, "obs_keys": ["state"]}
+    assert saved["shapes"] == {"action_dim": 2, "state_dim": 3, "image_shape": None, "obs_keys": ["state"],
+                               "task_settings": {}}  # the toy task has no simulator
     assert all(np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in log(run))
     assert load_policy(run).config.obs_encoder == "state"  # "auto" without pixels
 

@@ -63,9 +63,12 @@ def typed(value: Any, annotation: Any, where: str, error: type[InputError] = Inp
 
 
 def json_defaults(cls: type) -> dict[str, Any]:
-    """Each field's default as its JSON form (a tuple as a list), as a config file records it."""
+    """Each field's default as its JSON form (a tuple as a list), as a config file records it; a field
+    without a default has none here."""
     return json.loads(json.dumps({f.name: f.default_factory() if f.default is dataclasses.MISSING else f.default
-                                  for f in dataclasses.fields(cls)}))
+                                  for f in dataclasses.fields(cls)
+                                  if f.default is not dataclasses.MISSING
+                                  or f.default_factory is not dataclasses.MISSING}))
 
 
 def read_fields(cls: type, table: Any, where: str, error: type[InputError] = InputError,

@@ -79,9 +79,9 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
 
     out = Path(out)
     if isinstance(source, DiffusionPolicy):
-        policy, meta = source, {"weights": "model", "train": {}, **record()}
+        policy, meta, task_settings = source, {"weights": "model", "train": {}, **record()}, {}
     else:
-        policy, meta = _from_run(Path(source), use_ema)
+        policy, meta, task_settings = _from_run(Path(source), use_ema)
     results = [read_sweep(Path(s)) for s in sweeps]
     fileio.check_directory_out(out, overwrite, is_pretrained,
                                f"a pretrained icadapt directory ({CONFIG_FILE} with format {FORMAT!r})")
@@ -98,7 +98,8 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
         "shapes": {"action_dim": policy.action_dim, "state_dim": policy.state_dim,
                    "image_shape": None if policy.image_shape is None else list(policy.image_shape),
                    "obs_keys": (["state"] if policy.config.uses_state else [])
-                   + (["pixels"] if policy.config.uses_pixels else [])},
+                   + (["pixels"] if policy.config.uses_pixels else []),
+                   "task_settings": task_settings},
         **meta,
         "exported": {"icadapt_version": __version__, "git_commit": git_commit()},
     }
@@ -121,7 +122,8 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
     return out
 
 
-def _from_run(run_dir: Path, use_ema: bool) -> tuple[DiffusionPolicy, dict[str, Any]]:
+def _from_run(run_dir: Path, use_ema: bool) -> tuple[DiffusionPolicy, dict[str, Any], dict[str, Any]]:
+    """The run's policy, what the pretrained config records of the run, and its data's task settings."""
     from icadapt.checkpoint import latest_checkpoint, load_policy, read_run_config, verify_checkpoint
 
     if not run_dir.is_dir():
@@ -137,7 +139,7 @@ def _from_run(run_dir: Path, use_ema: bool) -> tuple[DiffusionPolicy, dict[str, 
                     "checkpoint_sha256": {k: digests["sha256"][k] for k in (f"{weights}.safetensors",
                                                                             "normalizer.safetensors")},
                     "train": run["train"], "git_commit": run.get("git_commit"),
-                    "environment": run.get("environment")}
+                    "environment": run.get("environment")}, dict(run["shapes"].get("task_settings") or {})
 
 
 # --- reading -------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from icadapt import __version__
-from icadapt.config import ReproduceConfig, TrainConfig
+from icadapt.config import CollectConfig, ReproduceConfig, TrainConfig
 from icadapt.data.collect import collect
 from icadapt.device import resolve_device
 from icadapt.errors import InputError
@@ -84,7 +84,8 @@ def _compared(resolved: dict[str, Any]) -> dict[str, Any]:
     train = {name: {k: v for k, v in {**train_defaults, **cfg}.items() if k not in free}
              for name, cfg in resolved["train"].items()}
     policies = {name: {**policy_defaults, **cfg} for name, cfg in resolved.get("policies", {}).items()}
-    return {**resolved, "train": train, "policies": policies}
+    collect = {**json_defaults(CollectConfig), **resolved["collect"]}
+    return {**resolved, "collect": collect, "train": train, "policies": policies}
 
 
 def _within(now: dict[str, Any], there: dict[str, Any]) -> dict[str, Any]:

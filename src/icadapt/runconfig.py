@@ -28,22 +28,28 @@ if TYPE_CHECKING:  # torch, imported only where a policy is built: the CLI's --h
 
 @dataclass(frozen=True)
 class Shapes:
-    """The data's shapes a policy was built for: its action and state sizes, its image's (C, H, W), the
-    observation keys it reads."""
+    """The data's shapes a policy was built for: its action and state sizes, its image's (H, W, C), the
+    observation keys it reads, and the task settings its data was recorded with (``task_settings``: the
+    camera and image size that made its images, for one), which evaluation uses unless told otherwise.
+    Runs trained before icadapt recorded them have none, and were recorded at the task's defaults."""
 
     action_dim: int
     state_dim: int | None = None
     image_shape: tuple[int, ...] | None = None
     obs_keys: tuple[str, ...] = ()
+    task_settings: Mapping[str, Any] = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, source: str) -> Shapes:
         try:
             image = data.get("image_shape")
             state = data.get("state_dim")
+            settings = data.get("task_settings") or {}
+            if not isinstance(settings, Mapping):
+                raise TypeError(f"task_settings must be a JSON object, got {settings!r}")
             return cls(int(data["action_dim"]), None if state is None else int(state),
                        None if image is None else tuple(int(x) for x in image),
-                       tuple(str(k) for k in data.get("obs_keys", ())))
+                       tuple(str(k) for k in data.get("obs_keys", ())), dict(settings))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{source}: 'shapes' is not a policy's data shapes ({exc!r})") from None
 

@@ -294,10 +294,12 @@ def _adapter_options(cfg: EvalConfig) -> Any:
 
 
 def run_eval(cfg: EvalConfig) -> SweepResult:
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **parse_task_options(cfg.task, cfg.task_options))
     policy = PolicySpec(cfg.policy, adapter=cfg.adapter, options=_adapter_options(cfg), n_act=cfg.n_act,
                         n_act_warmup=cfg.n_act_warmup, num_inference_steps=cfg.num_inference_steps,
                         command_units=cfg.command_units, estimator_memory=cfg.estimator_memory)
+    # A run sees the task as its data was recorded (a pixel policy, its camera) unless --task-options says otherwise.
+    settings = {**policy.task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
+    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
     device = str(resolve_device(cfg.device))

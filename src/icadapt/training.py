@@ -45,7 +45,7 @@ from icadapt.data.episodes import read_episodes
 from icadapt.data.windows import WindowDataset
 from icadapt.dynamics import parse_dynamics
 from icadapt.ema import EMA
-from icadapt.envs import Task, make_task, task_families
+from icadapt.envs import Task, make_task, recorded_settings, task_families
 from icadapt.errors import IcadaptError, InputError, StateError
 from icadapt.fileio import DirectoryLock, remove_temporaries
 from icadapt.policy.config import PRESETS, PolicyConfig
@@ -179,17 +179,17 @@ def calibrate(policy: DiffusionPolicy, ema: EMA | None, windows: dict[str, torch
     policy.train(was_training)
 
 
-def _data_task(data: str, name: str) -> Task | None:
-    """The task an episode file names; None, with a warning, for a name no simulator icadapt knows claims
-    (data made outside icadapt: it trains, but cannot be evaluated or probed by that name). A known simulator
-    with an unknown task is refused."""
+def _data_task(data: str, name: str, settings: dict[str, Any]) -> Task | None:
+    """The task an episode file names, with the settings it was recorded with (its camera, for one); None,
+    with a warning, for a name no simulator icadapt knows claims (data made outside icadapt: it trains, but
+    cannot be evaluated or probed by that name). A known simulator with an unknown task is refused."""
     simulator = name.partition("/")[0]
     if simulator not in task_families():
         warnings.warn(f"{data}: its task {name!r} is not one icadapt can build; evaluate the run with --task",
                       stacklevel=3)
         return None
     try:
-        return make_task(name)
+        return make_task(name, **recorded_settings(name, settings))
     except InputError as err:
         raise InputError(f"{data}: attribute 'task' names {name!r}, which icadapt cannot build ({err})") from None
 
@@ -252,7 +252,7 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
     # Data: windows re-expressed under one theta each, drawn from the training dynamics.
     episodes = read_episodes(cfg.data)
     has_pixels = bool(episodes.episodes) and "pixels" in episodes.episodes[0].obs
-    task = _data_task(cfg.data, episodes.task)
+    task = _data_task(cfg.data, episodes.task, episodes.settings)
     policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, task.proprio_dims if task is not None else ())
     provenance = check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
     obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
@@ -260,7 +260,8 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
                             obs_keys, policy_cfg.drop_past_actions, policy_cfg.drop_past_obs, policy_cfg.action_scale)
     obs_shapes = dataset.obs_shapes
     shapes = {"action_dim": dataset.action_dim, "state_dim": obs_shapes["state"][0] if "state" in obs_shapes else None,
-              "image_shape": obs_shapes.get("pixels"), "obs_keys": obs_keys}
+              "image_shape": obs_shapes.get("pixels"), "obs_keys": obs_keys,
+              "task_settings": {} if task is None else recorded_settings(task.name, task.settings())}
     if resume_from is not None:
         normalizer = read_normalizer(resume_from)
     else:

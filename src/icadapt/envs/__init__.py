@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typing
 from dataclasses import fields
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpert, Task
 from icadapt.envs.libero import LiberoTask
@@ -52,18 +52,32 @@ def make_task(name: str, **settings: Any) -> Task:
     return factory(name=name, **settings)
 
 
+def _option_fields(name: str) -> dict[str, Any] | None:
+    """The settings of task ``name`` that ``--task-options`` and recorded data may set, with their types;
+    None for a simulator icadapt does not know. ``name`` and ``obs_mode`` have flags of their own."""
+    factory = _FAMILIES.get(name.partition("/")[0])
+    if not isinstance(factory, type):
+        return None
+    own = {f.name for f in fields(factory)} - {"name", "obs_mode"}
+    return {k: v for k, v in typing.get_type_hints(factory).items() if k in own}
+
+
+def recorded_settings(name: str, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries of ``settings`` (an episode file's, which also names its noise and seed) that rebuild
+    task ``name`` as the data was recorded: its camera and image size, for one."""
+    known = _option_fields(name) or {}
+    return {k: v for k, v in settings.items() if k in known}
+
+
 def parse_task_options(name: str, items: Sequence[str], where: str = "--task-options") -> dict[str, Any]:
     """``KEY=VALUE`` texts as settings of task ``name``, each read by its field's type, e.g.
     ``("camera=workspace", "image_size=96")`` for a Meta-World task. ``name`` and ``obs_mode`` have flags of
     their own and are refused here."""
-    prefix = name.partition("/")[0]
-    factory = _FAMILIES.get(prefix)
-    if not isinstance(factory, type):
+    hints = _option_fields(name)
+    if hints is None:
         if items:
             raise InputError(f"{where}: task {name!r} takes no options (unknown or unregistered simulator)")
         return {}
-    hints = {k: v for k, v in typing.get_type_hints(factory).items()
-             if k in {f.name for f in fields(factory)} - {"name", "obs_mode"}}
     values: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -79,4 +93,4 @@ def parse_task_options(name: str, items: Sequence[str], where: str = "--task-opt
     return values
 
 
-__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "parse_task_options", "register_family", "task_families"]
+__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "parse_task_options", "recorded_settings", "register_family", "task_families"]
