@@ -34,6 +34,8 @@ MODEL_HELP = {
     "pixels_with_state": "image policies also see the state vector (which entries: obs_state)",
     "crop_ratio": "random-crop side as a fraction of the image (1 = no crop)",
     "image_steps": "the newest observation steps whose image the policy sees; older ones show the state alone (0 = all)",
+    "image_state_weight": "weight of a training loss that reads each encoded image's whole state from its features "
+                          "(a target only, never an input; 0 = none)",
     "causal": "causal attention within the chunk, as Diffusion Policy's transformer",
     "num_train_timesteps": "diffusion steps in training (DDPM's chain length)",
     "num_inference_steps": "DDIM steps per chunk",

@@ -63,6 +63,11 @@ class PolicyConfig:
     ``state_dims`` are the state entries the observation token shows (empty: all of them); beside an
     image, the robot's own, since the pixels show the rest and a privileged object pose would let the
     denoiser ignore them.
+    ``image_state_weight`` (image policies beside their state) weighs an auxiliary training loss that
+    regresses each encoded frame's whole normalized state, object and goal positions included, from the
+    image's features alone: the diffusion loss alone teaches a small encoder to find a few-pixel object
+    too slowly (docs/results/fig3-pick-place-pixels/). The state is a target there, never an input: the
+    policy still acts on its images and ``state_dims``.
     ``estimator`` (estimator encoding only) is how it reads them: ``deepsets`` pools learned
     per-transition features and maps the pool to the estimate with an MLP; ``least-squares`` reads
     each transition's executed action from its state changes alone (never its command, which the
@@ -96,6 +101,7 @@ class PolicyConfig:
     pixels_with_state: bool = False
     crop_ratio: float = 0.9
     image_steps: int = 0
+    image_state_weight: float = 0.0
     causal: bool = True
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
@@ -135,6 +141,10 @@ class PolicyConfig:
         need(self.obs_encoder in OBS_ENCODERS, "obs_encoder", f"one of {OBS_ENCODERS}")
         need(0.0 < self.crop_ratio <= 1.0, "crop_ratio", "in (0, 1]")
         need(isinstance(self.image_steps, int) and self.image_steps >= 0, "image_steps", "an int >= 0 (0: every step)")
+        need(self.image_state_weight >= 0.0, "image_state_weight", ">= 0")
+        if self.image_state_weight:
+            need(self.uses_pixels and self.uses_state, "image_state_weight",
+                 "0 unless the policy reads images beside its state (pixels_with_state: the state is the target)")
         need(isinstance(self.num_train_timesteps, int) and self.num_train_timesteps >= 2, "num_train_timesteps",
              "an int >= 2")
         need(

@@ -39,12 +39,14 @@ class Context(NamedTuple):
     """The encoded context: tokens ``(B, S, W)``, padding mask ``(B, S)`` (True = hidden), and, for the
     ``estimator`` history encoding, the predicted dynamics ``(B, 2A)`` as ``[k - 1, b]`` (else None); for
     the least-squares estimator also the executed action it read from each transition ``(B, K, A)``, in
-    normalized action units."""
+    normalized action units; with ``image_state_weight``, the normalized state read from the image of each of
+    the newest steps that show theirs ``(B, T', D)``."""
 
     tokens: torch.Tensor
     pad: torch.Tensor
     estimate: torch.Tensor | None = None
     executed: torch.Tensor | None = None
+    image_state: torch.Tensor | None = None
 
 
 def transition_mask(batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -205,7 +207,7 @@ class Denoiser(nn.Module):
         slot holds real data. Computed once per chunk and reused at every denoising step.
         """
         cfg = self.config
-        obs_tok = self.obs_encoder(batch)
+        obs_tok, image_state = self.obs_encoder(batch)
         n_obs = obs_tok.shape[1]
         if n_obs != cfg.obs_steps:
             raise InputError(f"context has {n_obs} observation steps, the policy expects {cfg.obs_steps}")
@@ -240,7 +242,7 @@ class Denoiser(nn.Module):
         pad = ~torch.cat(masks, dim=1).bool()
         if self.cond_mlp is not None:
             tokens = self.cond_mlp(tokens)
-        return Context(tokens, pad, estimate, executed)
+        return Context(tokens, pad, estimate, executed, image_state)
 
     def estimator_parameters(self) -> list[nn.Parameter]:
         """The in-context estimator's own parameters, which only its auxiliary loss trains (the denoiser

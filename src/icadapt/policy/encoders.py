@@ -112,6 +112,7 @@ class ObsEncoder(nn.Module):
         self.uses_state = config.uses_state
         self.state_dims = list(config.state_dims)
         self.image = None
+        self.image_state: nn.Linear | None = None
         features = 0
         if config.uses_pixels:
             if image_shape is None:
@@ -121,6 +122,8 @@ class ObsEncoder(nn.Module):
             self.image_steps = config.image_steps
             if self.image_steps:
                 self.no_image = nn.Parameter(torch.zeros(self.image.out_dim))
+            if config.image_state_weight:
+                self.image_state = nn.Linear(self.image.out_dim, state_dim)
         if self.uses_state:
             if not state_dim:
                 raise InputError(f"obs_encoder={config.obs_encoder!r} needs state observations ('state')")
@@ -130,16 +133,21 @@ class ObsEncoder(nn.Module):
             features += len(self.state_dims) or state_dim
         self.mlp = nn.Sequential(nn.Linear(features, config.width), nn.GELU(), nn.Linear(config.width, config.width))
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The tokens ``(B, T, width)``, and with ``image_state_weight`` the state read from each encoded
+        image ``(B, T', D)``, T' the newest steps that show theirs (else None)."""
         parts = []
+        image_state = None
         if self.image is not None:
             pixels = obs["pixels"]
             older = pixels.shape[1] - self.image_steps if self.image_steps else 0
             features = self.image(pixels[:, older:] if older > 0 else pixels)
+            if self.image_state is not None:
+                image_state = self.image_state(features)
             if older > 0:
                 stand_in = self.no_image.to(features.dtype).expand(pixels.shape[0], older, -1)
                 features = torch.cat([stand_in, features], dim=1)
             parts.append(features)
         if self.uses_state:
             parts.append(obs["state"][..., self.state_dims] if self.state_dims else obs["state"])
-        return self.mlp(torch.cat(parts, dim=-1))
+        return self.mlp(torch.cat(parts, dim=-1)), image_state

@@ -129,12 +129,20 @@ class DiffusionPolicy(nn.Module):
         pred = self.denoiser(noisy, steps, context)
         err = ((pred.float() - noise) ** 2).mean(-1)
         diffusion = (err * mask).sum() / mask.sum().clamp(min=1.0)
+        loss, parts = diffusion, {}
+        if context.image_state is not None:
+            seen = context.image_state.shape[1]
+            valid = inputs["obs_mask"][:, -seen:].float()[..., None]
+            miss = ((context.image_state.float() - inputs["state"][:, -seen:]) ** 2) * valid
+            image_state_loss = miss.sum() / (valid.sum().clamp(min=1.0) * miss.shape[-1])
+            loss = loss + self.config.image_state_weight * image_state_loss
+            parts = {"diffusion_loss": diffusion.detach(), "image_state_loss": image_state_loss.detach()}
         if context.estimate is None:
-            return diffusion, {"loss": diffusion.detach()}
+            return loss, {"loss": loss.detach(), **parts}
         coef = batch["coefficients"].to(dev, torch.float32)
         target_coef = torch.cat([coef[:, : self.action_dim] - 1.0, coef[:, self.action_dim :]], dim=-1)
         theta_loss = ((context.estimate.float() - target_coef) ** 2).mean()
-        parts = {"diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
+        parts = {**parts, "diffusion_loss": diffusion.detach(), "theta_loss": theta_loss.detach()}
         if context.executed is not None:
             # The least-squares estimator's read-out is an inverse-dynamics model: supervised by the executed
             # actions the window's dynamics imply, k * c + b, on its real transitions.
@@ -146,7 +154,7 @@ class DiffusionPolicy(nn.Module):
                 valid.sum().clamp(min=1.0) * self.action_dim)
             theta_loss = theta_loss + readout_loss
             parts["readout_loss"] = readout_loss.detach()
-        loss = diffusion + self.config.theta_loss_weight * theta_loss
+        loss = loss + self.config.theta_loss_weight * theta_loss
         return loss, {"loss": loss.detach(), **parts}
 
     @torch.no_grad()
