@@ -279,9 +279,9 @@ def test_the_observation_token_shows_only_the_state_dims_asked_for():
     moved_object[..., 2:] += 5.0  # an entry the token must not show (an object's pose, beside an image)
     moved_robot = state.clone()
     moved_robot[..., 0] += 5.0
-    token = encoder({"pixels": pixels, "state": state})
-    assert torch.equal(token, encoder({"pixels": pixels, "state": moved_object}))
-    assert not torch.allclose(token, encoder({"pixels": pixels, "state": moved_robot}))
+    token, _ = encoder({"pixels": pixels, "state": state})
+    assert torch.equal(token, encoder({"pixels": pixels, "state": moved_object})[0])
+    assert not torch.allclose(token, encoder({"pixels": pixels, "state": moved_robot})[0])
     with pytest.raises(ValueError, match=r"state_dims \(0, 1\) \(set by --obs-state proprio\) index past the state's 1 entries"):
         ObsEncoder(config, state_dim=1, image_shape=(20, 20, 3))
     with pytest.raises(ValueError, match="PolicyConfig.state_dims must be distinct state indices"):
@@ -296,21 +296,60 @@ def test_only_the_newest_image_steps_are_encoded_from_their_pixels():
     encoder = ObsEncoder(config, state_dim=4, image_shape=(20, 20, 3)).eval()
     pixels = torch.randint(0, 256, (2, 4, 20, 20, 3), dtype=torch.uint8)
     state = torch.randn(2, 4, 4)
-    token = encoder({"pixels": pixels, "state": state})
+    token, _ = encoder({"pixels": pixels, "state": state})
     older = pixels.clone()
     older[:, :3] = 255 - older[:, :3]
     newest = pixels.clone()
     newest[:, 3] = 255 - newest[:, 3]
-    assert torch.equal(token, encoder({"pixels": older, "state": state}))  # older frames are never read
-    changed = encoder({"pixels": newest, "state": state})
+    assert torch.equal(token, encoder({"pixels": older, "state": state})[0])  # older frames are never read
+    changed, _ = encoder({"pixels": newest, "state": state})
     assert torch.equal(changed[:, :3], token[:, :3]) and not torch.allclose(changed[:, 3], token[:, 3])
     moved = state.clone()
     moved[:, 0] += 5.0
-    assert not torch.allclose(encoder({"pixels": pixels, "state": moved})[:, 0], token[:, 0])  # their state is
+    assert not torch.allclose(encoder({"pixels": pixels, "state": moved})[0][:, 0], token[:, 0])  # their state is
     every = ObsEncoder(config.replace(image_steps=0), state_dim=4, image_shape=(20, 20, 3)).eval()
     assert "no_image" not in dict(every.named_parameters())  # a config without image_steps keeps its weights' layout
     with pytest.raises(ValueError, match="PolicyConfig.image_steps must be an int >= 0"):
         PolicyConfig(image_steps=-1)
+
+
+def square_episodes(n: int, T: int, size: int, rng: np.random.Generator) -> list[Episode]:
+    """Frames with one bright 3x3 square somewhere, the state its position: what an image shows of an object."""
+    out = []
+    for _ in range(n):
+        where = rng.integers(0, size - 3, (T, 2))
+        pixels = np.zeros((T, size, size, 3), np.uint8)
+        for t, (y, x) in enumerate(where):
+            pixels[t, y:y + 3, x:x + 3] = 255
+        out.append(Episode(actions=rng.uniform(-1, 1, (T, 2)).astype(np.float32),
+                           obs={"pixels": pixels, "state": where.astype(np.float32)},
+                           rewards=np.zeros(T, np.float32), dones=np.zeros(T, np.uint8)))
+    return out
+
+
+def test_the_image_state_loss_teaches_the_encoder_where_an_object_is():
+    rng = np.random.default_rng(0)
+    config = TINY.replace(history=1, obs_encoder="conv", pixels_with_state=True, state_dims=(0,), crop_ratio=1.0,
+                          image_state_weight=1.0)
+    ds = WindowDataset(square_episodes(8, 8, 16, rng), parse_dynamics("none"), config.history, config.horizon,
+                       ("state", "pixels"))
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(config, fit_normalizer(ds, rng, 200), 2, 2, (16, 16, 3)).train()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    batch = ds.sample_batch(rng, 32)
+    first = policy(batch)[1]["image_state_loss"].item()
+    for _ in range(150):
+        loss, parts = policy(ds.sample_batch(rng, 32))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    # The square's position, a state entry the token never shows, is read from the pixels alone.
+    assert policy(batch)[1]["image_state_loss"].item() < 0.2 * first
+    plain = DiffusionPolicy(config.replace(image_state_weight=0.0), policy.normalizer, 2, 2, (16, 16, 3))
+    assert "image_state_loss" not in plain(batch)[1]
+    assert not any("image_state" in k for k in plain.state_dict())  # a config without it keeps its weights' layout
+    with pytest.raises(ValueError, match="image_state_weight must be 0 unless the policy reads images beside"):
+        TINY.replace(image_state_weight=1.0)
 
 
 @pytest.mark.slow
