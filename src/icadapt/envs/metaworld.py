@@ -98,8 +98,8 @@ class MetaWorldEnv(gym.Env):
         if self.obs_mode == "pixels":
             import mujoco
 
-            # The reset moves the goal's marker without recomputing positions, so the first frame would
-            # show it where the last episode left it.
+            # The reset moves the goal's marker without recomputing world positions, so the first frame
+            # would show it where it stood before the reset placed it.
             mujoco.mj_forward(self.sim.model, self.sim.data)
         return self._observe(raw), {"success": False}
 
