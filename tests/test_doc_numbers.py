@@ -439,3 +439,15 @@ def test_a_wrong_interval_in_prose_is_caught():
     assert len(interval_errors("it scores 80/100 [72%, 87%] in distribution", "t")[0]) == 1
     assert len(interval_errors("147/200 (75%) [67%, 79%]", "t")[0]) == 1  # the rate beside it
     assert len(interval_errors("and 17/20 (85% [64%, 96%])", "t")[0]) == 1
+
+
+def test_the_pixel_pages_image_use_table_is_the_one_its_script_prints():
+    """fig3-pick-place-pixels' table of losses with own, shuffled and grey frames, against uses_images.json."""
+    import importlib.util
+
+    page = ROOT / "docs/results/fig3-pick-place-pixels"
+    spec = importlib.util.spec_from_file_location("uses_images", page / "uses_images.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    table = script.table(json.loads((page / "uses_images.json").read_text()))
+    assert table in (page / "README.md").read_text(), table
