@@ -357,6 +357,7 @@ def test_a_pixel_run_is_swept_in_the_view_its_data_was_recorded_in(tmp_path):
     assert source_config(str(run)).shapes.task_settings == recorded
     pretrained = save_pretrained(run, tmp_path / "pretrained")
     assert source_config(str(pretrained)).shapes.task_settings == recorded
+    assert "camera workspace, image_size 16, max_episode_steps 200" in (pretrained / "README.md").read_text()
 
     def sweep(out: str, *options: str) -> dict:
         result = run_eval(EvalConfig(policy=str(run), task=PICK, out=tmp_path / out, schedules=("none",),

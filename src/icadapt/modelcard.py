@@ -159,6 +159,8 @@ def model_card(config: dict[str, Any], sweeps: Sequence[CardSweep] = (), notes: 
             ("parameters", f"{parameters:,}" if parameters is not None else None),
             ("action / state dims", f"{shapes['action_dim']} / {shapes.get('state_dim')}"),
             ("image shape", shapes.get("image_shape")),
+            ("recorded with (the task settings eval uses unless --task-options says otherwise)",
+             ", ".join(f"{k} {v}" for k, v in sorted(shapes.get("task_settings", {}).items())) or None),
             *((f"`{key}`", policy[key]) for key in sorted(policy))]
     lines += [f"| {name} | {value} |" for name, value in rows if value is not None]
     lines += ["", "The inference settings (`sampler`, `num_inference_steps`, `ddim_eta`, `n_act`, `n_act_warmup`) are "
