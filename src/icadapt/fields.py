@@ -62,6 +62,15 @@ def typed(value: Any, annotation: Any, where: str, error: type[InputError] = Inp
     return value
 
 
+def parse_text(text: str, kind: Any, where: str) -> Any:
+    """A ``KEY=VALUE`` flag's VALUE read as ``kind`` (bool, int, float; anything else stays text); an
+    `InputError` naming ``where`` (e.g. ``--task-options image_size``) where it does not read so."""
+    try:
+        return {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int, float: float}.get(kind, str)(text)
+    except (KeyError, ValueError):
+        raise InputError(f"{where} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+
+
 def json_defaults(cls: type) -> dict[str, Any]:
     """Each field's default as its JSON form (a tuple as a list), as a config file records it; a field
     without a default has none here."""

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from icadapt.envs import Policy, Task
 from icadapt.errors import InputError, StateError
-from icadapt.fields import build, read_fields
+from icadapt.fields import build, parse_text, read_fields
 from icadapt.policy.config import COMMAND_UNITS, ESTIMATOR_MEMORIES
 
 if TYPE_CHECKING:
@@ -111,12 +111,7 @@ def parse_adapter_options(adapter: str, items: Sequence[str], where: str = "--ad
         if not sep or key not in hints:
             raise InputError(f"{where}: expected KEY=VALUE with KEY one of adapter {adapter!r}'s options "
                              f"{list(hints)}, got {item!r}")
-        kind = hints[key]
-        try:
-            values[key] = {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int,
-                           float: float}.get(kind, str)(text)
-        except (KeyError, ValueError):
-            raise InputError(f"{where}: {key} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+        values[key] = parse_text(text, hints[key], f"{where}: {key}")
     return values
 
 

@@ -19,6 +19,7 @@ from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpe
 from icadapt.envs.libero import LiberoTask
 from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.errors import InputError
+from icadapt.fields import parse_text
 
 _FAMILIES: dict[str, Callable[..., Task]] = {"metaworld": MetaWorldTask}
 
@@ -84,12 +85,7 @@ def parse_task_options(name: str, items: Sequence[str], where: str = "--task-opt
         if not sep or key not in hints:
             raise InputError(f"{where}: expected KEY=VALUE with KEY one of {sorted(hints)} for task {name!r}, "
                              f"got {item!r}")
-        kind = hints[key]
-        try:
-            values[key] = {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int,
-                           float: float}.get(kind, str)(text)
-        except (KeyError, ValueError):
-            raise InputError(f"{where}: {key} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+        values[key] = parse_text(text, hints[key], f"{where}: {key}")
     return values
 
 
