@@ -12,7 +12,7 @@ import dataclasses
 import json
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +62,23 @@ def typed(value: Any, annotation: Any, where: str, error: type[InputError] = Inp
     return value
 
 
-def parse_text(text: str, kind: Any, where: str) -> Any:
-    """A ``KEY=VALUE`` flag's VALUE read as ``kind`` (bool, int, float; anything else stays text); an
-    `InputError` naming ``where`` (e.g. ``--task-options image_size``) where it does not read so."""
-    try:
-        return {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int, float: float}.get(kind, str)(text)
-    except (KeyError, ValueError):
-        raise InputError(f"{where} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+def parse_key_values(items: Sequence[str], hints: Mapping[str, Any], where: str, keys: str) -> dict[str, Any]:
+    """``KEY=VALUE`` texts (a flag's, ``where``) as a table, each VALUE read by ``hints[KEY]`` (bool, int,
+    float; anything else stays text). A KEY not in ``hints`` or a VALUE that does not read is an
+    `InputError` naming ``where``; ``keys`` says which KEYs there are (e.g. "['camera', 'image_size'] for
+    task 'metaworld/reach-v3'")."""
+    readers = {bool: lambda t: {"true": True, "false": False}[t.lower()], int: int, float: float}
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in hints:
+            raise InputError(f"{where}: expected KEY=VALUE with KEY one of {keys}, got {item!r}")
+        kind = hints[key]
+        try:
+            values[key] = readers.get(kind, str)(text)
+        except (KeyError, ValueError):
+            raise InputError(f"{where}: {key} must be {getattr(kind, '__name__', kind)}, got {text!r}") from None
+    return values
 
 
 def json_defaults(cls: type) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 from icadapt.envs import Policy, Task
 from icadapt.errors import InputError, StateError
-from icadapt.fields import build, parse_text, read_fields
+from icadapt.fields import build, parse_key_values, read_fields
 from icadapt.policy.config import COMMAND_UNITS, ESTIMATOR_MEMORIES
 
 if TYPE_CHECKING:
@@ -105,14 +105,7 @@ def parse_adapter_options(adapter: str, items: Sequence[str], where: str = "--ad
     """``KEY=VALUE`` texts as a table of ``adapter``'s option values, each read by its field's type."""
     cls = _adapter(adapter).options
     hints = typing.get_type_hints(cls)
-    values: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or key not in hints:
-            raise InputError(f"{where}: expected KEY=VALUE with KEY one of adapter {adapter!r}'s options "
-                             f"{list(hints)}, got {item!r}")
-        values[key] = parse_text(text, hints[key], f"{where}: {key}")
-    return values
+    return parse_key_values(items, hints, where, f"adapter {adapter!r}'s options {list(hints)}")
 
 
 def _changed_options(options: Any) -> list[str]:

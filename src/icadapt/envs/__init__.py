@@ -19,7 +19,7 @@ from icadapt.envs.base import DynamicsAware, EpisodeSeeded, Policy, ScriptedExpe
 from icadapt.envs.libero import LiberoTask
 from icadapt.envs.metaworld import MetaWorldTask
 from icadapt.errors import InputError
-from icadapt.fields import parse_text
+from icadapt.fields import parse_key_values
 
 _FAMILIES: dict[str, Callable[..., Task]] = {"metaworld": MetaWorldTask}
 
@@ -79,14 +79,7 @@ def parse_task_options(name: str, items: Sequence[str], where: str = "--task-opt
         if items:
             raise InputError(f"{where}: task {name!r} takes no options (unknown or unregistered simulator)")
         return {}
-    values: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or key not in hints:
-            raise InputError(f"{where}: expected KEY=VALUE with KEY one of {sorted(hints)} for task {name!r}, "
-                             f"got {item!r}")
-        values[key] = parse_text(text, hints[key], f"{where}: {key}")
-    return values
+    return parse_key_values(items, hints, where, f"{sorted(hints)} for task {name!r}")
 
 
 __all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "parse_task_options", "recorded_settings", "register_family", "task_families"]
