@@ -68,6 +68,7 @@ class MetaWorldEnv(gym.Env):
         self.camera = camera
         self.image_size = image_size
         self._renderer = None
+        self._view = None  # the free camera of the ``workspace`` view, built with the renderer
         self._steps = 0
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         spaces: dict[str, gym.Space] = {
@@ -128,15 +129,16 @@ class MetaWorldEnv(gym.Env):
             self._renderer = mujoco.Renderer(model, self.image_size, self.image_size)
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        if self.camera != "workspace":
+            if self.camera == "workspace":
+                self._view = mujoco.MjvCamera()
+                self._view.type = mujoco.mjtCamera.mjCAMERA_FREE
+                self._view.lookat[:] = WORKSPACE_VIEW["lookat"]
+                for name in ("distance", "azimuth", "elevation"):
+                    setattr(self._view, name, WORKSPACE_VIEW[name])
+        if self._view is None:
             self._renderer.update_scene(self.sim.data, camera=self.camera)
             return np.ascontiguousarray(self._renderer.render()[::-1])
-        view = mujoco.MjvCamera()
-        view.type = mujoco.mjtCamera.mjCAMERA_FREE
-        view.lookat[:] = WORKSPACE_VIEW["lookat"]
-        for name in ("distance", "azimuth", "elevation"):
-            setattr(view, name, WORKSPACE_VIEW[name])
-        self._renderer.update_scene(self.sim.data, camera=view)
+        self._renderer.update_scene(self.sim.data, camera=self._view)
         return self._renderer.render()
 
     def close(self) -> None:
