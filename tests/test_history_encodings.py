@@ -49,8 +49,8 @@ def test_the_estimator_encoding_reads_eps_from_transitions_alone():
     assert np.corrcoef(b_x, -np.linspace(-0.5, 0.5, 30))[0, 1] > 0.95
     assert float(parts["theta_loss"]) < 0.01
 
-    # Calibrated on windows, the run-time estimate follows theta with slope 1, is bounded at twice the
-    # training range, and is exactly nominal on every dimension training never perturbed.
+    # Calibrated on windows, the run-time estimate follows theta with slope 1, its bias is bounded at twice
+    # the training range, and is exactly nominal on every dimension training never perturbed.
     with torch.no_grad():
         policy.calibrate_estimator(calibration_windows(dataset, rng, 1024))
     check = calibration_windows(dataset, np.random.default_rng(7), 1024)
@@ -62,6 +62,27 @@ def test_the_estimator_encoding_reads_eps_from_transitions_alone():
     far = check["past_actions"].clone()
     far[..., 0] += 50.0  # commands nothing in training came near
     assert np.abs(policy.estimate_dynamics({**check, "past_actions": far}).numpy()[:, 2]).max() <= 1.0 + 1e-6
+
+
+def test_a_gain_estimate_is_bounded_at_the_trained_range_and_a_bias_at_twice_it():
+    """A gain read below the trained range divides every command by it (docs/design-notes.md#estimator-bound)."""
+    rng = np.random.default_rng(3)
+    dataset = toy_dataset("affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)")
+    cfg = PolicyConfig(history=3, horizon=2, n_act=1, width=32, layers=1, heads=2, obs_encoder="state",
+                       history_encoding="estimator")
+    policy = DiffusionPolicy(cfg, fit_normalizer(dataset, rng, 500), action_dim=2, state_dim=2).eval()
+    windows = calibration_windows(dataset, rng, 1024)
+    with torch.no_grad():
+        policy.calibrate_estimator(windows)
+        head = policy.denoiser.estimator_head[-1]
+        head.bias.copy_(torch.tensor([-50.0, 0.0, 50.0, 0.0]))  # a read-out far below k = 0.5 and above b = 0.5
+        estimate = policy.estimate_dynamics(windows).numpy()
+    bound = policy.estimate_bound.numpy()  # [k - 1 on x, on y, b on x, on y]
+    assert bound[0] == pytest.approx(0.5, abs=0.01)
+    assert bound[2] == pytest.approx(1.0, abs=0.01)
+    assert bound[1] == bound[3] == 0.0
+    np.testing.assert_allclose(estimate[:, 0], -bound[0])
+    np.testing.assert_allclose(estimate[:, 2], bound[2])
 
 
 def test_transition_tokens_show_only_the_chosen_state_entries():

@@ -165,10 +165,13 @@ class DiffusionPolicy(nn.Module):
         toward the middle of the training range, most at its edges; certainty-equivalent compensation
         then leaves a residual bias that pick-place does not tolerate
         (docs/design-notes.md#estimator-calibration). Per dimension, the read-out is regressed on the truth and the fit inverted,
-        so that E[estimate | theta] = theta on these windows, and the estimate is bounded at
-        ``extrapolation`` times the largest coefficient seen in training (zero on a dimension
-        training never perturbed), so that a transition unlike any in training (a dropped object, a
-        collision) cannot turn into an enormous command.
+        so that E[estimate | theta] = theta on these windows, and the estimate is bounded (zero on a
+        dimension training never perturbed), so that a transition unlike any in training (a dropped
+        object, a collision) cannot turn into an enormous command: a bias at ``extrapolation`` times the
+        largest seen in training, a gain within the largest |k - 1| seen, never beyond it: a gain read
+        low divides every command by it, and where transitions carry no evidence (a gripper closed on an
+        object) the gain estimate drifts to its bound; the commands that follow, unlike any in
+        training, then throw the other dimensions' estimates off (docs/design-notes.md#estimator-bound).
         """
         if self.config.history_encoding != "estimator":
             raise InputError("calibrate_estimator needs history_encoding='estimator'")
@@ -184,7 +187,9 @@ class DiffusionPolicy(nn.Module):
         offset = raw.mean(0) - gain * truth.mean(0)
         self.estimate_gain.copy_(gain.float())
         self.estimate_offset.copy_(offset.float())
-        self.estimate_bound.copy_((extrapolation * truth.abs().amax(0)).float())
+        scale = torch.full_like(spread, extrapolation)
+        scale[:a] = 1.0  # the gains' entries, k - 1
+        self.estimate_bound.copy_((scale * truth.abs().amax(0)).float())
 
     def _runtime_estimate(self, raw: torch.Tensor) -> torch.Tensor:
         """The calibrated, bounded estimate ``[k - 1, b]`` that compensation uses (see `calibrate_estimator`)."""
