@@ -451,3 +451,27 @@ def test_the_pixel_pages_image_use_table_is_the_one_its_script_prints():
     spec.loader.exec_module(script)
     table = script.table(json.loads((page / "uses_images.json").read_text()))
     assert table in (page / "README.md").read_text(), table
+
+
+def _page_script(page: Path, name: str):
+    """The module ``page/name.py``, imported with its directory on the path (its scripts import one another)."""
+    import importlib.util
+    import sys
+
+    sys.path.insert(0, str(page))
+    try:
+        spec = importlib.util.spec_from_file_location(name, page / f"{name}.py")
+        script = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(script)
+    finally:
+        sys.path.remove(str(page))
+    return script
+
+
+@pytest.mark.parametrize("name", ["bounds", "estimates"])
+def test_the_gripper_pages_bound_tables_are_the_ones_their_scripts_print(name):
+    """gripper-pick-place's tables of icadapt-xg under other estimate bounds, against bounds.json and estimates.json."""
+    page = ROOT / "docs/results/gripper-pick-place/with-x-bias"
+    script = _page_script(page, name)
+    table = script.table(json.loads((page / f"{name}.json").read_text()))
+    assert table in (page.parent / "README.md").read_text(), table

@@ -168,10 +168,10 @@ class DiffusionPolicy(nn.Module):
         so that E[estimate | theta] = theta on these windows, and the estimate is bounded (zero on a
         dimension training never perturbed), so that a transition unlike any in training (a dropped
         object, a collision) cannot turn into an enormous command: a bias at ``extrapolation`` times the
-        largest seen in training, a gain within the largest |k - 1| seen, never beyond it: a gain read
-        low divides every command by it, and where transitions carry no evidence (a gripper closed on an
-        object) the gain estimate drifts to its bound; the commands that follow, unlike any in
-        training, then throw the other dimensions' estimates off (docs/design-notes.md#estimator-bound).
+        largest seen in training, a gain within the trained range (the largest |k - 1| seen). Commands
+        are divided by the gain, so a gain read too low (a gripper closed on an object shows no motion)
+        gives commands unlike any in training, which then throw the other dimensions' estimates off
+        (docs/design-notes.md#estimator-bound).
         """
         if self.config.history_encoding != "estimator":
             raise InputError("calibrate_estimator needs history_encoding='estimator'")
