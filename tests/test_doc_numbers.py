@@ -468,10 +468,14 @@ def _page_script(page: Path, name: str):
     return script
 
 
-@pytest.mark.parametrize("name", ["bounds", "estimates"])
-def test_the_gripper_pages_bound_tables_are_the_ones_their_scripts_print(name):
-    """gripper-pick-place's tables of icadapt-xg under other estimate bounds, against bounds.json and estimates.json."""
-    page = ROOT / "docs/results/gripper-pick-place/with-x-bias"
-    script = _page_script(page, name)
-    table = script.table(json.loads((page / f"{name}.json").read_text()))
-    assert table in (page.parent / "README.md").read_text(), table
+@pytest.mark.parametrize(("page", "name", "readme"), [
+    ("gripper-pick-place/with-x-bias", "bounds", "gripper-pick-place"),
+    ("gripper-pick-place/with-x-bias", "estimates", "gripper-pick-place"),
+    ("gains-below-one", "bounds", "gains-below-one"),
+])
+def test_the_bound_tables_are_the_ones_their_scripts_print(page, name, readme):
+    """The tables of policies played under other estimate bounds, against the JSON their scripts wrote."""
+    results = ROOT / "docs/results"
+    script = _page_script(results / page, name)
+    table = script.table(json.loads((results / page / f"{name}.json").read_text()))
+    assert table in (results / readme / "README.md").read_text(), table

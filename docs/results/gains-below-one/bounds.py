@@ -33,7 +33,7 @@ TASK = "metaworld/pick-place-v3"
 
 def table(results: list[dict]) -> str:
     """One row per run and gain: each cell's successes, and the pooled count with its Wilson interval."""
-    keys = list(dict.fromkeys((r["run"], r["gain"]) for r in results))
+    keys = sorted(dict.fromkeys((r["run"], r["gain"]) for r in results))
     labels = list(dict.fromkeys(r["b"] for r in results))
     lines = ["| run, gains at the trained range | k | " + " | ".join(f"b = {b:+g}" for b in labels) + " | pooled |",
              "| --- | --- |" + " --- |" * (len(labels) + 1)]
