@@ -7,8 +7,8 @@ RUN is ``icadapt-xg`` as this directory's README trains it. For each bound varia
 (``--variants``), the policy acts in closed loop for ``--steps`` steps in each fixed cell below
 (``--episodes`` per cell, episode j with env seed j, all in lockstep), and each step records its run-time
 estimate (``current_estimate``, what it inverts): x's bias and the gripper's gain and bias, in the
-estimator's units (the normalized action's: x's sign is flipped there, so an executed bias of -0.5 reads
-about +0.5). Writes ``estimates.json`` beside this file (per variant, cell and step, the mean over the
+estimator's (normalized) units. "x bias -0.5" is eps = -0.5, which executes the command plus 0.5 (the
+paper's convention, executed = commanded - eps), so its b reads about +0.5. Writes ``estimates.json`` beside this file (per variant, cell and step, the mean over the
 episodes, and each cell's successes within the steps) and prints the README's table.
 """
 
