@@ -441,18 +441,6 @@ def test_a_wrong_interval_in_prose_is_caught():
     assert len(interval_errors("and 17/20 (85% [64%, 96%])", "t")[0]) == 1
 
 
-def test_the_pixel_pages_image_use_table_is_the_one_its_script_prints():
-    """fig3-pick-place-pixels' table of losses with own, shuffled and grey frames, against uses_images.json."""
-    import importlib.util
-
-    page = ROOT / "docs/results/fig3-pick-place-pixels"
-    spec = importlib.util.spec_from_file_location("uses_images", page / "uses_images.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    table = script.table(json.loads((page / "uses_images.json").read_text()))
-    assert table in (page / "README.md").read_text(), table
-
-
 def _page_script(page: Path, name: str):
     """The module ``page/name.py``, imported with its directory on the path (its scripts import one another)."""
     import importlib.util
@@ -466,6 +454,14 @@ def _page_script(page: Path, name: str):
     finally:
         sys.path.remove(str(page))
     return script
+
+
+def test_the_pixel_pages_image_use_table_is_the_one_its_script_prints():
+    """fig3-pick-place-pixels' table of losses with own, shuffled and grey frames, against uses_images.json."""
+    page = ROOT / "docs/results/fig3-pick-place-pixels"
+    script = _page_script(page, "uses_images")
+    table = script.table(json.loads((page / "uses_images.json").read_text()))
+    assert table in (page / "README.md").read_text(), table
 
 
 @pytest.mark.parametrize(("page", "name", "readme"), [
