@@ -1,14 +1,21 @@
 """Evaluation throughput: learned-policy episodes per minute, in one lane and in two, side by side.
 
-    python benchmarks/bench_eval.py [--cases NAME ...] [--episodes N] [--out benchmarks/results/eval.json] [--smoke]
+    python benchmarks/bench_eval.py [--cases NAME ...] [--episodes N] [--baseline COMMIT]
+                                    [--out benchmarks/results/eval.json] [--smoke]
 
 Each case is a policy on a task, run over the same episodes (two cells of an additive grid, episode k of
 each seeded k) three times in one sitting: the way `icadapt eval` runs by default (one lane: the policy
 in this process, ``--workers 2 --slots 4``); the same with twice the slots, as many envs as the next
 has, so that what batching alone wins is told apart; and in two lanes (`icadapt.lanes`: each process
 with its own copy of the policy and 4 env slots stepped in it). Times include starting the workers and
-the lanes, as a sweep's do. Each case reports episodes/min, steps/s, each setting's ratio to the first,
-and how many of the episodes agreed with the first's one by one (success, steps, theta).
+the lanes, as a sweep's do, so a case needs a sweep's episodes (tens, not a handful) for the ratios to
+be a sweep's. Each case reports episodes/min, steps/s, each setting's ratio to the first, and how many
+of the episodes agreed with the first's one by one (success, steps, theta).
+
+``--baseline COMMIT`` first runs eval's defaults with the library of an earlier commit (a temporary git
+worktree; this script, with that commit's ``src`` first on ``PYTHONPATH``, in a fresh interpreter), case
+by case, so that each setting here also gets its ratio to that commit's defaults and its episode-by-
+episode agreement with them.
 
 Cases: the scripted expert and the demo's published in-context policy on Meta-World pick-place (state),
 and, for pick-place pixels and LIBERO #60 state and pixels, a policy of the same architecture
@@ -25,6 +32,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, replace
@@ -32,6 +41,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import icadapt  # noqa: E402
 from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
 from icadapt.fileio import atomic_path  # noqa: E402
 from icadapt.lanes import rollout_lanes  # noqa: E402
@@ -57,10 +67,10 @@ class Case:
 
 CASES = (
     Case("pick-place expert", "metaworld/pick-place-v3", "state", "expert", 16),
-    Case("pick-place state", "metaworld/pick-place-v3", "state", "demo", 8),
-    Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 8),
-    Case("libero #60 state", "libero/libero_90/60", "state", "untrained", 8),
-    Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 4),
+    Case("pick-place state", "metaworld/pick-place-v3", "state", "demo", 24),
+    Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 16),
+    Case("libero #60 state", "libero/libero_90/60", "state", "untrained", 16),
+    Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 8),
 )
 SETTINGS = (
     {"lanes": 1, "workers": 2, "slots": 4},  # icadapt eval's defaults: the baseline
@@ -84,6 +94,10 @@ def untrained_run(case: Case, root: Path) -> str:
                                  batch_size=4, progress=False, log_every=1, checkpoint_every=1), base))
 
 
+def git(*args: str) -> str:
+    return subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True).stdout.strip()
+
+
 def measure(case: Case, spec: PolicySpec, episodes: int, step_cap: int | None, lanes: int, workers: int,
             slots: int) -> tuple[dict, list]:
     task = make_task(case.task, obs_mode=case.obs_mode)
@@ -102,7 +116,23 @@ def measure(case: Case, spec: PolicySpec, episodes: int, step_cap: int | None, l
            "successes": sum(r.success for r in results), "errors": sum(r.error is not None for r in results),
            "seconds": seconds, "steps": steps, "episodes_per_minute": 60.0 * len(results) / seconds,
            "steps_per_second": steps / seconds}
-    return row, [r.outcome() for r in results]
+    # Through JSON, as a baseline's outcomes arrive: a tuple and the list it is written as compare alike.
+    return row, json.loads(json.dumps([r.outcome() for r in results]))
+
+
+def run_baseline(tree: Path, case: Case, args: argparse.Namespace, out: Path) -> tuple[dict, list]:
+    """Eval's defaults for ``case`` with the library in the worktree ``tree``, in a fresh interpreter."""
+    command = [sys.executable, str(Path(__file__).resolve()), "--defaults-only", "--out", str(out),
+               "--step-cap", str(args.step_cap), "--cases", case.name]
+    if args.episodes:
+        command += ["--episodes", str(args.episodes)]
+    if args.smoke:
+        command.append("--smoke")
+    subprocess.run(command, check=True, env={**os.environ, "PYTHONPATH": str(tree / "src")})
+    report = json.loads(out.read_text())
+    if Path(report["library"]) != (tree / "src" / "icadapt").resolve():
+        raise RuntimeError(f"the baseline ran the library at {report['library']}, not the worktree's")
+    return report["results"][0], report["outcomes"][0]
 
 
 def main() -> None:
@@ -111,39 +141,62 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, help="episodes per cell for every case (default: each case's)")
     parser.add_argument("--step-cap", type=int, default=60, help="steps an untrained policy's episode is cut at")
     parser.add_argument("--out", type=Path, default=RESULTS / "eval.json")
+    parser.add_argument("--baseline", help="also time eval's defaults with the library of this commit")
+    parser.add_argument("--defaults-only", action="store_true", help=argparse.SUPPRESS)  # how a baseline runs
     parser.add_argument("--smoke", action="store_true", help="a test that it runs: one episode per cell of the "
                                                              "first two cases, cut at 20 steps")
     args = parser.parse_args()
+    settings = SETTINGS[:1] if args.defaults_only else SETTINGS
     cases = [c for c in CASES if args.cases is None or c.name in args.cases]
     if args.smoke:
         cases, args.episodes = [c for c in cases if c.policy != "untrained"][:2], 1
-    rows, comparisons = [], []
+    rows, outcomes_of, comparisons, baselines = [], [], [], []
     load = [os.getloadavg()]
     with tempfile.TemporaryDirectory() as scratch:
-        for case in cases:
-            source = {"expert": "expert", "demo": str(DEMO_POLICY)}.get(case.policy) or untrained_run(case,
-                                                                                                   Path(scratch))
-            cap = 20 if args.smoke else args.step_cap if case.policy == "untrained" else None
-            measured = [measure(case, PolicySpec(source), args.episodes or case.episodes, cap, **setting)
-                        for setting in SETTINGS]
-            (base, base_outcomes), *_ = measured
-            for row, outcomes in measured:
-                rows.append(row)
-                comparisons.append({"case": case.name, "lanes": row["lanes"], "slots": row["slots"],
-                                    "episodes": len(outcomes),
-                                    "same_outcomes": sum(a == b for a, b in zip(base_outcomes, outcomes)),
-                                    "speedup": row["episodes_per_minute"] / base["episodes_per_minute"]})
-                c = comparisons[-1]
-                print(f"{row['case']:>20}  lanes {row['lanes']}  workers {row['workers']}  slots {row['slots']}  "
-                      f"{row['episodes']:>3} episodes  {row['seconds']:7.1f} s  {row['episodes_per_minute']:6.1f} "
-                      f"episodes/min  {row['steps_per_second']:6.1f} steps/s  {c['speedup']:.2f}x  "
-                      f"same as the first {c['same_outcomes']}/{c['episodes']}  success {row['successes']}")
-            load.append(os.getloadavg())
+        tree = Path(scratch) / "baseline"
+        if args.baseline:
+            git("worktree", "add", "--detach", str(tree), args.baseline)
+        try:
+            for case in cases:
+                # The baseline first, then this checkout, case by case: the load changes over minutes.
+                base_row = run_baseline(tree, case, args, Path(scratch) / "baseline.json") if args.baseline else None
+                source = {"expert": "expert", "demo": str(DEMO_POLICY)}.get(case.policy) or untrained_run(
+                    case, Path(scratch))
+                cap = 20 if args.smoke else args.step_cap if case.policy == "untrained" else None
+                measured = [measure(case, PolicySpec(source), args.episodes or case.episodes, cap, **setting)
+                            for setting in settings]
+                references = [("first", *measured[0])]
+                if base_row is not None:
+                    baselines.append(base_row[0])
+                    references.append(("baseline", *base_row))
+                for row, outcomes in measured:
+                    rows.append(row)
+                    outcomes_of.append(outcomes)
+                    c = {"case": case.name, "lanes": row["lanes"], "slots": row["slots"], "episodes": len(outcomes)}
+                    for name, ref, ref_outcomes in references:
+                        prefix = "" if name == "first" else "baseline_"
+                        c[f"{prefix}same_outcomes"] = sum(a == b for a, b in zip(ref_outcomes, outcomes))
+                        c[f"{prefix}speedup"] = row["episodes_per_minute"] / ref["episodes_per_minute"]
+                    comparisons.append(c)
+                    against = "".join(f"  {c[f'{p}speedup']:.2f}x, same {c[f'{p}same_outcomes']}/{c['episodes']} "
+                                      f"as the {n}" for n, p in (("first", ""), ("baseline", "baseline_"))
+                                      if f"{p}speedup" in c)
+                    print(f"{'baseline ' if args.defaults_only else ''}{row['case']:>20}  lanes {row['lanes']}  workers {row['workers']}  slots {row['slots']}  "
+                          f"{row['episodes']:>3} episodes  {row['seconds']:7.1f} s  {row['episodes_per_minute']:6.1f} "
+                          f"episodes/min  {row['steps_per_second']:6.1f} steps/s  success {row['successes']}{against}")
+                load.append(os.getloadavg())
+        finally:
+            if args.baseline:
+                git("worktree", "remove", "--force", str(tree))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     # The load averages (before, then after each case) say how much of the machine other processes took.
     machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
                "load_average": load}
-    report = {"machine": machine, "grid": GRID, "settings": SETTINGS, "results": rows, "comparisons": comparisons}
+    # Which library ran: this checkout's, or a baseline's worktree (--defaults-only under --baseline).
+    report = {"machine": machine, "grid": GRID, "settings": settings, "results": rows, "comparisons": comparisons,
+              "outcomes": outcomes_of, "library": str(Path(icadapt.__file__).resolve().parent)}
+    if args.baseline:
+        report["baseline"] = {"commit": git("rev-parse", args.baseline), "results": baselines}
     with atomic_path(args.out) as tmp:  # not write_json_atomic: sorted keys would reorder the grid
         tmp.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.out}")

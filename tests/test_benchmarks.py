@@ -53,9 +53,10 @@ def test_policy_benchmark_runs_and_sets_icadapt_against_the_reference(tmp_path):
 
 
 @pytest.mark.slow
-def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
-    result = run_benchmark("bench_eval.py", tmp_path / "eval.json")
-    assert {"machine", "grid", "settings", "results", "comparisons"} <= set(result)
+def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two_and_a_baseline_commit(tmp_path):
+    # The baseline at HEAD: a worktree of this commit, so its episodes are this checkout's.
+    result = run_benchmark("bench_eval.py", tmp_path / "eval.json", 600, "--baseline", "HEAD")
+    assert {"machine", "grid", "settings", "results", "comparisons", "outcomes", "baseline"} <= set(result)
     settings = [(s["lanes"], s["slots"]) for s in result["settings"]]
     assert settings == [(1, 4), (1, 8), (2, 4)]
     cases = ("pick-place expert", "pick-place state")
@@ -63,8 +64,10 @@ def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two(tmp_path):
     assert [(r["case"], r["lanes"], r["slots"]) for r in rows] == [(c, *s) for c in cases for s in settings]
     for r in rows:
         assert r["episodes"] == 2 and r["errors"] == 0 and r["episodes_per_minute"] > 0
-    # The same seeds in one lane and in two: the same episodes.
-    assert all(c["same_outcomes"] == 2 for c in result["comparisons"])
+    # The same seeds in one lane and in two, and with the baseline's library: the same episodes.
+    assert all(c["same_outcomes"] == 2 and c["baseline_same_outcomes"] == 2 for c in result["comparisons"])
+    assert [r["case"] for r in result["baseline"]["results"]] == list(cases)
+    assert all((r["lanes"], r["slots"]) == (1, 4) for r in result["baseline"]["results"])
 
 
 @pytest.mark.slow

@@ -246,6 +246,7 @@ class DiffusionPolicy(nn.Module):
         b = estimate[:, None, self.action_dim :]
         return (chunk - b) / k.clamp(min=MIN_GAIN)
 
+    @torch.inference_mode()  # the context buffer holds inference tensors (select_action), changed only in this mode
     def reset(self, indices: Sequence[int] | None = None) -> None:
         """Forget the context, the queued actions and the episode seed of all env slots, or of ``indices`` only."""
         if indices is None:
@@ -300,7 +301,7 @@ class DiffusionPolicy(nn.Module):
         short = min(cfg.n_act, cfg.n_act_warmup) if cfg.n_act_warmup else cfg.n_act
         return torch.where(full, cfg.n_act, short)
 
-    @torch.no_grad()
+    @torch.inference_mode()  # not no_grad: skipping autograd's version counters saves ~10% of a chunk on a CPU
     def select_action(self, obs_batch: dict[str, np.ndarray | torch.Tensor],
                       generator: torch.Generator | None = None) -> np.ndarray:
         """One env step for N envs: ``{"state": (N, D), ["pixels": (N, H, W, 3)]} -> (N, A)`` commanded actions.
