@@ -18,8 +18,9 @@ by case, so that each setting here also gets its ratio to that commit's defaults
 episode agreement with them.
 
 Cases: the scripted expert and the demo's published in-context policy on Meta-World pick-place (state),
-and, for pick-place pixels and LIBERO #60 state and pixels, a policy of the same architecture
-(`cpu` preset, icadapt's design) trained for one step on two expert demonstrations. Its weights do
+the published icadapt policy of LIBERO #60 (state), and, for pick-place pixels and LIBERO #60 pixels, a
+policy of the `cpu` preset's shape (icadapt's design) trained for one step on two expert
+demonstrations, since no pixel policy is published that succeeds. Its weights do
 not change what a step costs, but an untrained policy fails every episode, so its episodes are cut
 at ``--step-cap`` steps (a benchmark's budget, not the task's limit): compare steps/s across cases,
 episodes/min within one. Prints a table and writes the numbers as JSON. ``--smoke`` runs one episode
@@ -52,7 +53,6 @@ from icadapt.sweep import grid_cells  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DEMO_POLICY = ROOT / "docs" / "results" / "demo" / "pretrained" / "in-context"
 GRID = "additive:x:-0.3..0.3:2"
 
 
@@ -61,15 +61,15 @@ class Case:
     name: str
     task: str
     obs_mode: str
-    policy: str  # "expert", "demo" (the published policy) or "untrained" (built here)
+    policy: str  # "expert", "untrained" (built here) or a published pretrained directory, relative to the repository
     episodes: int  # per cell
 
 
 CASES = (
     Case("pick-place expert", "metaworld/pick-place-v3", "state", "expert", 16),
-    Case("pick-place state", "metaworld/pick-place-v3", "state", "demo", 24),
+    Case("pick-place state", "metaworld/pick-place-v3", "state", "docs/results/demo/pretrained/in-context", 24),
     Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 16),
-    Case("libero #60 state", "libero/libero_90/60", "state", "untrained", 16),
+    Case("libero #60 state", "libero/libero_90/60", "state", "docs/results/fig3-libero-60-epyc/pretrained/A-icadapt", 8),
     Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 8),
 )
 SETTINGS = (
@@ -92,6 +92,12 @@ def untrained_run(case: Case, root: Path) -> str:
     base = PRESETS["cpu"].replace(pixels_with_state=case.obs_mode == "pixels")
     return str(train(TrainConfig(data=str(data), out=str(data.with_suffix("")), preset="cpu", steps=1,
                                  batch_size=4, progress=False, log_every=1, checkpoint_every=1), base))
+
+
+def policy_source(case: Case, scratch: Path) -> str:
+    if case.policy == "expert":
+        return "expert"
+    return untrained_run(case, scratch) if case.policy == "untrained" else str(ROOT / case.policy)
 
 
 def git(*args: str) -> str:
@@ -160,8 +166,7 @@ def main() -> None:
             for case in cases:
                 # The baseline first, then this checkout, case by case: the load changes over minutes.
                 base_row = run_baseline(tree, case, args, Path(scratch) / "baseline.json") if args.baseline else None
-                source = {"expert": "expert", "demo": str(DEMO_POLICY)}.get(case.policy) or untrained_run(
-                    case, Path(scratch))
+                source = policy_source(case, Path(scratch))
                 cap = 20 if args.smoke else args.step_cap if case.policy == "untrained" else None
                 measured = [measure(case, PolicySpec(source), args.episodes or case.episodes, cap, **setting)
                             for setting in settings]
