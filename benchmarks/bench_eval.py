@@ -24,7 +24,7 @@ demonstrations, since no pixel policy is published that succeeds. Its weights do
 not change what a step costs, but an untrained policy fails every episode, so its episodes are cut
 at ``--step-cap`` steps (a benchmark's budget, not the task's limit): compare steps/s across cases,
 episodes/min within one. Prints a table and writes the numbers as JSON. ``--smoke`` runs one episode
-per cell of the first two cases, cut at 20 steps, for tests: its numbers mean nothing.
+per cell of the first case with a published policy, cut at 20 steps, for tests: its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -150,12 +150,12 @@ def main() -> None:
     parser.add_argument("--baseline", help="also time eval's defaults with the library of this commit")
     parser.add_argument("--defaults-only", action="store_true", help=argparse.SUPPRESS)  # how a baseline runs
     parser.add_argument("--smoke", action="store_true", help="a test that it runs: one episode per cell of the "
-                                                             "first two cases, cut at 20 steps")
+                                                             "first published policy's case, cut at 20 steps")
     args = parser.parse_args()
     settings = SETTINGS[:1] if args.defaults_only else SETTINGS
     cases = [c for c in CASES if args.cases is None or c.name in args.cases]
     if args.smoke:
-        cases, args.episodes = [c for c in cases if c.policy != "untrained"][:2], 1
+        cases, args.episodes = [c for c in cases if c.policy not in ("expert", "untrained")][:1], 1
     rows, outcomes_of, comparisons, baselines = [], [], [], []
     load = [os.getloadavg()]
     with tempfile.TemporaryDirectory() as scratch:

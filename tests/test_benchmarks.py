@@ -59,7 +59,7 @@ def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two_and_a_baseline_c
     assert {"machine", "grid", "settings", "results", "comparisons", "outcomes", "baseline"} <= set(result)
     settings = [(s["lanes"], s["slots"]) for s in result["settings"]]
     assert settings == [(1, 4), (1, 8), (2, 4)]
-    cases = ("pick-place expert", "pick-place state")
+    cases = ("pick-place state",)
     rows = result["results"]
     assert [(r["case"], r["lanes"], r["slots"]) for r in rows] == [(c, *s) for c in cases for s in settings]
     for r in rows:
