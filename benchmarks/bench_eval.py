@@ -61,7 +61,7 @@ class Case:
     name: str
     task: str
     obs_mode: str
-    policy: str  # "expert", "untrained" (built here) or a published pretrained directory, relative to the repository
+    policy: str  # "expert", "untrained" (built here) or a published pretrained directory in the repository
     episodes: int  # per cell
 
 
@@ -69,7 +69,8 @@ CASES = (
     Case("pick-place expert", "metaworld/pick-place-v3", "state", "expert", 16),
     Case("pick-place state", "metaworld/pick-place-v3", "state", "docs/results/demo/pretrained/in-context", 24),
     Case("pick-place pixels", "metaworld/pick-place-v3", "pixels", "untrained", 16),
-    Case("libero #60 state", "libero/libero_90/60", "state", "docs/results/fig3-libero-60-epyc/pretrained/A-icadapt", 8),
+    Case("libero #60 state", "libero/libero_90/60", "state",
+         "docs/results/fig3-libero-60-epyc/pretrained/A-icadapt", 8),
     Case("libero #60 pixels", "libero/libero_90/60", "pixels", "untrained", 8),
 )
 SETTINGS = (
@@ -186,8 +187,9 @@ def main() -> None:
                     against = "".join(f"  {c[f'{p}speedup']:.2f}x, same {c[f'{p}same_outcomes']}/{c['episodes']} "
                                       f"as the {n}" for n, p in (("first", ""), ("baseline", "baseline_"))
                                       if f"{p}speedup" in c)
-                    print(f"{'baseline ' if args.defaults_only else ''}{row['case']:>20}  lanes {row['lanes']}  workers {row['workers']}  slots {row['slots']}  "
-                          f"{row['episodes']:>3} episodes  {row['seconds']:7.1f} s  {row['episodes_per_minute']:6.1f} "
+                    side = "baseline " if args.defaults_only else ""
+                    print(f"{side}{row['case']:>20}  lanes {row['lanes']}  workers {row['workers']}  "
+                          f"slots {row['slots']}  {row['episodes']:>3} episodes  {row['seconds']:7.1f} s  {row['episodes_per_minute']:6.1f} "
                           f"episodes/min  {row['steps_per_second']:6.1f} steps/s  success {row['successes']}{against}")
                 load.append(os.getloadavg())
         finally:
