@@ -10,7 +10,8 @@ from icadapt.dynamics import Additive, AdditiveFixed, parse_dynamics, parse_swee
 from icadapt.errors import InputError
 
 LANES_HELP = ("processes that each run their own copy of the policy over their share of the episodes (on a CPU, "
-              "inference is most of a learned policy's time: 2 lanes use 2 cores)")
+              "inference is most of a learned policy's time: 2 lanes with --workers 0 use 2 cores, up to 1.8x "
+              "the episodes/min of one lane on a 2-core machine)")
 
 # --- eval -----------------------------------------------------------------------------------------
 
