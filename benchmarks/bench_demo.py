@@ -24,16 +24,14 @@ import tempfile
 import time
 from pathlib import Path
 
+from worktree import git, worktree  # beside this file
+
 from icadapt.fileio import atomic_path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 # The last commit before the demo trained and swept side by side and swept in lanes.
 BASELINE = "546e7fa"
-
-
-def git(*args: str) -> str:
-    return subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True).stdout.strip()
 
 
 def run_demo(src: Path, out: Path, profile: str) -> float:
@@ -70,9 +68,7 @@ def main() -> None:
     profile = "smoke" if args.smoke else args.profile
     sides = {}
     with tempfile.TemporaryDirectory() as scratch:
-        tree = Path(scratch) / "baseline"
-        git("worktree", "add", "--detach", str(tree), args.baseline)
-        try:
+        with worktree(args.baseline, Path(scratch) / "baseline") as tree:
             for name, src in (("baseline", tree / "src"), ("this checkout", ROOT / "src")):
                 out = (args.keep.resolve() if args.keep else Path(scratch) / "demos") / name.replace(" ", "-")
                 out.parent.mkdir(parents=True, exist_ok=True)
@@ -80,8 +76,6 @@ def main() -> None:
                 sides[name] = {"seconds": seconds, "bar": result_bar(out)}
                 print(f"{name}: {seconds:.0f} s, result bar {'met' if sides[name]['bar']['met'] else 'NOT met'}",
                       flush=True)
-        finally:
-            git("worktree", "remove", "--force", str(tree))
     ratio = sides["baseline"]["seconds"] / sides["this checkout"]["seconds"]
     print(f"\nbaseline {args.baseline}: {sides['baseline']['seconds']:.0f} s; this checkout "
           f"({git('rev-parse', '--short', 'HEAD')}): {sides['this checkout']['seconds']:.0f} s; {ratio:.2f}x faster")

@@ -37,10 +37,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from worktree import git, worktree  # noqa: E402  (beside this file)
 
 import icadapt  # noqa: E402
 from icadapt.envs import make_task  # noqa: E402  (after OMP_NUM_THREADS, which numpy reads on import)
@@ -101,10 +104,6 @@ def policy_source(case: Case, scratch: Path) -> str:
     return untrained_run(case, scratch) if case.policy == "untrained" else str(ROOT / case.policy)
 
 
-def git(*args: str) -> str:
-    return subprocess.run(["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True).stdout.strip()
-
-
 def measure(case: Case, spec: PolicySpec, episodes: int, step_cap: int | None, lanes: int, workers: int,
             slots: int) -> tuple[dict, list]:
     task = make_task(case.task, obs_mode=case.obs_mode)
@@ -160,41 +159,36 @@ def main() -> None:
     rows, outcomes_of, comparisons, baselines = [], [], [], []
     load = [os.getloadavg()]
     with tempfile.TemporaryDirectory() as scratch:
-        tree = Path(scratch) / "baseline"
-        if args.baseline:
-            git("worktree", "add", "--detach", str(tree), args.baseline)
-        try:
+        baseline = worktree(args.baseline, Path(scratch) / "baseline") if args.baseline else nullcontext()
+        with baseline as tree:
             for case in cases:
                 # The baseline first, then this checkout, case by case: the load changes over minutes.
-                base_row = run_baseline(tree, case, args, Path(scratch) / "baseline.json") if args.baseline else None
+                base_row = run_baseline(tree, case, args, Path(scratch) / "baseline.json") if tree else None
                 source = policy_source(case, Path(scratch))
                 cap = 20 if args.smoke else args.step_cap if case.policy == "untrained" else None
                 measured = [measure(case, PolicySpec(source), args.episodes or case.episodes, cap, **setting)
                             for setting in settings]
-                references = [("first", *measured[0])]
+                references = [("", "the first", *measured[0])]
                 if base_row is not None:
                     baselines.append(base_row[0])
-                    references.append(("baseline", *base_row))
+                    references.append(("baseline_", "the baseline", *base_row))
                 for row, outcomes in measured:
                     rows.append(row)
                     outcomes_of.append(outcomes)
                     c = {"case": case.name, "lanes": row["lanes"], "slots": row["slots"], "episodes": len(outcomes)}
-                    for name, ref, ref_outcomes in references:
-                        prefix = "" if name == "first" else "baseline_"
-                        c[f"{prefix}same_outcomes"] = sum(a == b for a, b in zip(ref_outcomes, outcomes))
-                        c[f"{prefix}speedup"] = row["episodes_per_minute"] / ref["episodes_per_minute"]
+                    against = ""
+                    for prefix, label, ref, ref_outcomes in references:
+                        same = sum(a == b for a, b in zip(ref_outcomes, outcomes))
+                        speedup = row["episodes_per_minute"] / ref["episodes_per_minute"]
+                        c[f"{prefix}same_outcomes"], c[f"{prefix}speedup"] = same, speedup
+                        against += f"  {speedup:.2f}x, same {same}/{len(outcomes)} as {label}"
                     comparisons.append(c)
-                    against = "".join(f"  {c[f'{p}speedup']:.2f}x, same {c[f'{p}same_outcomes']}/{c['episodes']} "
-                                      f"as the {n}" for n, p in (("first", ""), ("baseline", "baseline_"))
-                                      if f"{p}speedup" in c)
                     side = "baseline " if args.defaults_only else ""
                     print(f"{side}{row['case']:>20}  lanes {row['lanes']}  workers {row['workers']}  "
-                          f"slots {row['slots']}  {row['episodes']:>3} episodes  {row['seconds']:7.1f} s  {row['episodes_per_minute']:6.1f} "
-                          f"episodes/min  {row['steps_per_second']:6.1f} steps/s  success {row['successes']}{against}")
+                          f"slots {row['slots']}  {row['episodes']:>3} episodes  {row['seconds']:7.1f} s  "
+                          f"{row['episodes_per_minute']:6.1f} episodes/min  {row['steps_per_second']:6.1f} steps/s  "
+                          f"success {row['successes']}{against}")
                 load.append(os.getloadavg())
-        finally:
-            if args.baseline:
-                git("worktree", "remove", "--force", str(tree))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     # The load averages (before, then after each case) say how much of the machine other processes took.
     machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
