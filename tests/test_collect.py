@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from icadapt.cli import main
-from icadapt.data.collect import CollectConfig, collect
+from icadapt.data.collect import CollectConfig, collect, expert_episodes
 from icadapt.data.episodes import read_episodes
+from icadapt.errors import InputError
 from icadapt.provenance import environment, git_commit
 
 
@@ -99,3 +100,70 @@ def test_noop_rule_keeps_gripper_changes_and_drops_pauses():
         dtype=np.float32,
     )
     np.testing.assert_array_equal(remove_noops(actions, (0, 1, 2), (3,)), [1, 3, 6])
+
+
+def test_dagger_collection_stores_what_the_simulator_executed_and_the_experts_labels(tmp_path):
+    from icadapt.config import TrainConfig
+    from icadapt.dynamics import parse_dynamics
+    from icadapt.envs import make_task
+    from icadapt.policies import PolicySpec
+    from icadapt.policy import PolicyConfig
+    from icadapt.records import EpisodeJob
+    from icadapt.rollout import rollout
+    from icadapt.training import train
+
+    short = ("max_episode_steps=60",)
+    demos = collect(CollectConfig(task="metaworld/reach-v3", out=tmp_path / "demos.hdf5", episodes=2, seed=0,
+                                  task_options=short, progress=False)).path
+    tiny = PolicyConfig(history=2, horizon=4, n_act=2, width=32, layers=1, heads=2)
+    run = train(TrainConfig(data=str(demos), out=str(tmp_path / "run"), steps=2, batch_size=4, warmup_steps=1,
+                            checkpoint_every=2, log_every=1, normalizer_windows=50, history=2, progress=False),
+                base_policy=tiny)
+    spec = "additive:x:U(-0.5,0.5)"
+    report = collect(CollectConfig(task="metaworld/reach-v3", out=tmp_path / "dagger.hdf5", episodes=2, seed=7,
+                                   task_options=short, policy=str(run), dynamics=spec, include=demos,
+                                   progress=False))
+    # An untrained run fails, and its episodes are kept all the same: they hold the states DAgger is for.
+    assert report.kept == 2 and report.succeeded == 0 and report.included == 2
+    assert "kept 2/2 policy episodes (0 successful)" in str(report) and "after 2 included episodes" in str(report)
+    ef, base = read_episodes(report.path), read_episodes(demos)
+    assert ef.settings["policy"] == str(run) and ef.settings["dynamics"] == spec
+    assert ef.settings["included"] == {"path": str(demos), "episodes": 2}
+    assert len(ef.episodes) == 4
+    for copied, original in zip(ef.episodes[:2], base.episodes):
+        np.testing.assert_array_equal(copied.actions, original.actions)
+        np.testing.assert_array_equal(copied.obs["state"], original.obs["state"])
+    rolled = ef.episodes[2:]
+    assert all(len(ep) == 60 and ep.labels is not None and not ep.attrs["success"] for ep in rolled)
+
+    # The actions are what the simulator executed: the run's commands under each episode's theta, clipped
+    # to the box. The same run on the same seeds and dynamics, traced, gives them.
+    task = make_task("metaworld/reach-v3", max_episode_steps=60)
+    jobs = [EpisodeJob(index=k, seed=7 + k, dynamics=parse_dynamics(spec)) for k in range(2)]
+    traced = rollout(task, PolicySpec(source=str(run)).build(task), jobs, slots=1, workers=0, traces=True)
+    for ep, result in zip(rolled, traced):
+        np.testing.assert_allclose(ep.actions, np.clip(result.trace.executed, -1, 1).astype(np.float32), atol=1e-6)
+        assert np.abs(result.trace.executed - result.trace.commanded).max() > 0.01  # the bias acted
+    # The labels are the expert's actions at the states the run reached: at the reset state, the first one
+    # is the expert's own first action on that seed.
+    for ep, seed in zip(rolled, (7, 8)):
+        (expert_ep, _), = expert_episodes(task, task.make_expert(), [seed])
+        np.testing.assert_array_equal(ep.labels[0], expert_ep.actions[0])
+        np.testing.assert_array_equal(ep.obs["state"][0], expert_ep.obs["state"][0])
+        assert not np.allclose(ep.labels, ep.actions)
+
+
+def test_dagger_collection_refuses_noise_and_a_file_of_another_task(tmp_path):
+    with pytest.raises(InputError, match="--noise applies to the scripted expert"):
+        CollectConfig(task="metaworld/reach-v3", out=tmp_path / "x.hdf5", policy="runs/a", noise=0.1)
+    with pytest.raises(InputError, match="dynamics spec 'additive:q:1'"):
+        CollectConfig(task="metaworld/reach-v3", out=tmp_path / "x.hdf5", dynamics="additive:q:1")
+    other = collect(CollectConfig(task="metaworld/reach-v3", out=tmp_path / "reach.hdf5", episodes=1,
+                                  task_options=("max_episode_steps=60",), progress=False)).path
+    with pytest.raises(InputError, match=r"--include .*reach.hdf5: its episodes are of task 'metaworld/reach-v3'"):
+        collect(CollectConfig(task="metaworld/push-v3", out=tmp_path / "push.hdf5", episodes=1, include=other,
+                              progress=False))
+    with pytest.raises(InputError, match="recorded with other task settings"):
+        collect(CollectConfig(task="metaworld/reach-v3", out=tmp_path / "long.hdf5", episodes=1, include=other,
+                              progress=False))
+    assert not (tmp_path / "push.hdf5").exists() and not (tmp_path / "long.hdf5").exists()

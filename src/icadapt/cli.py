@@ -167,7 +167,7 @@ def _commands() -> dict[str, Command]:
     )
 
     return {
-        "collect": (CollectConfig, _collect, "roll out a task's scripted expert into an HDF5 episode file"),
+        "collect": (CollectConfig, _collect, "roll out a task's scripted expert, or a run it labels (DAgger), into an HDF5 episode file"),
         "train": (TrainConfig, _train, "train a history-conditioned diffusion policy under randomized dynamics"),
         "eval": (EvalConfig, _eval, "sweep a policy over action dynamics: success with 95% CIs, RED, plot"),
         "demo": (DemoConfig, _demo, "collect, train an in-context and a reactive policy, sweep both, write a report"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from icadapt.dynamics import parse_dynamics
 from icadapt.errors import InputError
 
 # --- collect --------------------------------------------------------------------------------------
@@ -24,6 +25,16 @@ class CollectConfig:
     task_options: tuple[str, ...] = field(default=(), metadata={
         "help": "the task's settings as KEY=VALUE, e.g. camera=workspace image_size=96 (Meta-World pixels)"})
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on executed expert actions (DART); labels stay clean"})
+    policy: str = field(default="expert", metadata={
+        "help": "who acts: 'expert' (the task's scripted expert), or a training run or pretrained directory, which "
+                "then acts while the scripted expert labels every state it visits (DAgger); its episodes are all "
+                "kept, failed ones too"})
+    dynamics: str = field(default="none", metadata={
+        "help": "the action dynamics the episodes run under, theta drawn from each episode's seed, e.g. "
+                "'affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)'; the executed actions are stored"})
+    include: Path | None = field(default=None, metadata={
+        "help": "an episode file of the same task whose episodes are written first (DAgger's aggregate: "
+                "the demonstrations, then the new rollouts)"})
     drop_noops: bool = field(default=True, metadata={"help": "remove no-op steps (OpenVLA's rule)"})
     overwrite: bool = field(default=False, metadata={"help": "replace an existing output file"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
@@ -33,6 +44,12 @@ class CollectConfig:
             raise InputError(f"--episodes must be in 1..{MAX_COLLECT_EPISODES}, got {self.episodes}")
         if self.noise < 0:
             raise InputError(f"--noise must be >= 0, got {self.noise}")
+        if not isinstance(self.policy, str) or not self.policy:
+            raise InputError(f"--policy must be 'expert' or a run directory, got {self.policy!r}")
+        if self.noise and self.policy != "expert":
+            raise InputError(f"--noise applies to the scripted expert, not to --policy {self.policy!r} (a run "
+                             "acting is already off the expert's distribution)")
+        parse_dynamics(self.dynamics)
 
 
 # --- import-libero, export-lerobot ----------------------------------------------------------------
