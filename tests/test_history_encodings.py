@@ -273,3 +273,81 @@ def test_the_least_squares_estimator_tells_gain_from_bias():
     estimate = policy.eval().estimate_dynamics(dataset.windows(np.arange(5, 205, 5), theta)).numpy()
     assert np.corrcoef(estimate[:, 0], theta[:, 0])[0, 1] > 0.7  # [k - 1 (2 dims), b (2 dims)]
     assert np.corrcoef(estimate[:, 2], theta[:, 1])[0, 1] > 0.85
+    # The read-out is an inverse-dynamics model in its own right: online least squares on it reads both too.
+    policy.set_inference(estimator_fit="direct")
+    direct = policy.estimate_dynamics(dataset.windows(np.arange(5, 205, 5), theta)).numpy()
+    assert np.corrcoef(direct[:, 0], theta[:, 0])[0, 1] > 0.7
+    assert np.corrcoef(direct[:, 2], theta[:, 1])[0, 1] > 0.85
+
+
+def _explicit_fit(command: np.ndarray, executed: np.ndarray, prior: float) -> tuple[float, float]:
+    """The (k, b) minimizing sum (e - k c - b)^2 + prior ((k - 1)^2 + b^2), as an augmented least-squares problem."""
+    rows = np.concatenate([np.stack([command, np.ones_like(command)], 1), np.sqrt(prior) * np.eye(2)])
+    target = np.concatenate([executed, np.sqrt(prior) * np.array([1.0, 0.0])])
+    return tuple(np.linalg.lstsq(rows, target, rcond=None)[0])
+
+
+def test_the_direct_fit_is_online_least_squares_on_the_read_out_over_the_episode():
+    """With ``estimator_fit="direct"`` and an episode memory, the estimate after step t is the explicit
+    adapter's fit (prior 1 at k = 1, b = 0) of every executed action read since the episode began on its
+    command, in action units, each dimension leaving out the steps read at the action bound."""
+    from icadapt.policy.policy import ACTION_BOUND, DIRECT_PRIOR
+
+    steps = 10
+    policy = _least_squares_policy(estimator_fit="direct", estimator_memory="episode")
+    states, commands, estimates = _point_mass_rollout(policy, steps, gain=0.5, bias=0.3)
+    for t in range(1, steps):
+        inputs = policy.prepare_context(_window(states, commands, t, t))
+        command, executed, valid = (x.detach().numpy() for x in policy.denoiser.read_transitions(inputs))
+        command = policy.normalizer.unnormalize("action", torch.as_tensor(command)).numpy()
+        executed = policy.normalizer.unnormalize("action", torch.as_tensor(executed)).numpy()
+        for slot in range(2):
+            for dim in range(2):
+                keep = valid[slot] & (np.abs(executed[slot, :, dim]) < ACTION_BOUND)
+                k, b = _explicit_fit(command[slot, keep, dim], executed[slot, keep, dim], DIRECT_PRIOR)
+                np.testing.assert_allclose(estimates[slot, t, [dim, 2 + dim]], [k - 1.0, b], atol=1e-4)
+
+
+def test_the_direct_fit_leaves_a_step_read_at_the_bound_out_of_that_dimension_only():
+    policy = _least_squares_policy(estimator_fit="direct")
+    states, commands, _ = _point_mass_rollout(policy, 5)
+    inputs = policy.prepare_context(_window(states, commands, 4, 3))
+    inside = policy._direct_sums(inputs).detach()
+    read = policy.denoiser.read_executed
+    at_bound = policy.normalizer.normalize("action", torch.tensor([1.0, 0.0]))[0]
+
+    def clipped_first_x(pairs):
+        executed = read(pairs).clone()
+        executed[:, 0, 0] = at_bound
+        return executed
+
+    policy.denoiser.read_executed = clipped_first_x
+    counts = policy._direct_sums(inputs)[:, 0].detach()
+    np.testing.assert_array_equal(counts.numpy(), inside[:, 0].numpy() - np.array([[1.0, 0.0], [1.0, 0.0]]))
+
+
+def test_the_direct_fit_changes_the_inversion_and_not_the_nominal_chunk():
+    """The denoiser samples the same nominal chunk whichever fit inverts it: ``k c + b`` agrees."""
+    policy = _least_squares_policy()
+    states, commands, _ = _point_mass_rollout(policy, 6)
+    context = _window(states, commands, 5, 3)
+    nominal = []
+    for fit in ("learned", "direct"):
+        policy.set_inference(estimator_fit=fit)
+        estimate = policy.estimate_dynamics(context)
+        chunk = policy.predict_chunk(context, torch.Generator().manual_seed(0))
+        k, b = 1.0 + estimate[:, None, :2], estimate[:, None, 2:]
+        nominal.append(chunk * k.clamp(min=0.2) + b)
+    assert (policy.estimate_dynamics(context) - estimate).abs().max() == 0  # direct is the last one set
+    np.testing.assert_allclose(nominal[0].numpy(), nominal[1].numpy(), atol=1e-5)
+
+
+def test_only_a_least_squares_estimator_with_inverse_compensation_has_a_direct_fit():
+    with pytest.raises(ValueError, match="estimator_fit"):
+        PolicyConfig(history=2, obs_encoder="state", history_encoding="estimator", compensation="inverse",
+                     estimator_fit="direct")
+    with pytest.raises(ValueError, match="estimator_fit"):
+        PolicyConfig(history=2, obs_encoder="state", history_encoding="estimator", estimator="least-squares",
+                     estimator_fit="direct")
+    with pytest.raises(ValueError, match="estimator_fit"):
+        _least_squares_policy(estimator_fit="closed-form")

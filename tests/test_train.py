@@ -259,6 +259,12 @@ def test_an_evaluation_may_give_a_least_squares_estimator_the_whole_episode(data
     assert "estimator_memory" not in PolicySpec(str(ls)).to_dict()
     with pytest.raises(ValueError, match="estimator_memory applies to a run"):
         PolicySpec("expert", estimator_memory="episode")
+    direct = PolicySpec(str(ls), estimator_memory="episode", estimator_fit="direct")
+    assert direct.build(task=None).config.estimator_fit == "direct"
+    assert direct.label == "ls (estimator_memory episode, estimator_fit direct)"
+    assert PolicySpec.from_dict(direct.to_dict()) == direct and "estimator_fit" not in spec.to_dict()
+    with pytest.raises(ValueError, match="estimator_fit applies to a run"):
+        PolicySpec("expert", estimator_fit="direct")
     with pytest.raises(ValueError, match="estimator_memory must be 'window' unless the estimator is least-squares"):
         PolicySpec(str(train(config(data, tmp_path / "actions", steps=2, checkpoint_every=2))),
                    estimator_memory="episode").build(task=None)

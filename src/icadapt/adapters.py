@@ -29,10 +29,8 @@ import numpy as np
 from icadapt.data.episodes import Episode
 from icadapt.dynamics import Dynamics
 from icadapt.envs.base import EpisodeSeeded, Policy
-
-# The smallest estimated gain a command divides by, as in the policy's own inverse compensation.
 from icadapt.errors import InputError, MissingKeyError, StateError
-from icadapt.policy.policy import MIN_GAIN
+from icadapt.policy.policy import ACTION_BOUND, DIRECT_PRIOR, MIN_GAIN
 
 
 @dataclass(frozen=True)
@@ -146,11 +144,12 @@ class ExplicitEstimator(_NominalWrapper):
     there the simulator clipped the execution, which no affine map explains. This biases k low;
     selecting instead on the execution the estimate predicts, ``|k c_i + b| < bound``, would feed
     the estimate's errors back into which steps it sees, which is worse in closed loop
-    (docs/design-notes.md#explicit-selection).
+    (docs/design-notes.md#explicit-selection). Its default prior and bound, and the smallest gain it
+    divides by, are the policy's own (``estimator_fit="direct"`` is this fit on the policy's read-out).
     """
 
     def __init__(self, nominal: Policy, model: InverseDynamics, motion_dims: Sequence[int],
-                 prior: float = 1.0, forgetting: float = 1.0, action_bound: float = 1.0,
+                 prior: float = DIRECT_PRIOR, forgetting: float = 1.0, action_bound: float = ACTION_BOUND,
                  key: str = "state") -> None:
         if not 0.0 < forgetting <= 1.0:
             raise InputError(f"forgetting must be in (0, 1], got {forgetting}")

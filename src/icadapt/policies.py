@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable
 from icadapt.envs import Policy, Task
 from icadapt.errors import InputError, StateError
 from icadapt.fields import build, parse_key_values, read_fields
-from icadapt.policy.config import COMMAND_UNITS, ESTIMATOR_MEMORIES
+from icadapt.policy.config import COMMAND_UNITS, ESTIMATOR_FITS, ESTIMATOR_MEMORIES
 
 if TYPE_CHECKING:
     import torch
@@ -130,9 +130,10 @@ class PolicySpec:
     inverse-dynamics model fitted on ``options.data`` (by default the run's training demonstrations) and
     weighs a step ``options.forgetting ** age`` (below 1 for dynamics that drift within an episode). ``n_act``,
     ``n_act_warmup``, ``num_inference_steps`` (DDIM's steps per chunk) and ``command_units`` (``model``
-    sends a run with ``action_scale`` s its commands undivided, s x the env's units) and ``estimator_memory``
-    (``episode``: a least-squares estimator fits every transition since the episode began) override the
-    run's (`PolicyConfig`); None keeps what it was trained with.
+    sends a run with ``action_scale`` s its commands undivided, s x the env's units), ``estimator_memory``
+    (``episode``: a least-squares estimator fits every transition since the episode began) and
+    ``estimator_fit`` (``direct``: it inverts online least squares on its read-out, not its learned map)
+    override the run's (`PolicyConfig`); None keeps what it was trained with.
     Where the policy runs is not part of the spec (the executor says, `build`'s ``device``): a
     sweep's description holds the spec, and a sweep resumed on another device resumes.
     """
@@ -147,6 +148,7 @@ class PolicySpec:
     num_inference_steps: int | None = None
     command_units: str | None = None
     estimator_memory: str | None = None
+    estimator_fit: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, str) or not self.source:
@@ -169,6 +171,9 @@ class PolicySpec:
         if self.estimator_memory is not None and (self.is_expert or self.estimator_memory not in ESTIMATOR_MEMORIES):
             raise InputError(f"policy estimator_memory applies to a run and must be one of {ESTIMATOR_MEMORIES}, got "
                              f"{self.estimator_memory!r} for {self.source!r}")
+        if self.estimator_fit is not None and (self.is_expert or self.estimator_fit not in ESTIMATOR_FITS):
+            raise InputError(f"policy estimator_fit applies to a run and must be one of {ESTIMATOR_FITS}, got "
+                             f"{self.estimator_fit!r} for {self.source!r}")
         if self.command_units == "model" and self.adapter != "none":
             raise InputError(f"policy command_units 'model' cannot be combined with adapter {self.adapter!r}: an "
                              "adapter turns env-unit actions into env-unit commands")
@@ -206,7 +211,7 @@ class PolicySpec:
         """The run's inference settings this spec overrides (`icadapt.checkpoint.load_policy`'s keywords)."""
         overrides = (("n_act", self.n_act), ("n_act_warmup", self.n_act_warmup),
                      ("num_inference_steps", self.num_inference_steps), ("command_units", self.command_units),
-                     ("estimator_memory", self.estimator_memory))
+                     ("estimator_memory", self.estimator_memory), ("estimator_fit", self.estimator_fit))
         return {k: v for k, v in overrides if v is not None}
 
     @property
@@ -259,7 +264,7 @@ class PolicySpec:
                 "data": "", "n_act": self.n_act, "n_act_warmup": self.n_act_warmup, "forgetting": 1.0}
         spec.update(dataclasses.asdict(self.options))
         # Only where set: the sweeps written before it existed describe themselves as they did, and resume.
-        for key in ("num_inference_steps", "command_units", "estimator_memory"):
+        for key in ("num_inference_steps", "command_units", "estimator_memory", "estimator_fit"):
             if getattr(self, key) is not None:
                 spec[key] = getattr(self, key)
         return spec
@@ -275,7 +280,7 @@ class PolicySpec:
         return cls(source=str(data["source"]), noise=float(data["noise"]), seed=int(data["seed"]), adapter=adapter,
                    options=options, n_act=data.get("n_act"), n_act_warmup=data.get("n_act_warmup"),
                    num_inference_steps=data.get("num_inference_steps"), command_units=data.get("command_units"),
-                   estimator_memory=data.get("estimator_memory"))
+                   estimator_memory=data.get("estimator_memory"), estimator_fit=data.get("estimator_fit"))
 
 
 _OWN_KEYS = {f.name for f in dataclasses.fields(PolicySpec)} - {"options"}

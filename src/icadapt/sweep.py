@@ -296,7 +296,8 @@ def _adapter_options(cfg: EvalConfig) -> Any:
 def run_eval(cfg: EvalConfig) -> SweepResult:
     policy = PolicySpec(cfg.policy, adapter=cfg.adapter, options=_adapter_options(cfg), n_act=cfg.n_act,
                         n_act_warmup=cfg.n_act_warmup, num_inference_steps=cfg.num_inference_steps,
-                        command_units=cfg.command_units, estimator_memory=cfg.estimator_memory)
+                        command_units=cfg.command_units, estimator_memory=cfg.estimator_memory,
+                        estimator_fit=cfg.estimator_fit)
     # A run sees the task as its data was recorded (a pixel policy, its camera) unless --task-options says otherwise.
     settings = {**policy.task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
     task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)

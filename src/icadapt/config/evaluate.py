@@ -46,6 +46,10 @@ class EvalConfig:
     estimator_memory: str | None = field(default=None, metadata={
         "help": "what a least-squares estimator fits: window (the context's K transitions, as trained) or episode "
                 "(every transition since the episode began); default: as the run was trained, window"})
+    estimator_fit: str | None = field(default=None, metadata={
+        "help": "how a least-squares estimator's fit becomes the estimate it inverts: learned (its learned map and "
+                "calibration, as trained) or direct (online least squares on its read-out, as the explicit adapter "
+                "fits; with --estimator-memory episode, over the whole episode); default: as trained, learned"})
     forgetting: float = field(default=1.0, metadata={"help": "the explicit estimator's per-step forgetting factor in "
                                                              "(0, 1]; below 1 tracks dynamics that drift (the same as "
                                                              "--adapter-options forgetting=...)"})

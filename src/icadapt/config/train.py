@@ -44,7 +44,8 @@ MODEL_HELP = {
 }
 FIELD_OWNERS = {"transition_dims": "is set by transition_state", "state_dims": "is set by obs_state",
                 "command_units": "is an evaluation setting (icadapt eval --command-units)",
-                "estimator_memory": "is an evaluation setting (icadapt eval --estimator-memory)"}
+                "estimator_memory": "is an evaluation setting (icadapt eval --estimator-memory)",
+                "estimator_fit": "is an evaluation setting (icadapt eval --estimator-fit)"}
 # Why each other PolicyConfig field is not set through TrainConfig.model.
 MODEL_RESERVED = {f.name: FIELD_OWNERS.get(f.name, "is set by the TrainConfig field of the same name")
                   for f in dataclasses.fields(PolicyConfig) if f.name not in MODEL_HELP}

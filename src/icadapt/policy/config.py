@@ -15,9 +15,10 @@ COMPENSATIONS = ("learned", "inverse")
 ESTIMATORS = ("deepsets", "least-squares")
 COMMAND_UNITS = ("env", "model")
 ESTIMATOR_MEMORIES = ("window", "episode")
+ESTIMATOR_FITS = ("learned", "direct")
 # Settings that change only how a trained policy samples and acts, never its weights.
 INFERENCE_FIELDS = ("sampler", "num_inference_steps", "ddim_eta", "n_act", "n_act_warmup", "command_units",
-                    "estimator_memory")
+                    "estimator_memory", "estimator_fit")
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,14 @@ class PolicyConfig:
     weighed as K transitions' worth (the estimator's ridge and calibration were fitted at that much). A
     window forgets the motions that told gain from bias once the commands stop varying
     (docs/results/gains-below-one/); an episode's memory cannot follow dynamics that change within it.
+    ``estimator_fit`` (least-squares with inverse compensation, set at run time) is how that fit becomes
+    the estimate inverted: ``learned``, the ridge fit in normalized units with the ridge learned, through
+    the learned map and the calibration trained with it; ``direct``, online least squares on the
+    read-out itself, as the ``explicit`` adapter fits its own inverse-dynamics model: in action units,
+    with a fixed prior at k = 1, b = 0 (``DIRECT_PRIOR``) and the transitions read at the action bound
+    left out (there the simulator clipped the execution), over every transition the memory holds
+    (with ``episode`` memory, unscaled). On the policy's own slowed motion the learned map misreads the
+    gain where the read-out does not (docs/results/gains-below-one/#direct-fit).
     ``history_dropout`` hides each history token with that probability in training.
     ``compensation="inverse"`` (estimator only) makes the denoiser model the
     *nominal* chunk, the expert's own actions, which no theta disturbs, and
@@ -120,6 +129,7 @@ class PolicyConfig:
     estimator: str = "deepsets"
     command_units: str = "env"
     estimator_memory: str = "window"
+    estimator_fit: str = "learned"
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, expected: str) -> None:
@@ -173,6 +183,12 @@ class PolicyConfig:
         if self.estimator_memory != "window":
             need(self.history_encoding == "estimator" and self.estimator == "least-squares", "estimator_memory",
                  "'window' unless the estimator is least-squares (only a closed-form fit has sums to carry)")
+        need(self.estimator_fit in ESTIMATOR_FITS, "estimator_fit", f"one of {ESTIMATOR_FITS}")
+        if self.estimator_fit != "learned":
+            need(self.history_encoding == "estimator" and self.estimator == "least-squares"
+                 and self.compensation == "inverse", "estimator_fit",
+                 "'learned' unless the estimator is least-squares with inverse compensation (the direct fit "
+                 "is inverted, never shown to the denoiser)")
         if self.compensation == "inverse":
             need(self.history_encoding == "estimator", "compensation", "'learned' unless history_encoding is 'estimator'")
         if self.history_encoding != "actions":

@@ -65,8 +65,9 @@ FIT_MEMORY = "fit_memory"
 def affine_fit_sums(command: torch.Tensor, executed: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """The sufficient statistics of ``ridge_affine_fit`` over the valid transitions, ``(B, 5, A)``: the count,
     the sums of the command, of its square, of the residual ``executed - command`` and of command x residual.
+    ``valid`` is ``(B, K)``, or ``(B, K, A)`` to leave a transition out of some dimensions' fits only.
     Sums of disjoint sets of transitions add."""
-    v = valid[..., None].to(command.dtype)
+    v = (valid[..., None] if valid.dim() == 2 else valid).to(command.dtype)
     c, r = command * v, (executed - command) * v  # regress the residual over k = 1 on the command
     count = v.sum(1).expand(c.shape[0], c.shape[2])
     return torch.stack([count, c.sum(1), (c * c).sum(1), r.sum(1), (c * r).sum(1)], dim=1)
@@ -76,7 +77,7 @@ def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch
                      ridge: torch.Tensor, memory: torch.Tensor | None = None,
                      evidence: float | None = None) -> torch.Tensor:
     """Per dimension, the ``(k - 1, b)`` minimizing ``sum_i (executed_i - k c_i - b)^2 + ridge ((k - 1)^2 + b^2)``
-    over the valid transitions: ``command``, ``executed`` ``(B, K, A)``, ``valid`` ``(B, K)``, ``ridge`` ``(A,)``
+    over the valid transitions: ``command``, ``executed`` ``(B, K, A)``, ``valid`` as `affine_fit_sums`, ``ridge`` ``(A,)``
     > 0, and over those ``memory`` (``affine_fit_sums`` of earlier transitions) sums up. ``evidence`` scales
     the sums down to at most that many transitions' worth: the fit keeps their spread of commands, and the
     ridge weighs as much against them as it did against a window of that length. Returns ``(B, 2A)`` as
@@ -86,6 +87,11 @@ def ridge_affine_fit(command: torch.Tensor, executed: torch.Tensor, valid: torch
         sums = sums + memory.to(sums.dtype)
     if evidence is not None:
         sums = sums * (evidence / sums[:, :1].clamp(min=evidence))
+    return solve_affine_fit(sums, ridge)
+
+
+def solve_affine_fit(sums: torch.Tensor, ridge: torch.Tensor) -> torch.Tensor:
+    """``ridge_affine_fit`` from its sums ``(B, 5, A)`` (`affine_fit_sums`): ``(B, 2A)`` as ``[k - 1, b]``."""
     n, sc, scc, sr, scr = sums.unbind(1)
     # det >= ridge^2 > 0 (Cauchy-Schwarz: n * scc >= sc^2), so the 2x2 solve is always defined.
     det = (scc + ridge) * (n + ridge) - sc * sc
@@ -258,9 +264,14 @@ class Denoiser(nn.Module):
     def oldest_transition_sums(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """``(B, 5, A)``: the least-squares estimator's ``affine_fit_sums`` of the oldest transition of each
         context (zero where that slot holds none), the one the next step's context no longer holds."""
+        command, executed, valid = self.read_transitions(batch)
+        return affine_fit_sums(command[:, :1], executed[:, :1], valid[:, :1])
+
+    def read_transitions(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The least-squares estimator's evidence: each transition's command and the executed action its read-out
+        finds, ``(B, K, A)`` in normalized action units, and which slots hold a transition ``(B, K)``."""
         pairs, valid = self._transitions(batch)
-        a = self.estimator_readout.out_features
-        return affine_fit_sums(pairs[:, :1, :a].float(), self.read_executed(pairs[:, :1]), valid[:, :1])
+        return pairs[..., : self.estimator_readout.out_features].float(), self.read_executed(pairs), valid
 
     def read_executed(self, pairs: torch.Tensor) -> torch.Tensor:
         """The least-squares estimator's read-out of each transition's executed action ``(B, K, A)``, from its

@@ -19,13 +19,18 @@ from torch import nn
 from icadapt.errors import InputError, MissingKeyError, StateError
 from icadapt.policy.config import INFERENCE_FIELDS, PolicyConfig
 from icadapt.policy.context import ContextBuffer
-from icadapt.policy.denoiser import FIT_MEMORY, Denoiser, transition_mask
+from icadapt.policy.denoiser import FIT_MEMORY, Denoiser, affine_fit_sums, solve_affine_fit, transition_mask
 from icadapt.policy.normalizer import Normalizer
 from icadapt.policy.sampling import Generators, denoise, make_sampler, make_train_scheduler
 
 # Smallest estimated gain k the inverse compensation divides by: a near-zero estimate early in an
 # episode must not turn into an enormous command.
 MIN_GAIN = 0.2
+# The action box of every simulator icadapt drives, [-1, 1] per dimension, in env units: an execution read
+# there may have been clipped, which no affine map explains.
+ACTION_BOUND = 1.0
+# The ``direct`` fit's prior weight at k = 1, b = 0 (``PolicyConfig.estimator_fit``), the explicit adapter's.
+DIRECT_PRIOR = 1.0
 
 
 class DiffusionPolicy(nn.Module):
@@ -224,13 +229,38 @@ class DiffusionPolicy(nn.Module):
         units (calibrated and bounded, `calibrate_estimator`)."""
         if self.config.history_encoding != "estimator":
             raise InputError(f"estimate_dynamics needs history_encoding='estimator', not {self.config.history_encoding!r}")
-        return self._runtime_estimate(self.denoiser.estimate(self.prepare_context(context, pixels=False)))
+        inputs = self.prepare_context(context, pixels=False)
+        if self.config.estimator_fit == "direct":
+            return self._direct_estimate(inputs, inputs.pop(FIT_MEMORY, None))
+        return self._runtime_estimate(self.denoiser.estimate(inputs))
+
+    def _direct_sums(self, inputs: dict[str, torch.Tensor], oldest: bool = False) -> torch.Tensor:
+        """``(B, 5, A)``: the direct fit's `affine_fit_sums` over the transitions of ``inputs`` (the oldest one
+        only, for the episode memory): commands and read-out in model units, each dimension leaving out the
+        transitions whose execution it reads at the action bound."""
+        command, executed, valid = self.denoiser.read_transitions(inputs)
+        if oldest:
+            command, executed, valid = command[:, :1], executed[:, :1], valid[:, :1]
+        command, executed = (self.normalizer.unnormalize("action", x) for x in (command, executed))
+        usable = valid[..., None] & (executed.abs() < ACTION_BOUND * self.config.action_scale)
+        return affine_fit_sums(command, executed, usable)
+
+    def _direct_estimate(self, inputs: dict[str, torch.Tensor], memory: torch.Tensor | None) -> torch.Tensor:
+        """The ``direct`` fit's estimate ``[k - 1, b]`` in model units, bounded as the calibrated one is."""
+        sums = self._direct_sums(inputs)
+        if memory is not None:
+            sums = sums + memory.to(sums.dtype)
+        estimate = solve_affine_fit(sums, torch.full((self.action_dim,), DIRECT_PRIOR, device=sums.device))
+        return torch.maximum(torch.minimum(estimate, self.estimate_bound), -self.estimate_bound)
 
     @torch.no_grad()
     def predict_chunk(self, context: dict[str, torch.Tensor], generator: Generators | None = None) -> torch.Tensor:
         """Sample a chunk ``(B, H, A)`` of model-space commanded actions for a batch of contexts. The noise
         comes from ``generator``: one for the whole batch, a list of one per row, or torch's global one."""
         inputs = self.prepare_context(context)
+        direct = self.config.estimator_fit == "direct"
+        # The direct fit's memory is in model units: the denoiser's own fit must not read it.
+        memory = inputs.pop(FIT_MEMORY, None) if direct else None
         b = inputs["obs_mask"].shape[0]
         ctx = self.denoiser.encode(inputs)
         noise = randn_tensor((b, self.config.horizon, self.action_dim), generator=generator, device=self.device)
@@ -241,7 +271,7 @@ class DiffusionPolicy(nn.Module):
         if self.config.compensation == "learned":
             return chunk
         # Certainty equivalence: the command whose estimated execution is the nominal action.
-        estimate = self._runtime_estimate(ctx.estimate)
+        estimate = self._direct_estimate(inputs, memory) if direct else self._runtime_estimate(ctx.estimate)
         k = 1.0 + estimate[:, None, : self.action_dim]
         b = estimate[:, None, self.action_dim :]
         return (chunk - b) / k.clamp(min=MIN_GAIN)
@@ -336,8 +366,9 @@ class DiffusionPolicy(nn.Module):
         if buf.fit_memory is not None:
             # The oldest transition leaves the context with this push: its sums carry on in the fit.
             # Out of place, so that `acted` keeps the memory this step acted with.
-            buf.fit_memory = buf.fit_memory + self.denoiser.oldest_transition_sums(
-                self.prepare_context(buf.oldest(cfg.transition_steps), pixels=False))
+            oldest = self.prepare_context(buf.oldest(cfg.transition_steps), pixels=False)
+            buf.fit_memory = buf.fit_memory + (self._direct_sums(oldest, oldest=True) if cfg.estimator_fit == "direct"
+                                               else self.denoiser.oldest_transition_sums(oldest))
         buf.push_action(action)
         if cfg.command_units == "env":
             action = action / cfg.action_scale
