@@ -264,13 +264,16 @@ class Denoiser(nn.Module):
     def oldest_transition_sums(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """``(B, 5, A)``: the least-squares estimator's ``affine_fit_sums`` of the oldest transition of each
         context (zero where that slot holds none), the one the next step's context no longer holds."""
-        command, executed, valid = self.read_transitions(batch)
-        return affine_fit_sums(command[:, :1], executed[:, :1], valid[:, :1])
+        return affine_fit_sums(*self.read_transitions(batch, oldest=True))
 
-    def read_transitions(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def read_transitions(self, batch: dict[str, torch.Tensor], oldest: bool = False,
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The least-squares estimator's evidence: each transition's command and the executed action its read-out
-        finds, ``(B, K, A)`` in normalized action units, and which slots hold a transition ``(B, K)``."""
+        finds, ``(B, K, A)`` in normalized action units, and which slots hold a transition ``(B, K)``; with
+        ``oldest``, the oldest transition's alone (K = 1)."""
         pairs, valid = self._transitions(batch)
+        if oldest:
+            pairs, valid = pairs[:, :1], valid[:, :1]
         return pairs[..., : self.estimator_readout.out_features].float(), self.read_executed(pairs), valid
 
     def read_executed(self, pairs: torch.Tensor) -> torch.Tensor:

@@ -238,9 +238,7 @@ class DiffusionPolicy(nn.Module):
         """``(B, 5, A)``: the direct fit's `affine_fit_sums` over the transitions of ``inputs`` (the oldest one
         only, for the episode memory): commands and read-out in model units, each dimension leaving out the
         transitions whose execution it reads at the action bound."""
-        command, executed, valid = self.denoiser.read_transitions(inputs)
-        if oldest:
-            command, executed, valid = command[:, :1], executed[:, :1], valid[:, :1]
+        command, executed, valid = self.denoiser.read_transitions(inputs, oldest=oldest)
         command, executed = (self.normalizer.unnormalize("action", x) for x in (command, executed))
         usable = valid[..., None] & (executed.abs() < ACTION_BOUND * self.config.action_scale)
         return affine_fit_sums(command, executed, usable)
