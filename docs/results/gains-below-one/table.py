@@ -5,8 +5,9 @@
 Prints, per gain k, the in-distribution cells (b = -0.5 .. +0.5, 20 episodes each) of icadapt's design
 with the least-squares estimator over 32 transitions, and over 32 or 8 with an episode memory
 (``-episode``), and fig5's K = 8 policy retrained (``sweeps/``), beside fig5's policies on the same
-cells and seeds, with the comment that lets tests/test_doc_numbers.py check it. A sweep not run is left
-out.
+cells and seeds, with the comment that lets tests/test_doc_numbers.py check it; then the direct fit's
+tables (each policy with its learned map and with ``--estimator-fit direct``, beside `explicit`). A
+sweep not run is left out.
 """
 
 from __future__ import annotations
@@ -31,6 +32,38 @@ def inside(sweep: Path) -> list[dict[str, str]]:
     return [rows[v] for v in VALUES]
 
 
+# The direct fit's tables ("A direct fit on the read-out"): each policy with its learned map, then with the
+# fit (``icadapt eval --estimator-fit direct --estimator-memory episode``), and `explicit`.
+DIRECT = (("icadapt-ls-K8-cli, learned map", "sweeps", "icadapt-ls-K8-cli"),
+          ("icadapt-ls-K8-cli, direct fit", "sweeps", "icadapt-ls-K8-cli-direct"),
+          ("icadapt-ls-K8-cli-117, learned map", "sweeps", "icadapt-ls-K8-cli-117"),
+          ("icadapt-ls-K8-cli-117, direct fit", "sweeps", "icadapt-ls-K8-cli-117-direct"),
+          ("icadapt-ls-K8-cli-dagger, learned map", "sweeps", "icadapt-ls-K8-cli-dagger"),
+          ("icadapt-ls-K8-cli-dagger, direct fit", "sweeps", "icadapt-ls-K8-cli-dagger-direct"),
+          ("icadapt-ls-K8-affine-dagger, learned map", "sweeps", "icadapt-ls-K8-affine-dagger"),
+          ("icadapt-ls-K8-affine-dagger, direct fit", "sweeps", "icadapt-ls-K8-affine-dagger-direct"),
+          ("icadapt-ls-K8-affine (fig5), learned map", FIG5, "icadapt-ls-K8-affine"),
+          ("icadapt-ls-K8-affine (retrained), direct fit", "sweeps", "icadapt-ls-K8-affine-direct"),
+          ("explicit", FIG5, "explicit"))
+
+
+def direct_tables() -> None:
+    for k in ("0.5", "1", "1.5"):
+        found = [(label, Path(root) / f"affine-k{k}" / name) for label, root, name in DIRECT]
+        found = [(label, sweep) for label, sweep in found if (HERE / sweep / "cells.csv").exists()]
+        print(f"\nk = {k}:\n\n<!-- numbers from .")
+        for label, sweep in found:
+            print(f"rows: {label} -> {sweep.as_posix()}")
+        print("-->")
+        print(f"| policy, k = {k} | " + " | ".join(f"{v:+g}" if v else "0" for v in VALUES) + " | \\|b\\| <= 0.5 |")
+        print("| --- " * (len(VALUES) + 2) + "|")
+        for label, sweep in found:
+            rows = inside(sweep)
+            pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
+            print(f"| {label} | " + " | ".join(f"{r['successes']}/{r['episodes']}" for r in rows)
+                  + f" | {pooled.text()} |")
+
+
 def main() -> None:
     for k in ("0.5", "1", "1.5"):
         found = [(name, root / f"affine-k{k}" / name) for name, root in POLICIES]
@@ -46,6 +79,9 @@ def main() -> None:
             pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
             print(f"| {name} | " + " | ".join(f"{r['successes']}/{r['episodes']}" for r in rows)
                   + f" | {pooled.text()} |")
+
+    print("\n## A direct fit on the read-out")
+    direct_tables()
 
 
 if __name__ == "__main__":
