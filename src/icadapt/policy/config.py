@@ -87,8 +87,9 @@ class PolicyConfig:
     read-out itself, as the ``explicit`` adapter fits its own inverse-dynamics model: in action units,
     with a fixed prior at k = 1, b = 0 (``DIRECT_PRIOR``) and the transitions read at the action bound
     left out (there the simulator clipped the execution), over every transition the memory holds
-    (with ``episode`` memory, unscaled). On the policy's own slowed motion the learned map misreads the
-    gain where the read-out does not (docs/results/gains-below-one/#direct-fit).
+    (with ``episode`` memory, unscaled). Which serves a run depends on its weights: on the policy's own
+    motion one run's learned map misread the gain where its read-out did not, another's corrected a
+    read-out that was off (docs/results/gains-below-one/#direct-fit, docs/design-notes.md#direct-fit).
     ``history_dropout`` hides each history token with that probability in training.
     ``compensation="inverse"`` (estimator only) makes the denoiser model the
     *nominal* chunk, the expert's own actions, which no theta disturbs, and
