@@ -47,41 +47,32 @@ DIRECT = (("icadapt-ls-K8-cli, learned map", "sweeps", "icadapt-ls-K8-cli"),
           ("explicit", FIG5, "explicit"))
 
 
-def direct_tables() -> None:
-    for k in ("0.5", "1", "1.5"):
-        found = [(label, Path(root) / f"affine-k{k}" / name) for label, root, name in DIRECT]
-        found = [(label, sweep) for label, sweep in found if (HERE / sweep / "cells.csv").exists()]
-        print(f"\nk = {k}:\n\n<!-- numbers from .")
-        for label, sweep in found:
-            print(f"rows: {label} -> {sweep.as_posix()}")
-        print("-->")
-        print(f"| policy, k = {k} | " + " | ".join(f"{v:+g}" if v else "0" for v in VALUES) + " | \\|b\\| <= 0.5 |")
-        print("| --- " * (len(VALUES) + 2) + "|")
-        for label, sweep in found:
-            rows = inside(sweep)
-            pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
-            print(f"| {label} | " + " | ".join(f"{r['successes']}/{r['episodes']}" for r in rows)
-                  + f" | {pooled.text()} |")
+def print_table(k: str, policy_header: str, found: list[tuple[str, Path]]) -> None:
+    """One gain's table: the directive naming each row's sweep, then its in-distribution cells and pooled count."""
+    print(f"\nk = {k}:\n\n<!-- numbers from .")
+    for label, sweep in found:
+        print(f"rows: {label} -> {sweep.as_posix()}")
+    print("-->")
+    print(f"| {policy_header} | " + " | ".join(f"{v:+g}" if v else "0" for v in VALUES) + " | \\|b\\| <= 0.5 |")
+    print("| --- " * (len(VALUES) + 2) + "|")
+    for label, sweep in found:
+        rows = inside(sweep)
+        pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
+        print(f"| {label} | " + " | ".join(f"{r['successes']}/{r['episodes']}" for r in rows)
+              + f" | {pooled.text()} |")
+
+
+def existing(found: list[tuple[str, Path]]) -> list[tuple[str, Path]]:
+    return [(label, sweep) for label, sweep in found if (HERE / sweep / "cells.csv").exists()]
 
 
 def main() -> None:
     for k in ("0.5", "1", "1.5"):
-        found = [(name, root / f"affine-k{k}" / name) for name, root in POLICIES]
-        found = [(name, sweep) for name, sweep in found if (HERE / sweep / "cells.csv").exists()]
-        print(f"\nk = {k}:\n\n<!-- numbers from .")
-        for name, sweep in found:
-            print(f"rows: {name} -> {sweep.as_posix()}")
-        print("-->")
-        print("| policy | " + " | ".join(f"{v:+g}" if v else "0" for v in VALUES) + " | \\|b\\| <= 0.5 |")
-        print("| --- " * (len(VALUES) + 2) + "|")
-        for name, sweep in found:
-            rows = inside(sweep)
-            pooled = SuccessRate(sum(int(r["successes"]) for r in rows), sum(int(r["episodes"]) for r in rows))
-            print(f"| {name} | " + " | ".join(f"{r['successes']}/{r['episodes']}" for r in rows)
-                  + f" | {pooled.text()} |")
-
+        print_table(k, "policy", existing([(name, root / f"affine-k{k}" / name) for name, root in POLICIES]))
     print("\n## A direct fit on the read-out")
-    direct_tables()
+    for k in ("0.5", "1", "1.5"):
+        print_table(k, f"policy, k = {k}",
+                    existing([(label, Path(root) / f"affine-k{k}" / name) for label, root, name in DIRECT]))
 
 
 if __name__ == "__main__":
