@@ -198,7 +198,10 @@ class DiffusionPolicy(nn.Module):
 
     def _runtime_estimate(self, raw: torch.Tensor) -> torch.Tensor:
         """The calibrated, bounded estimate ``[k - 1, b]`` that compensation uses (see `calibrate_estimator`)."""
-        estimate = (raw - self.estimate_offset) / self.estimate_gain
+        return self._bounded((raw - self.estimate_offset) / self.estimate_gain)
+
+    def _bounded(self, estimate: torch.Tensor) -> torch.Tensor:
+        """``estimate`` held within the run's trained range (``estimate_bound``, `calibrate_estimator`)."""
         return torch.maximum(torch.minimum(estimate, self.estimate_bound), -self.estimate_bound)
 
     def _acted_context(self, caller: str) -> dict[str, torch.Tensor]:
@@ -248,8 +251,7 @@ class DiffusionPolicy(nn.Module):
         sums = self._direct_sums(inputs)
         if memory is not None:
             sums = sums + memory.to(sums.dtype)
-        estimate = solve_affine_fit(sums, torch.full((self.action_dim,), DIRECT_PRIOR, device=sums.device))
-        return torch.maximum(torch.minimum(estimate, self.estimate_bound), -self.estimate_bound)
+        return self._bounded(solve_affine_fit(sums, torch.full((self.action_dim,), DIRECT_PRIOR, device=sums.device)))
 
     @torch.no_grad()
     def predict_chunk(self, context: dict[str, torch.Tensor], generator: Generators | None = None) -> torch.Tensor:
