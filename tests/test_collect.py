@@ -13,7 +13,7 @@ import pytest
 from icadapt.cli import main
 from icadapt.data.collect import CollectConfig, collect, expert_episodes
 from icadapt.data.episodes import read_episodes
-from icadapt.errors import InputError
+from icadapt.errors import InputError, StateError
 from icadapt.provenance import environment, git_commit
 
 
@@ -135,6 +135,13 @@ def test_dagger_collection_stores_what_the_simulator_executed_and_the_experts_la
         np.testing.assert_array_equal(copied.obs["state"], original.obs["state"])
     rolled = ef.episodes[2:]
     assert all(len(ep) == 60 and ep.labels is not None and not ep.attrs["success"] for ep in rolled)
+    # A filtered round keeps only the run's successes: here there are none, which is an error, not a file
+    # holding the included demonstrations alone.
+    with pytest.raises(StateError, match="the policy of metaworld/reach-v3 succeeded in none of 2 episodes"):
+        collect(CollectConfig(task="metaworld/reach-v3", out=tmp_path / "filtered.hdf5", episodes=2, seed=7,
+                              task_options=short, policy=str(run), dynamics=spec, include=demos,
+                              keep_failed=False, progress=False))
+    assert not (tmp_path / "filtered.hdf5").exists()
 
     # The actions are what the simulator executed: the run's commands under each episode's theta, clipped
     # to the box. The same run on the same seeds and dynamics, traced, gives them.

@@ -27,14 +27,18 @@ class CollectConfig:
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on executed expert actions (DART); labels stay clean"})
     policy: str = field(default="expert", metadata={
         "help": "who acts: 'expert' (the task's scripted expert), or a training run or pretrained directory, which "
-                "then acts while the scripted expert labels every state it visits (DAgger); its episodes are all "
-                "kept, failed ones too"})
+                "then acts while the scripted expert labels every state it visits (DAgger); its failed episodes "
+                "are kept too unless --no-keep-failed"})
     dynamics: str = field(default="none", metadata={
         "help": "the action dynamics the episodes run under, theta drawn from each episode's seed, e.g. "
                 "'affine:x:k=U(0.5,1.5),b=U(-0.5,0.5)'; the executed actions are stored"})
     include: Path | None = field(default=None, metadata={
         "help": "an episode file of the same task whose episodes are written first (DAgger's aggregate: "
                 "the demonstrations, then the new rollouts)"})
+    keep_failed: bool = field(default=True, metadata={
+        "help": "with --policy a run, keep its failed episodes too (they hold the states the demonstrations never "
+                "show); --no-keep-failed keeps only its successful ones. The expert's failed episodes are always "
+                "dropped"})
     drop_noops: bool = field(default=True, metadata={"help": "remove no-op steps (OpenVLA's rule)"})
     overwrite: bool = field(default=False, metadata={"help": "replace an existing output file"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})

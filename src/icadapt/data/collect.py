@@ -15,7 +15,10 @@ each state the run visits with the action it would have taken there (DAgger, Ros
 command, clipped to the action box as the simulator clips it) and the expert's label, so that
 training re-expresses the executed actions under its own dynamics as it does a demonstration's,
 and learns the expert's action from the states the run itself reaches. Every such episode is
-kept: the failures hold the states the demonstrations never show. ``include`` writes an earlier
+kept by default: the failures hold the states the demonstrations never show. ``keep_failed=False``
+keeps only the run's successful episodes, whose labels lie along paths that reached the goal
+(a filtered round; on pick-place under gains the failures' labels cost the imitation, see
+docs/results/gains-below-one). ``include`` writes an earlier
 file's episodes first, so that one file holds the aggregate.
 """
 
@@ -50,7 +53,7 @@ class CollectReport:
     noops_removed: int
     mean_length: float
     seconds: float
-    succeeded: int | None = None  # of the kept episodes, where a policy acted and failures are kept too
+    succeeded: int | None = None  # of the kept episodes, where a policy acted
     included: int = 0  # episodes copied first from --include
 
     @property
@@ -243,7 +246,7 @@ def collect(cfg: CollectConfig) -> CollectReport:
             bar.update()
             if result.error is not None:
                 errors.append(f"seed {result.seed}: {result.error}")
-            if episode is None or not (result.success or actor is not None):
+            if episode is None or not (result.success or (actor is not None and cfg.keep_failed)):
                 return
             n = 0
             if cfg.drop_noops:
@@ -263,7 +266,8 @@ def collect(cfg: CollectConfig) -> CollectReport:
             warnings.warn(f"{task.name}: {len(errors)} of {cfg.episodes} {who} episodes faulted and were dropped "
                           f"(first, {errors[0]})", stacklevel=2)
         if kept == 0:
-            raise StateError(f"the {who} of {task.name} " + ("succeeded in" if actor is None else "completed")
+            raise StateError(f"the {who} of {task.name} "
+                             + ("completed" if actor is not None and cfg.keep_failed else "succeeded in")
                              + f" none of {cfg.episodes} episodes"
                              + (f" with --noise {cfg.noise}; try less noise or more --episodes" if cfg.noise else ""))
     return CollectReport(
