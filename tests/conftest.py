@@ -10,8 +10,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # longest (the benchmarks' smoke runs; every recipe at its smoke budget) start at once, one per process,
 # and the files handed out last, to whichever process is free, are short: both end at about one time.
 LONGEST_FIRST = (
-    "test_benchmarks.py", "test_reproduce.py", "test_libero.py", "test_readme.py", "test_gpu_benchmark.py",
-    "test_policy.py", "test_train.py", "test_sweep.py", "test_evaluate.py", "test_demo.py", "test_api.py",
+    "test_reproduce.py", "test_demo.py", "test_benchmarks.py", "test_libero.py", "test_readme.py",
+    "test_gpu_benchmark.py", "test_policy.py", "test_train.py", "test_sweep.py", "test_evaluate.py", "test_api.py",
     "test_lanes.py", "test_crash_matrix.py", "test_train_distributed.py",
 )
 

@@ -1,7 +1,8 @@
 """Every benchmark runs end to end, as `make bench` runs it, at its ``--smoke`` budget, and writes its JSON.
 
 Only that they complete and what they write is checked, never a speed: the numbers of a smoke
-run mean nothing. Each runs in a fresh interpreter, as `make bench` starts it.
+run mean nothing. Each runs in a fresh interpreter, as `make bench` starts it. The demo's benchmark
+runs in tests/test_demo.py, whose smoke demo it is.
 """
 
 from __future__ import annotations
@@ -68,25 +69,6 @@ def test_eval_benchmark_runs_each_policy_in_one_lane_and_in_two_and_a_baseline_c
     assert all(c["same_outcomes"] == 2 and c["baseline_same_outcomes"] == 2 for c in result["comparisons"])
     assert [r["case"] for r in result["baseline"]["results"]] == list(cases)
     assert all((r["lanes"], r["slots"]) == (1, 4) for r in result["baseline"]["results"])
-
-
-@pytest.mark.slow
-def test_demo_benchmark_runs_the_baseline_and_this_checkout_and_reads_their_result_bars(tmp_path):
-    # The baseline at HEAD: the same worktree path as the default commit's, at this code's smoke cost.
-    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", 900, "--baseline", "HEAD", "--keep",
-                           str(tmp_path / "kept"))
-    head = subprocess.run(["git", "-C", str(BENCHMARKS.parent), "rev-parse", "HEAD"], capture_output=True, text=True,
-                          check=True).stdout.strip()
-    assert result["profile"] == "smoke" and result["baseline"] == head and result["speedup"] > 0
-    assert set(result["sides"]) == {"baseline", "this checkout"}
-    for side in result["sides"].values():
-        assert side["seconds"] > 0 and isinstance(side["bar"]["met"], bool)
-        assert set(side["bar"]["cells"]) == {"in-context", "reactive"}
-        assert list(side["bar"]["cells"]["reactive"]) == ["-0.50", "+0.00", "+0.50"]  # the smoke grid
-    trees = subprocess.run(["git", "-C", str(BENCHMARKS.parent), "worktree", "list", "--porcelain"],
-                           capture_output=True, text=True, check=True).stdout
-    assert not [line for line in trees.splitlines() if line.endswith("/baseline")]  # its worktree is removed
-    assert all((tmp_path / "kept" / side / "report.md").is_file() for side in ("baseline", "this-checkout"))
 
 
 def test_cli_benchmark_times_the_help_of_every_command(tmp_path):

@@ -1,8 +1,13 @@
-"""`make demo` runs end to end at the smoke budget through the same code path."""
+"""`make demo` runs end to end at the smoke budget through the same code path, and so does its benchmark."""
 
+import json
 import multiprocessing
+import os
 import re
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -13,13 +18,34 @@ from icadapt.policies import PolicySpec
 from icadapt.sweep import SweepSpec
 from icadapt.training import TrainConfig, resolve_policy_config
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 @pytest.mark.slow
-def test_demo_smoke_writes_report_plot_and_table(tmp_path, capsys):
-    out = tmp_path / "demo"
-    report = run_demo(DemoConfig(out=out, profile="smoke", progress=False))
-    assert report == out / "report.md"
-    text = report.read_text()
+def test_demo_smoke_writes_report_plot_and_table_and_its_benchmark_compares_two_commits(tmp_path, capfd):
+    # One smoke demo serves both checks (each costs most of a minute): benchmarks/bench_demo.py runs the
+    # demo's CLI at a baseline commit and at this checkout, as `make bench-demo` does, and keeps their output.
+    # The baseline is HEAD: the same worktree path as the default commit's, at this code's smoke cost.
+    kept = tmp_path / "kept"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_demo.py"), "--smoke", "--out",
+                    str(tmp_path / "demo.json"), "--baseline", "HEAD", "--keep", str(kept)], check=True,
+                   env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=900)
+    result = json.loads((tmp_path / "demo.json").read_text())
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    assert result["profile"] == "smoke" and result["baseline"] == head and result["speedup"] > 0
+    assert set(result["sides"]) == {"baseline", "this checkout"}
+    for side in result["sides"].values():
+        assert side["seconds"] > 0 and isinstance(side["bar"]["met"], bool)
+        assert set(side["bar"]["cells"]) == {"in-context", "reactive"}
+        assert list(side["bar"]["cells"]["reactive"]) == ["-0.50", "+0.00", "+0.50"]  # the smoke grid
+    trees = subprocess.run(["git", "-C", str(ROOT), "worktree", "list", "--porcelain"],
+                           capture_output=True, text=True, check=True).stdout
+    assert not [line for line in trees.splitlines() if line.endswith("/baseline")]  # its worktree is removed
+    assert (kept / "baseline" / "report.md").is_file()
+
+    out = kept / "this-checkout"
+    text = (out / "report.md").read_text()
     assert text.startswith("# icadapt demo: metaworld/pick-place-v3")
     assert "Profile `smoke`: 4 noisy-execution demonstrations, 20 training steps" in text
     assert "- `in-context`: K=8, estimator + inverse" in text and "- `reactive`: K=0" in text
@@ -32,12 +58,13 @@ def test_demo_smoke_writes_report_plot_and_table(tmp_path, capsys):
     assert "![success curves](success_curves.png)" in text
     assert (out / "success_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "success_curves.csv").read_text().startswith("label,eps,successes,episodes")
-    printed = capsys.readouterr().out
+    printed = capfd.readouterr().out  # the demos' own summaries, printed by `icadapt demo` in the benchmark
     assert "summary (metaworld/pick-place-v3" in printed and "+0.50" in printed
     assert "in-context (K=8, estimator + inverse)" in printed
-    # A rerun reuses every stage: the runs are finished and the sweeps complete.
+    # A rerun, here in this process through the same code path, reuses every stage: the runs are finished
+    # and the sweeps complete.
     mtime = (out / "demos.hdf5").stat().st_mtime
-    run_demo(DemoConfig(out=out, profile="smoke", progress=False))
+    assert run_demo(DemoConfig(out=out, profile="smoke", progress=False)) == out / "report.md"
     assert (out / "demos.hdf5").stat().st_mtime == mtime
 
 
