@@ -4,11 +4,10 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-# The test files that take about a minute or more, longest first (seconds per file in make test's
-# --durations at beed668 on a loaded machine: 247 s for test_benchmarks.py down to 58 s), are collected
-# first: pytest-xdist's loadfile hands files out in collection order (pytest_configure below), so the two
-# longest (the benchmarks' smoke runs; every recipe at its smoke budget) start at once, one per process,
-# and the files handed out last, to whichever process is free, are short: both end at about one time.
+# The test files that take about a minute or more, longest first, are collected first: pytest-xdist's
+# loadfile hands files out in collection order (pytest_configure below), so the two longest (every recipe
+# at its smoke budget; the smoke demo with its benchmark) start at once, one per process, and the files
+# handed out last, to whichever process is free, are short: both end at about one time.
 LONGEST_FIRST = (
     "test_reproduce.py", "test_demo.py", "test_benchmarks.py", "test_libero.py", "test_readme.py",
     "test_gpu_benchmark.py", "test_policy.py", "test_train.py", "test_sweep.py", "test_evaluate.py", "test_api.py",
