@@ -17,8 +17,13 @@ output clipped to the action box, as the simulator clips it). On x it reports, p
 * the episode's direct fit of k and b (the run's own objective: prior, bound rule, every transition
   recorded), on the read-out and on the truth, averaged over episodes, against the cell's k and b.
 
-Writes ``readout.json`` beside this file (one entry per run, gain and B, kept across reruns) and
-prints the table the README quotes.
+Once per run it also gives the slope of the read-out on the truth over the windows training
+calibrates the estimator on (`icadapt.training.calibration_windows`: the run's demonstrations under
+its training dynamics, its seed), which a calibration of the read-out fitted there, as `explicit`
+fits its inverse-dynamics model's, would divide by.
+
+Writes ``readout.json`` beside this file (``closed_loop``: one entry per run, gain and B;
+``training_windows``: one per run; both kept across reruns) and prints the tables the README quotes.
 """
 
 from __future__ import annotations
@@ -30,14 +35,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from icadapt.data.episodes import read_episodes
+from icadapt.data.windows import WindowDataset
 from icadapt.envs import make_task
 from icadapt.fileio import write_text_atomic
 from icadapt.policies import PolicySpec
 from icadapt.policy.denoiser import affine_fit_sums, solve_affine_fit
 from icadapt.policy.policy import ACTION_BOUND, DIRECT_PRIOR
+from icadapt.pretrained import load_source, source_config
 from icadapt.records import EpisodeJob
 from icadapt.rollout import rollout
 from icadapt.sweep import grid_cells
+from icadapt.training import CALIBRATION_WINDOWS, calibration_windows
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "readout.json"
@@ -96,6 +105,23 @@ def summary(run: str, gain: float, cell, episodes: list) -> dict:
             "k_truth": float(fits[:, 2].mean()), "b_truth": float(fits[:, 3].mean())}
 
 
+def training_slope(run: str) -> dict:
+    """The slope of RUN's read-out on the truth on x over its calibration windows."""
+    config = source_config(run)
+    data = Path(config.require("data", "readout.py reads the run's demonstrations"))
+    policy = load_source(run)
+    dataset = WindowDataset(read_episodes(data if data.is_absolute() else Path(run) / data).episodes,
+                            config.train_dynamics, policy.config.history, policy.config.horizon)
+    windows = calibration_windows(dataset, np.random.default_rng([int(config.train["seed"]), 2]), CALIBRATION_WINDOWS)
+    with torch.no_grad():
+        _, readout, valid = policy.denoiser.read_transitions(policy.prepare_context(windows, pixels=False))
+    coef, a = windows["coefficients"].float(), policy.action_dim
+    truth = policy.normalizer.normalize("action", coef[:, None, :a] * windows["past_actions"].float() + coef[:, None, a:])
+    read, true = readout[valid][:, X].double(), truth[valid][:, X].double()
+    slope = float(((true - true.mean()) * (read - read.mean())).mean() / ((true - true.mean()) ** 2).mean())
+    return {"run": run, "windows": CALIBRATION_WINDOWS, "transitions": int(valid.sum()), "slope": slope}
+
+
 def table(results: list[dict]) -> str:
     lines = ["| run | k | b | transitions (inside the box) | read-out error, mean / RMS | slope on the truth "
              "| fit on the read-out: k, b | fit on the truth: k, b |", "| --- |" + " --- |" * 7]
@@ -103,6 +129,13 @@ def table(results: list[dict]) -> str:
         lines.append(f"| {Path(r['run']).name} | {r['gain']:g} | {r['b']:+g} | {r['transitions']} ({r['inside']}) "
                      f"| {r['error_mean']:+.3f} / {r['error_rms']:.3f} | {r['slope']:.2f} "
                      f"| {r['k_readout']:.2f}, {r['b_readout']:+.2f} | {r['k_truth']:.2f}, {r['b_truth']:+.2f} |")
+    return "\n".join(lines)
+
+
+def training_table(results: list[dict]) -> str:
+    lines = ["| run | calibration windows (transitions) | slope of the read-out on the truth, x |", "| --- | --- | --- |"]
+    lines += [f"| {Path(r['run']).name} | {r['windows']} ({r['transitions']}) | {r['slope']:.2f} |"
+              for r in sorted(results, key=lambda r: r["run"])]
     return "\n".join(lines)
 
 
@@ -114,17 +147,26 @@ def main() -> None:
     parser.add_argument("--table-only", action="store_true", help="print the table from readout.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {"closed_loop": [], "training_windows": []}
+
+    def save() -> None:
+        write_text_atomic(RESULTS, json.dumps(results, indent=1) + "\n", durable=False)
+
     if not args.table_only:
         if not args.run:
             parser.error("--run is required unless --table-only")
+        if not any(r["run"] == args.run for r in results["training_windows"]):
+            results["training_windows"].append(training_slope(args.run))
+            save()
         for cell in grid_cells(f"affine:x:k={args.gain:g},b=-0.5..0.5:3"):
-            if any((r["run"], r["gain"], r["b"]) == (args.run, args.gain, cell.value) for r in results):
+            if any((r["run"], r["gain"], r["b"]) == (args.run, args.gain, cell.value) for r in results["closed_loop"]):
                 continue
-            results.append(summary(args.run, args.gain, cell, recorded_rollout(args.run, cell, args.episodes)))
-            write_text_atomic(RESULTS, json.dumps(results, indent=1) + "\n", durable=False)
+            results["closed_loop"].append(summary(args.run, args.gain, cell, recorded_rollout(args.run, cell, args.episodes)))
+            save()
             print(f"{cell.label}: done", flush=True)
-    print(table(results))
+    print(table(results["closed_loop"]))
+    print()
+    print(training_table(results["training_windows"]))
 
 
 if __name__ == "__main__":
