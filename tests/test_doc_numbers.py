@@ -475,3 +475,13 @@ def test_the_bound_tables_are_the_ones_their_scripts_print(page, name, readme):
     script = _page_script(results / page, name)
     table = script.table(json.loads((results / page / f"{name}.json").read_text()))
     assert table in (results / readme / "README.md").read_text(), table
+
+
+def test_the_readout_tables_are_the_ones_their_script_prints():
+    """gains-below-one's probe of the read-out in closed loop and on its calibration windows, against readout.json."""
+    page = ROOT / "docs/results/gains-below-one"
+    script = _page_script(page, "readout")
+    results = json.loads((page / "readout.json").read_text())
+    text = (page / "README.md").read_text()
+    for table in (script.table(results["closed_loop"]), script.training_table(results["training_windows"])):
+        assert table in text, table

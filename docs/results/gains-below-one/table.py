@@ -6,8 +6,9 @@ Prints, per gain k, the in-distribution cells (b = -0.5 .. +0.5, 20 episodes eac
 with the least-squares estimator over 32 transitions, and over 32 or 8 with an episode memory
 (``-episode``), and fig5's K = 8 policy retrained (``sweeps/``), beside fig5's policies on the same
 cells and seeds, with the comment that lets tests/test_doc_numbers.py check it; then the direct fit's
-tables (each policy with its learned map and with ``--estimator-fit direct``, beside `explicit`). A
-sweep not run is left out.
+tables (each policy with its learned map and with ``--estimator-fit direct``, beside `explicit`), and
+the filtered DAgger round's (each recipe on the demonstrations, on the whole aggregate and on the
+aggregate of successful rollouts). A sweep not run is left out.
 """
 
 from __future__ import annotations
@@ -47,6 +48,22 @@ DIRECT = (("icadapt-ls-K8-cli, learned map", "sweeps", "icadapt-ls-K8-cli"),
           ("explicit", FIG5, "explicit"))
 
 
+# "A filtered DAgger round": each recipe trained on the demonstrations, on one DAgger round's aggregate, and on
+# the aggregate of its successful rollouts only (``icadapt collect --no-keep-failed``), with either fit.
+FILTERED = tuple((f"{run}, {fit}", root if fit == "learned map" else "sweeps",
+                  name if fit == "learned map" else f"{name}-direct")
+                 for run, root, name in (("icadapt-ls-K8-cli (demonstrations)", "sweeps", "icadapt-ls-K8-cli"),
+                                         ("icadapt-ls-K8-cli-dagger (every rollout)", "sweeps", "icadapt-ls-K8-cli-dagger"),
+                                         ("icadapt-ls-K8-cli-fdagger (successful rollouts)", "sweeps",
+                                          "icadapt-ls-K8-cli-fdagger"),
+                                         ("icadapt-ls-K8-affine (demonstrations)", FIG5, "icadapt-ls-K8-affine"),
+                                         ("icadapt-ls-K8-affine-dagger (every rollout)", "sweeps",
+                                          "icadapt-ls-K8-affine-dagger"),
+                                         ("icadapt-ls-K8-affine-fdagger (successful rollouts)", "sweeps",
+                                          "icadapt-ls-K8-affine-fdagger"))
+                 for fit in ("learned map", "direct fit")) + (("explicit", FIG5, "explicit"),)
+
+
 def print_table(k: str, policy_header: str, found: list[tuple[str, Path]]) -> None:
     """One gain's table: the directive naming each row's sweep, then its in-distribution cells and pooled count."""
     print(f"\nk = {k}:\n\n<!-- numbers from .")
@@ -73,6 +90,10 @@ def main() -> None:
     for k in ("0.5", "1", "1.5"):
         print_table(k, f"policy, k = {k}",
                     existing([(label, Path(root) / f"affine-k{k}" / name) for label, root, name in DIRECT]))
+    print("\n## A filtered DAgger round")
+    for k in ("0.5", "1"):
+        print_table(k, f"policy, k = {k}",
+                    existing([(label, Path(root) / f"affine-k{k}" / name) for label, root, name in FILTERED]))
 
 
 if __name__ == "__main__":
