@@ -49,13 +49,16 @@ DIRECT = (("icadapt-ls-K8-cli, learned map", "sweeps", "icadapt-ls-K8-cli"),
 
 
 # "A filtered DAgger round": each recipe trained on the demonstrations, on one DAgger round's aggregate, and on
-# the aggregate of its successful rollouts only (``icadapt collect --no-keep-failed``), with either fit.
+# the aggregate of its successful rollouts only (``icadapt collect --no-keep-failed``), with either fit; and the
+# base recipe on a second round's aggregate.
 FILTERED = tuple((f"{run}, {fit}", root if fit == "learned map" else "sweeps",
                   name if fit == "learned map" else f"{name}-direct")
                  for run, root, name in (("icadapt-ls-K8-cli (demonstrations)", "sweeps", "icadapt-ls-K8-cli"),
                                          ("icadapt-ls-K8-cli-dagger (every rollout)", "sweeps", "icadapt-ls-K8-cli-dagger"),
                                          ("icadapt-ls-K8-cli-fdagger (successful rollouts)", "sweeps",
                                           "icadapt-ls-K8-cli-fdagger"),
+                                         ("icadapt-ls-K8-cli-dagger2 (a second round, every rollout)", "sweeps",
+                                          "icadapt-ls-K8-cli-dagger2"),
                                          ("icadapt-ls-K8-affine (demonstrations)", FIG5, "icadapt-ls-K8-affine"),
                                          ("icadapt-ls-K8-affine-dagger (every rollout)", "sweeps",
                                           "icadapt-ls-K8-affine-dagger"),
