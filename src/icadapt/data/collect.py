@@ -17,8 +17,8 @@ training re-expresses the executed actions under its own dynamics as it does a d
 and learns the expert's action from the states the run itself reaches. Every such episode is
 kept by default: the failures hold the states the demonstrations never show. ``keep_failed=False``
 keeps only the run's successful episodes, whose labels lie along paths that reached the goal
-(a filtered round; on pick-place under gains the failures' labels cost the imitation, see
-docs/results/gains-below-one). ``include`` writes an earlier
+(a filtered round; on pick-place under gains it kept a 6,000-step policy's imitation at k = 1 and
+lost the round's gain at k = 0.5, docs/results/gains-below-one). ``include`` writes an earlier
 file's episodes first, so that one file holds the aggregate.
 """
 
