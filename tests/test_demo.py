@@ -1,15 +1,13 @@
 """`make demo` runs end to end at the smoke budget through the same code path, and so does its benchmark."""
 
-import json
 import multiprocessing
-import os
 import re
 import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from smoke_benchmarks import run_benchmark
 
 from icadapt.data.collect import CollectConfig, collect
 from icadapt.demo import DemoConfig, _train_and_sweep, run_demo
@@ -22,15 +20,18 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_demo_smoke_writes_report_plot_and_table_and_its_benchmark_compares_two_commits(tmp_path, capfd):
+def test_demo_smoke_writes_report_plot_and_table_and_its_benchmark_compares_two_commits(tmp_path, capfd,
+                                                                                       monkeypatch):
     # One smoke demo serves both checks (each costs most of a minute): benchmarks/bench_demo.py runs the
     # demo's CLI at a baseline commit and at this checkout, as `make bench-demo` does, and keeps their output.
-    # The baseline is HEAD: the same worktree path as the default commit's, at this code's smoke cost.
+    # The baseline is HEAD: the same worktree path as the default commit's, at this code's smoke cost. Its
+    # scratch directory, the worktree's parent, goes under tmp_path, so that the worktree checked for below is
+    # this benchmark's and not the eval benchmark's, which another test process may hold at the same time.
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setenv("TMPDIR", str(scratch))
     kept = tmp_path / "kept"
-    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_demo.py"), "--smoke", "--out",
-                    str(tmp_path / "demo.json"), "--baseline", "HEAD", "--keep", str(kept)], check=True,
-                   env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=900)
-    result = json.loads((tmp_path / "demo.json").read_text())
+    result = run_benchmark("bench_demo.py", tmp_path / "demo.json", 900, "--baseline", "HEAD", "--keep", str(kept))
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
                           check=True).stdout.strip()
     assert result["profile"] == "smoke" and result["baseline"] == head and result["speedup"] > 0
@@ -41,7 +42,8 @@ def test_demo_smoke_writes_report_plot_and_table_and_its_benchmark_compares_two_
         assert list(side["bar"]["cells"]["reactive"]) == ["-0.50", "+0.00", "+0.50"]  # the smoke grid
     trees = subprocess.run(["git", "-C", str(ROOT), "worktree", "list", "--porcelain"],
                            capture_output=True, text=True, check=True).stdout
-    assert not [line for line in trees.splitlines() if line.endswith("/baseline")]  # its worktree is removed
+    assert not [line for line in trees.splitlines() if line.startswith(f"worktree {scratch.resolve()}")]  # removed
+    assert not any(scratch.iterdir())  # and so is its scratch directory
     assert (kept / "baseline" / "report.md").is_file()
 
     out = kept / "this-checkout"
