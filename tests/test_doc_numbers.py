@@ -456,11 +456,12 @@ def _page_script(page: Path, name: str):
     return script
 
 
-def test_the_pixel_pages_image_use_table_is_the_one_its_script_prints():
-    """fig3-pick-place-pixels' table of losses with own, shuffled and grey frames, against uses_images.json."""
+@pytest.mark.parametrize("results", ["uses_images.json", "dagger/uses_images.json"])
+def test_the_pixel_pages_image_use_tables_are_the_ones_their_script_prints(results):
+    """fig3-pick-place-pixels' tables of losses with own, shuffled and grey frames, against their JSON."""
     page = ROOT / "docs/results/fig3-pick-place-pixels"
     script = _page_script(page, "uses_images")
-    table = script.table(json.loads((page / "uses_images.json").read_text()))
+    table = script.table(json.loads((page / results).read_text()))
     assert table in (page / "README.md").read_text(), table
 
 
