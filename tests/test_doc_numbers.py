@@ -456,7 +456,9 @@ def _page_script(page: Path, name: str):
     return script
 
 
-@pytest.mark.parametrize("results", ["uses_images.json", "dagger/uses_images.json"])
+@pytest.mark.parametrize("results", [
+    "uses_images.json", "dagger/uses_images.json", "dagger/uses_images_policies.json",
+])
 def test_the_pixel_pages_image_use_tables_are_the_ones_their_script_prints(results):
     """fig3-pick-place-pixels' tables of losses with own, shuffled and grey frames, against their JSON."""
     page = ROOT / "docs/results/fig3-pick-place-pixels"
