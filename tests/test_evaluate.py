@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -336,13 +337,15 @@ def test_a_new_simulator_is_one_task_class_and_one_registration(monkeypatch):
     assert not any(r.success for r in evaluate(task, spec, parse_dynamics("additive:x:=1"), 3, workers=0, slots=2))
 
 
-def test_a_pixel_run_is_swept_in_the_view_its_data_was_recorded_in(tmp_path):
+def test_a_pixel_run_is_swept_and_probed_in_the_view_its_data_was_recorded_in(tmp_path):
     """Collected from the ``workspace`` camera at 16 px, trained, swept with no task options: the sweep
-    renders what the policy learned from, and says so in sweep.json; --task-options still overrides it."""
-    from icadapt.config import CollectConfig, EvalConfig, TrainConfig
+    renders what the policy learned from, and says so in sweep.json; --task-options still overrides it.
+    `icadapt probe` does the same, and its teacher-forced windows carry the frames."""
+    from icadapt.config import CollectConfig, EvalConfig, ProbeConfig, TrainConfig
     from icadapt.data.collect import collect
     from icadapt.policy import PolicyConfig
     from icadapt.pretrained import save_pretrained, source_config
+    from icadapt.probe import run_probe
     from icadapt.sweep import run_eval
     from icadapt.training import train
 
@@ -368,3 +371,8 @@ def test_a_pixel_run_is_swept_in_the_view_its_data_was_recorded_in(tmp_path):
     assert sweep("as-recorded", short) == {**recorded, "obs_mode": "pixels", "max_episode_steps": 4}
     assert sweep("corner", short, "camera=corner") == {**recorded, "obs_mode": "pixels", "max_episode_steps": 4,
                                                        "camera": "corner"}
+
+    run_probe(ProbeConfig(run=run, task=PICK, out=tmp_path / "probe", grid="additive:x:-0.5..0.5:2", episodes=1,
+                          windows=4, steps=3, obs_mode="pixels", device="cpu"))
+    probed = json.loads((tmp_path / "probe" / "probe.json").read_text())["task_settings"]
+    assert probed == {**recorded, "obs_mode": "pixels"}

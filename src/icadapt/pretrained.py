@@ -97,8 +97,7 @@ def save_pretrained(source: str | Path | DiffusionPolicy, out: str | Path, *, sw
         "policy": policy.config.to_dict(),
         "shapes": {"action_dim": policy.action_dim, "state_dim": policy.state_dim,
                    "image_shape": None if policy.image_shape is None else list(policy.image_shape),
-                   "obs_keys": (["state"] if policy.config.uses_state else [])
-                   + (["pixels"] if policy.config.uses_pixels else []),
+                   "obs_keys": policy.config.obs_keys,
                    "task_settings": task_settings},
         **meta,
         "exported": {"icadapt_version": __version__, "git_commit": git_commit()},

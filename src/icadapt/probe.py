@@ -40,9 +40,10 @@ from icadapt.data.windows import WindowDataset
 from icadapt.device import resolve_device
 from icadapt.dynamics import parse_sweep
 from icadapt.envpool import Reply
-from icadapt.envs import ScriptedExpert, Task, make_task
+from icadapt.envs import ScriptedExpert, Task, make_task, parse_task_options
 from icadapt.errors import InputError
 from icadapt.fileio import atomic_path, write_text_atomic
+from icadapt.policies import PolicySpec
 from icadapt.records import EpisodeJob
 from icadapt.rollout import rollout
 
@@ -346,17 +347,18 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     policy = source.load(device=resolve_device(cfg.device))
     probe_dim(dynamics.spec)
     pc = policy.config
-    dataset = WindowDataset(read_episodes(data, obs_keys=["state"]), dynamics, pc.history, pc.horizon,
-                            drop_past_actions=pc.drop_past_actions, drop_past_obs=pc.drop_past_obs,
-                            action_scale=pc.action_scale)
-    task = make_task(cfg.task)
+    dataset = WindowDataset(read_episodes(data, obs_keys=pc.obs_keys), dynamics, pc.history, pc.horizon,
+                            pc.obs_keys, pc.drop_past_actions, pc.drop_past_obs, pc.action_scale)
+    # As icadapt eval does: the task as the run's data was recorded (a pixel policy, its camera).
+    settings = {**PolicySpec(str(cfg.run)).task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
+    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)
     tf = teacher_forced(policy, dataset, cfg.windows, cfg.steps, cfg.seed)
     cl = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
     report = ProbeReport(tf.implied, cl.implied, cl.estimator, cl.embedding, tf.estimator)
     out = Path(cfg.out) if cfg.out is not None else Path(cfg.run) / "probe"
     out.mkdir(parents=True, exist_ok=True)
-    record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "grid": cfg.grid,
-              "episodes": cfg.episodes, "windows": cfg.windows, "seed": cfg.seed}
+    record = {**report.to_dict(), "run": str(cfg.run), "task": cfg.task, "task_settings": task.settings(),
+              "grid": cfg.grid, "episodes": cfg.episodes, "windows": cfg.windows, "seed": cfg.seed}
     write_text_atomic(out / "probe.json", json.dumps(record, indent=2))
     plot_probe(report, out / "probe.png", title=f"{Path(cfg.run).name}: {report.summary()}")
     return report

@@ -255,7 +255,7 @@ def _train(cfg: TrainConfig, base_policy: PolicyConfig | None, accelerator: Acce
     task = _data_task(cfg.data, episodes.task, episodes.settings)
     policy_cfg = resolve_policy_config(cfg, has_pixels, base_policy, task.proprio_dims if task is not None else ())
     provenance = check_resumable(run_dir, cfg, policy_cfg) if resume_from is not None else None
-    obs_keys = (["state"] if policy_cfg.uses_state else []) + (["pixels"] if policy_cfg.uses_pixels else [])
+    obs_keys = policy_cfg.obs_keys
     dataset = WindowDataset(episodes, parse_dynamics(cfg.train_dynamics), policy_cfg.history, policy_cfg.horizon,
                             obs_keys, policy_cfg.drop_past_actions, policy_cfg.drop_past_obs, policy_cfg.action_scale)
     obs_shapes = dataset.obs_shapes

@@ -111,6 +111,9 @@ class ProbeConfig:
     windows: int = field(default=64, metadata={"help": "teacher-forced windows per step"})
     steps: int = field(default=30, metadata={"help": "steps since episode start to report"})
     seed: int = field(default=0, metadata={"help": "seed of windows, eps draws and episodes"})
+    obs_mode: str = field(default="state", metadata={"help": "state or pixels, as for icadapt eval"})
+    task_options: tuple[str, ...] = field(default=(), metadata={
+        "help": "the task's settings as KEY=VALUE (default: those the run's data was recorded with)"})
     device: str = field(default=AUTO, metadata={"help": DEVICE_HELP})
 
     def __post_init__(self) -> None:

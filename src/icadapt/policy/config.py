@@ -215,6 +215,11 @@ class PolicyConfig:
     def uses_state(self) -> bool:
         return self.obs_encoder == "state" or self.pixels_with_state
 
+    @property
+    def obs_keys(self) -> list[str]:
+        """The observation keys the policy reads, in the order its batches hold them."""
+        return (["state"] if self.uses_state else []) + (["pixels"] if self.uses_pixels else [])
+
     def replace(self, **changes: Any) -> PolicyConfig:
         return dataclasses.replace(self, **changes)
 

@@ -299,7 +299,7 @@ class DiffusionPolicy(nn.Module):
         self._episode_noise[slot] = torch.Generator().manual_seed(seed)
 
     def _obs_tensors(self, obs_batch: dict[str, np.ndarray | torch.Tensor]) -> dict[str, torch.Tensor]:
-        keys = (["state"] if self.config.uses_state else []) + (["pixels"] if self.config.uses_pixels else [])
+        keys = self.config.obs_keys
         missing = [k for k in keys if k not in obs_batch]
         if missing:
             raise MissingKeyError(f"observation batch lacks {missing}; it has {sorted(obs_batch)}")
