@@ -278,6 +278,7 @@ CASES = [
     Case("probe-dynamics-number", probe(), "train_dynamics",
          edit_json("run/config.json", lambda c: {**c, "train": {**c["train"], "train_dynamics": 5}})),
     Case("probe-data-missing", probe("--data", f"{W}/absent.hdf5"), "absent.hdf5"),
+    Case("probe-task-options", probe("--task-options", "camera"), "--task-options"),
     # report
     Case("report-missing", ("report", f"{W}/absent"), "absent"),
     Case("report-no-sweeps", ("report", f"{W}/run"), "run"),

@@ -344,14 +344,14 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     data = cfg.data or Path(run_cfg.require("data", "pass --data, the demonstrations to probe on"))
     run_cfg.require("train_dynamics", "the probe reads the dynamics the run was trained under")
     dynamics = run_cfg.train_dynamics
+    # As icadapt eval does: the task as the run's data was recorded (a pixel policy, its camera).
+    settings = {**PolicySpec(str(cfg.run)).task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
+    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)
     policy = source.load(device=resolve_device(cfg.device))
     probe_dim(dynamics.spec)
     pc = policy.config
     dataset = WindowDataset(read_episodes(data, obs_keys=pc.obs_keys), dynamics, pc.history, pc.horizon,
                             pc.obs_keys, pc.drop_past_actions, pc.drop_past_obs, pc.action_scale)
-    # As icadapt eval does: the task as the run's data was recorded (a pixel policy, its camera).
-    settings = {**PolicySpec(str(cfg.run)).task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)
     tf = teacher_forced(policy, dataset, cfg.windows, cfg.steps, cfg.seed)
     cl = closed_loop(task, policy, task.make_expert(), cfg.grid, cfg.episodes, cfg.steps, cfg.seed)
     report = ProbeReport(tf.implied, cl.implied, cl.estimator, cl.embedding, tf.estimator)
