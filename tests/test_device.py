@@ -15,7 +15,6 @@ import pytest
 import torch
 
 import icadapt.checkpoint
-import icadapt.sweep
 from icadapt.checkpoint import load_policy, save_checkpoint, write_run_config
 from icadapt.cli import main
 from icadapt.device import resolve_device
@@ -83,9 +82,6 @@ def outcomes(out: Path) -> list:
 
 
 def test_eval_runs_the_policy_on_its_device_and_a_sweep_resumes_on_another(run, tmp_path, monkeypatch, capsys, no_cuda):
-    # Six-step episodes: the CLI's task has Meta-World's own length, whose 500 steps would take a minute.
-    short = lambda name, **settings: make_task(name, **{**settings, "max_episode_steps": 6})  # noqa: E731
-    monkeypatch.setattr(icadapt.sweep, "make_task", short)
     real_load = icadapt.checkpoint.load_policy
     devices = []
 
@@ -96,7 +92,9 @@ def test_eval_runs_the_policy_on_its_device_and_a_sweep_resumes_on_another(run, 
     monkeypatch.setattr(icadapt.checkpoint, "load_policy", spy)
     out = tmp_path / "sweep"
     argv = ["eval", "--policy", str(run), "--task", TASK, "--sweep", "additive:x:-0.1..0.1:2", "--episodes", "2",
-            "--workers", "0", "--slots", "2", "--out", str(out), "--no-progress"]
+            "--workers", "0", "--slots", "2", "--out", str(out), "--no-progress",
+            # Six-step episodes: Meta-World's own length, 500 steps, would take a minute.
+            "--task-options", "max_episode_steps=6"]
     assert main([*argv, "--device", "cpu"]) == 0
     assert devices == [torch.device("cpu")]
     first = outcomes(out)

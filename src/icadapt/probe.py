@@ -40,10 +40,9 @@ from icadapt.data.windows import WindowDataset
 from icadapt.device import resolve_device
 from icadapt.dynamics import parse_sweep
 from icadapt.envpool import Reply
-from icadapt.envs import ScriptedExpert, Task, make_task, parse_task_options
+from icadapt.envs import ScriptedExpert, Task, task_as_recorded
 from icadapt.errors import InputError
 from icadapt.fileio import atomic_path, write_text_atomic
-from icadapt.policies import PolicySpec
 from icadapt.records import EpisodeJob
 from icadapt.rollout import rollout
 
@@ -345,8 +344,7 @@ def run_probe(cfg: ProbeConfig) -> ProbeReport:
     run_cfg.require("train_dynamics", "the probe reads the dynamics the run was trained under")
     dynamics = run_cfg.train_dynamics
     # As icadapt eval does: the task as the run's data was recorded (a pixel policy, its camera).
-    settings = {**PolicySpec(str(cfg.run)).task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)
+    task = task_as_recorded(cfg.task, cfg.obs_mode, run_cfg.shapes.task_settings, cfg.task_options)
     policy = source.load(device=resolve_device(cfg.device))
     probe_dim(dynamics.spec)
     pc = policy.config

@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 from icadapt.config import MAX_EPISODES, EvalConfig
 from icadapt.device import resolve_device
 from icadapt.dynamics import Dynamics, parse_dynamics, parse_grid
-from icadapt.envs import Task, make_task, parse_task_options
+from icadapt.envs import Task, make_task, task_as_recorded
 from icadapt.errors import InputError, StateError
 from icadapt.evaluate import record_videos
 from icadapt.executors import Executor, LocalExecutor, RayExecutor
@@ -299,8 +299,7 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
                         command_units=cfg.command_units, estimator_memory=cfg.estimator_memory,
                         estimator_fit=cfg.estimator_fit)
     # A run sees the task as its data was recorded (a pixel policy, its camera) unless --task-options says otherwise.
-    settings = {**policy.task_settings(cfg.task), **parse_task_options(cfg.task, cfg.task_options)}
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **settings)
+    task = task_as_recorded(cfg.task, cfg.obs_mode, policy.task_settings(cfg.task), cfg.task_options)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
     device = str(resolve_device(cfg.device))

@@ -37,7 +37,7 @@ from icadapt.data.episodes import Episode, EpisodeWriter, episode_from_steps, re
 from icadapt.data.filtering import remove_noops
 from icadapt.dynamics import Dynamics, NoDynamics, parse_dynamics
 from icadapt.envpool import Reply
-from icadapt.envs import EpisodeSeeded, Policy, ScriptedExpert, Task, make_task, parse_task_options
+from icadapt.envs import EpisodeSeeded, Policy, ScriptedExpert, Task, task_as_recorded
 from icadapt.errors import InputError, StateError
 from icadapt.progress import progress_bar
 from icadapt.provenance import record
@@ -217,10 +217,9 @@ def collect(cfg: CollectConfig) -> CollectReport:
     from icadapt.policies import PolicySpec
 
     spec = None if cfg.policy == "expert" else PolicySpec(source=cfg.policy)
-    options = parse_task_options(cfg.task, cfg.task_options)
-    if spec is not None:  # a run sees the camera and image size it was trained with, unless told otherwise
-        options = {**spec.task_settings(cfg.task), **options}
-    task = make_task(cfg.task, obs_mode=cfg.obs_mode, **options)
+    # A run sees the camera and image size it was trained with, unless told otherwise.
+    task = task_as_recorded(cfg.task, cfg.obs_mode, {} if spec is None else spec.task_settings(cfg.task),
+                            cfg.task_options)
     dynamics = parse_dynamics(cfg.dynamics)
     settings = {**task.settings(), "expert_noise": cfg.noise, "seed": cfg.seed, "drop_noops": cfg.drop_noops}
     if spec is not None or not isinstance(dynamics, NoDynamics):

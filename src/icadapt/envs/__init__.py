@@ -82,4 +82,12 @@ def parse_task_options(name: str, items: Sequence[str], where: str = "--task-opt
     return parse_key_values(items, hints, where, f"{sorted(hints)} for task {name!r}")
 
 
-__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "parse_task_options", "recorded_settings", "register_family", "task_families"]
+def task_as_recorded(name: str, obs_mode: str, recorded: Mapping[str, Any], options: Sequence[str] = ()) -> Task:
+    """Task ``name`` as a run's data was recorded (``recorded``: its settings, of which `recorded_settings`
+    keeps the camera and image size, for one), each ``KEY=VALUE`` of ``options`` (``--task-options``)
+    replacing its own setting: the task that ``collect --policy``, ``eval`` and ``probe`` run a policy in."""
+    options = parse_task_options(name, options)
+    return make_task(name, obs_mode=obs_mode, **{**recorded_settings(name, recorded), **options})
+
+
+__all__ = ["DynamicsAware", "EpisodeSeeded", "Policy", "ScriptedExpert", "Task", "make_task", "parse_task_options", "recorded_settings", "register_family", "task_as_recorded", "task_families"]
