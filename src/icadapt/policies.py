@@ -231,15 +231,14 @@ class PolicySpec:
         changed = _changed_options(self.options)
         return f"{base} + {self.adapter}" + (f" ({', '.join(changed)})" if changed else "")
 
-    def task_settings(self, task: str) -> dict[str, Any]:
-        """The settings of ``task`` that the run's data was recorded with (its camera and image size, for
-        one), which a sweep uses unless told otherwise; none for the expert and for runs that recorded none."""
+    def task_settings(self) -> dict[str, Any]:
+        """The task settings the run's data was recorded with, which `icadapt.envs.task_as_recorded` rebuilds
+        its task from; none for the expert and for runs that recorded none."""
         if self.is_expert or self.is_object:
             return {}
-        from icadapt.envs import recorded_settings
         from icadapt.pretrained import source_config
 
-        return recorded_settings(task, source_config(self.source).shapes.task_settings)
+        return dict(source_config(self.source).shapes.task_settings)
 
     def build(self, task: Task, device: str | torch.device = "cpu") -> Policy:
         """The policy, a run's on ``device`` (its observations come as numpy arrays from envs on the CPU,

@@ -299,7 +299,7 @@ def run_eval(cfg: EvalConfig) -> SweepResult:
                         command_units=cfg.command_units, estimator_memory=cfg.estimator_memory,
                         estimator_fit=cfg.estimator_fit)
     # A run sees the task as its data was recorded (a pixel policy, its camera) unless --task-options says otherwise.
-    task = task_as_recorded(cfg.task, cfg.obs_mode, policy.task_settings(cfg.task), cfg.task_options)
+    task = task_as_recorded(cfg.task, cfg.obs_mode, policy.task_settings(), cfg.task_options)
     spec = SweepSpec(task=task, policy=policy, grid=cfg.sweep, schedules=cfg.schedules, episodes=cfg.episodes,
                      seed=cfg.seed, traces=cfg.traces)
     device = str(resolve_device(cfg.device))

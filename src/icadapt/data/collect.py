@@ -218,8 +218,7 @@ def collect(cfg: CollectConfig) -> CollectReport:
 
     spec = None if cfg.policy == "expert" else PolicySpec(source=cfg.policy)
     # A run sees the camera and image size it was trained with, unless told otherwise.
-    task = task_as_recorded(cfg.task, cfg.obs_mode, {} if spec is None else spec.task_settings(cfg.task),
-                            cfg.task_options)
+    task = task_as_recorded(cfg.task, cfg.obs_mode, {} if spec is None else spec.task_settings(), cfg.task_options)
     dynamics = parse_dynamics(cfg.dynamics)
     settings = {**task.settings(), "expert_noise": cfg.noise, "seed": cfg.seed, "drop_noops": cfg.drop_noops}
     if spec is not None or not isinstance(dynamics, NoDynamics):
