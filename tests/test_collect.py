@@ -160,6 +160,25 @@ def test_dagger_collection_stores_what_the_simulator_executed_and_the_experts_la
         assert not np.allclose(ep.labels, ep.actions)
 
 
+def test_dagger_labels_with_the_experts_labeller_for_another_actor():
+    """`ScriptedExpert.for_actor` labels DAgger's steps (LIBERO's follows the grasp from the state); the actor acts."""
+    from icadapt.envs import make_task
+    from icadapt.envs.metaworld import MetaWorldExpert
+
+    task = make_task("metaworld/reach-v3", max_episode_steps=5)
+    labellers = []
+
+    class Labelled(MetaWorldExpert):
+        def for_actor(self):
+            labellers.append(MetaWorldExpert(task.env_name))
+            return labellers[-1]
+
+    actor = task.make_expert()
+    ((episode, result),) = expert_episodes(task, Labelled(task.env_name), [0], actor=actor)
+    assert len(labellers) == 1 and len(episode) == 5 and not result.error
+    np.testing.assert_allclose(episode.labels, episode.actions, atol=1e-6)  # both are the stateless reach expert
+
+
 def test_dagger_collection_refuses_noise_and_a_file_of_another_task(tmp_path):
     with pytest.raises(InputError, match="--noise applies to the scripted expert"):
         CollectConfig(task="metaworld/reach-v3", out=tmp_path / "x.hdf5", policy="runs/a", noise=0.1)

@@ -128,6 +128,34 @@ def test_expert_keeps_one_phase_per_env_slot(state_env):
         batched.select_action({"privileged": np.stack([observed[0]] * 3)})
 
 
+def test_the_expert_labelling_another_actor_reads_the_grasp_from_the_state(state_env):
+    """DAgger: where the actor carries the bowl, the labeller's own phase machine never grasped it."""
+    observed, actions, *_ = rollout(state_env, make_task(TASK).make_expert(), seed=0)
+    bowl_z = np.array([obs["privileged"][-6:-3][2] for obs in observed])
+    carried = int(np.argmax(bowl_z > bowl_z[0] + 0.04))
+    assert carried > 0 and actions[carried, 6] > 0 and actions[carried, 2] > 0, "the expert lifts the bowl it holds"
+    seen = [observed[0]["privileged"], observed[carried]["privileged"]]
+
+    def labels(expert):
+        expert.reset()
+        return [expert.clean_action({"privileged": p[None]})[0] for p in seen]
+
+    plain = make_task(TASK).make_expert()
+    follower = plain.for_actor()
+    assert follower.follow_state and not plain.follow_state
+    assert labels(plain)[1][6] < 0, "a machine that never grasped labels the carried bowl 'open'"
+    held = labels(follower)[1]
+    assert held[6] > 0 and held[2] > 0, "the follower labels it 'hold and lift'"
+    np.testing.assert_array_equal(labels(follower)[0], labels(plain)[0])  # before any grasp the two agree
+
+    start, carried_bowl = seen
+    for by, grasped in (([0.02, 0.0, -0.01], True), ([0.1, 0.0, 0.0], False)):  # another grasp on the rim; none
+        moved = carried_bowl.copy()
+        moved[:3] += by
+        seen = [start, moved]
+        assert (labels(follower)[1][6] > 0) == grasped, f"hand moved by {by} from the script's grasp"
+
+
 @pytest.mark.slow
 def test_pixels_mode_renders_upright_frames(state_env):
     import mujoco

@@ -92,7 +92,7 @@ class _Episodes:
     each episode from its steps: the executed actions and the expert's clean labels."""
 
     def __init__(self, expert: ScriptedExpert, actor: Policy | None = None, nominal: bool = True) -> None:
-        self.expert = expert
+        self.expert = expert if actor is None else expert.for_actor()
         self.actor = actor
         self.nominal = nominal  # no dynamics between the actions sent and the simulator
         self._labels = np.zeros((0, 0), np.float32)

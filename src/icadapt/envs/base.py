@@ -136,6 +136,10 @@ class ScriptedExpert(ABC):
     def reset(self, indices: Sequence[int] | None = None) -> None:
         """Stateless experts have nothing to forget."""
 
+    def for_actor(self) -> ScriptedExpert:
+        """This expert as the labeller of states another actor reaches (DAgger); a stateless one already is."""
+        return self
+
     def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(executed, label)``: the action to send and the clean expert action."""
         label = self.clean_action(obs).astype(np.float32)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -31,9 +32,11 @@ class PickPlaceRecipe:
     tol: float = 0.006
     close_steps: int = 12  # the fingers take about 9 steps to close on the rim
     lost: float = 0.03  # object this far from where the grasp held it: grasp again
+    lift_margin: float = 0.02  # object this far above where it rested, by the hand: held (`LiberoExpert.for_actor`)
+    grip_slack: float = 0.06  # how far from this script's grasp another actor's may hold the object
 
     def __post_init__(self) -> None:
-        for key in ("rim", "gain", "tol", "lost"):
+        for key in ("rim", "gain", "tol", "lost", "lift_margin", "grip_slack"):
             if getattr(self, key) <= 0:
                 raise InputError(f"PickPlaceRecipe for {self.obj!r}: {key} must be positive, got {getattr(self, key)}")
         if self.close_steps < 1:
@@ -54,15 +57,30 @@ class LiberoExpert(ScriptedExpert):
     It reads ``obs["privileged"]``: the state vector followed by the object's
     position and the place site's position. Position actions are
     ``clip(error / gain)``; orientation actions are zero (held).
+
+    With ``follow_state`` (`for_actor`) each step first reads a grasp from the
+    state: where another actor drives the arm, a machine advanced by reaching its
+    own targets would still be approaching while the actor carries the object,
+    and label "open the gripper" there. The actor's grasp, wherever on the rim
+    it holds, is then the one carried and placed.
     """
 
-    def __init__(self, recipe: PickPlaceRecipe, noise: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, recipe: PickPlaceRecipe, noise: float = 0.0, seed: int = 0, follow_state: bool = False) -> None:
         super().__init__(noise, seed)
         self.recipe = recipe
+        self.follow_state = follow_state
         self._phase: np.ndarray | None = None
         self._side = np.zeros(0)
         self._hold = np.zeros((0, 3))
         self._count = np.zeros(0, dtype=np.int64)
+        self._rest = np.zeros(0)
+        self._grip = np.zeros((0, 3))  # the actor's grasp (hand minus object) once followed; NaN before
+
+    def for_actor(self) -> LiberoExpert:
+        twin = copy.copy(self)
+        twin.follow_state = True
+        twin.reset()
+        return twin
 
     def reset(self, indices: Sequence[int] | None = None) -> None:
         if indices is None:
@@ -74,6 +92,7 @@ class LiberoExpert(ScriptedExpert):
         self._phase[idx] = APPROACH
         self._side[idx] = np.nan
         self._count[idx] = 0
+        self._grip[idx] = np.nan
 
     def _ensure_slots(self, n: int) -> None:
         if self._phase is None:
@@ -81,6 +100,8 @@ class LiberoExpert(ScriptedExpert):
             self._side = np.full(n, np.nan)
             self._hold = np.zeros((n, 3))
             self._count = np.zeros(n, dtype=np.int64)
+            self._rest = np.zeros(n)
+            self._grip = np.full((n, 3), np.nan)
         elif len(self._phase) != n:
             raise InputError(
                 f"expert holds phases for {len(self._phase)} env slots but got a batch of {n}; call reset()"
@@ -98,11 +119,16 @@ class LiberoExpert(ScriptedExpert):
         eef, obj, site = priv[0:3], priv[-6:-3], priv[-3:]
         if np.isnan(self._side[i]):
             self._side[i] = 1.0 if eef[1] >= obj[1] else -1.0
+            self._rest[i] = obj[2]
+        if self.follow_state:
+            self._follow_grasp(i, eef, obj)
         offset = np.array([0.0, self._side[i] * r.rim, r.grasp_height])  # hand minus object while held
         grasp = obj + offset
+        if not np.isnan(self._grip[i, 0]):
+            offset = self._grip[i]
         phase = self._phase[i]
         if phase in (LIFT, CARRY, LOWER) and np.linalg.norm(eef - obj - offset) > r.lost:
-            phase = APPROACH
+            phase, self._grip[i] = APPROACH, np.nan
         if phase == APPROACH:
             gripper, target = -1.0, grasp + np.array([0.0, 0.0, r.approach_height])
             if np.linalg.norm(target - eef) < 2 * r.tol:
@@ -136,3 +162,14 @@ class LiberoExpert(ScriptedExpert):
         action[:3] = np.clip((target - eef) / r.gain, -1.0, 1.0)
         action[6] = gripper
         return action
+
+    def _follow_grasp(self, i: int, eef: np.ndarray, obj: np.ndarray) -> None:
+        """Go on from the lift, with the actor's grasp, where the hand holds the object up before this machine grasped
+        it: the object is lifted and the hand within ``grip_slack`` of this script's grasp on either side."""
+        r = self.recipe
+        if self._phase[i] not in (APPROACH, DESCEND, CLOSE) or obj[2] < self._rest[i] + r.lift_margin:
+            return
+        for side in (self._side[i], -self._side[i]):
+            if np.linalg.norm(eef - obj - np.array([0.0, side * r.rim, r.grasp_height])) <= r.grip_slack:
+                self._side[i], self._hold[i], self._phase[i], self._grip[i] = side, eef, LIFT, eef - obj
+                return

@@ -1,0 +1,66 @@
+"""How the scripted expert labels a DAgger file's policy episodes where the policy carries the bowl.
+
+Replays each policy episode's stored states through two labellers, the expert as it labelled them
+(its own phase machine) and `LiberoExpert.for_actor` (which reads the grasp from the state), and
+counts the steps where the bowl is lifted by the hand (more than 3 cm above where it rested, within
+10 cm of the hand) that each labels "open the gripper". The file stores the state vector, not the
+place site's position, so another task object's position stands in for it: the phases before the
+carry, where the two labellers part, do not read it (`--check` episodes verify the replay against
+the stored labels). Usage: python relabel.py DAGGER.hdf5 --demos N --out relabel.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from icadapt.envs.libero.expert import EXPERT_RECIPES, LiberoExpert
+from icadapt.fileio import write_json_atomic
+
+RECIPE = EXPERT_RECIPES[("libero_90", 60)]
+BOWL = slice(8, 11)  # the first task object's position in LIBERO's state vector: the bowl of task #60
+STAND_IN_SITE = slice(15, 18)  # the second object's position
+
+
+def labels(expert: LiberoExpert, states: np.ndarray) -> np.ndarray:
+    expert.reset()
+    privileged = np.concatenate([states, states[:, BOWL], states[:, STAND_IN_SITE]], axis=1).astype(np.float64)
+    return np.stack([expert.clean_action({"privileged": p[None]})[0] for p in privileged])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("file")
+    parser.add_argument("--demos", type=int, required=True, help="how many leading episodes are demonstrations")
+    parser.add_argument("--check", type=int, default=10,
+                        help="policy episodes whose stored labels the replay must match")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    with h5py.File(args.file, "r") as f:
+        data = f["data"]
+        names = sorted(data, key=lambda k: int(k.split("_")[1]))[args.demos:]
+        episodes = [(data[k]["obs"]["state"][:], data[k]["labels"][:]) for k in names]
+    for states, stored in episodes[: args.check]:
+        if not np.allclose(labels(LiberoExpert(RECIPE), states), stored, atol=1e-4):
+            raise SystemExit(f"{args.file}: the replayed labels differ from the stored ones")
+    counts = {"own phase machine": [0, 0], "for_actor": [0, 0]}
+    for states, _ in episodes:
+        bowl = states[:, BOWL]
+        lifted = (bowl[:, 2] - bowl[0, 2] > 0.03) & (np.linalg.norm(states[:, :3] - bowl, axis=1) < 0.1)
+        labellers = (("own phase machine", LiberoExpert(RECIPE)), ("for_actor", LiberoExpert(RECIPE).for_actor()))
+        for name, expert in labellers:
+            opened = labels(expert, states)[:, 6] < 0
+            counts[name][0] += int((lifted & opened).sum())
+            counts[name][1] += int(lifted.sum())
+    result = {"file": Path(args.file).name, "policy_episodes": len(episodes), "checked_episodes": args.check,
+              "lifted_steps_labelled_open": {k: {"open": a, "lifted": b} for k, (a, b) in counts.items()}}
+    write_json_atomic(args.out, result)
+    print(json.dumps(result["lifted_steps_labelled_open"]))
+
+
+if __name__ == "__main__":
+    main()
