@@ -3,7 +3,8 @@
 Replays each policy episode's stored states through two labellers, the expert as it labelled them
 (its own phase machine) and `LiberoExpert.for_actor` (which reads the grasp from the state), and
 counts the steps where the bowl is lifted by the hand (more than 3 cm above where it rested, within
-10 cm of the hand) that each labels "open the gripper". The file stores the state vector, not the
+10 cm of the hand) that each labels "open the gripper", and the share of the stored labels (the
+demonstrations' and the policy episodes') that close the gripper. The file stores the state vector, not the
 place site's position, so another task object's position stands in for it: the phases before the
 carry, where the two labellers part, do not read it (`--check` episodes verify the replay against
 the stored labels). Usage: python relabel.py DAGGER.hdf5 --demos N --out relabel.json
@@ -42,21 +43,28 @@ def main() -> None:
     args = parser.parse_args()
     with h5py.File(args.file, "r") as f:
         data = f["data"]
-        names = sorted(data, key=lambda k: int(k.split("_")[1]))[args.demos:]
-        episodes = [(data[k]["obs"]["state"][:], data[k]["labels"][:]) for k in names]
+        names = sorted(data, key=lambda k: int(k.split("_")[1]))
+        demo_labels = np.concatenate([data[k]["labels"][:] for k in names[: args.demos]])
+        episodes = [(data[k]["obs"]["state"][:], data[k]["labels"][:]) for k in names[args.demos:]]
     for states, stored in episodes[: args.check]:
         if not np.allclose(labels(LiberoExpert(RECIPE), states), stored, atol=1e-4):
             raise SystemExit(f"{args.file}: the replayed labels differ from the stored ones")
     counts = {"own phase machine": [0, 0], "for_actor": [0, 0]}
+    lifting = 0
     for states, _ in episodes:
         bowl = states[:, BOWL]
         lifted = (bowl[:, 2] - bowl[0, 2] > 0.03) & (np.linalg.norm(states[:, :3] - bowl, axis=1) < 0.1)
+        lifting += int(lifted.any())
         labellers = (("own phase machine", LiberoExpert(RECIPE)), ("for_actor", LiberoExpert(RECIPE).for_actor()))
         for name, expert in labellers:
             opened = labels(expert, states)[:, 6] < 0
             counts[name][0] += int((lifted & opened).sum())
             counts[name][1] += int(lifted.sum())
+    stored = np.concatenate([labels_ for _, labels_ in episodes])
     result = {"file": Path(args.file).name, "policy_episodes": len(episodes), "checked_episodes": args.check,
+              "policy_episodes_that_lift_the_bowl": lifting,
+              "stored_labels_closing_the_gripper": {"demonstrations": float((demo_labels[:, 6] > 0).mean()),
+                                                    "policy_episodes": float((stored[:, 6] > 0).mean())},
               "lifted_steps_labelled_open": {k: {"open": a, "lifted": b} for k, (a, b) in counts.items()}}
     write_json_atomic(args.out, result)
     print(json.dumps(result["lifted_steps_labelled_open"]))
