@@ -16,9 +16,9 @@ import argparse
 import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 
+from icadapt.data.episodes import read_episodes
 from icadapt.envs.libero.expert import EXPERT_RECIPES, LiberoExpert
 from icadapt.fileio import write_json_atomic
 
@@ -41,21 +41,20 @@ def main() -> None:
                         help="policy episodes whose stored labels the replay must match")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    with h5py.File(args.file, "r") as f:
-        data = f["data"]
-        names = sorted(data, key=lambda k: int(k.split("_")[1]))
-        demo_labels = np.concatenate([data[k]["labels"][:] for k in names[: args.demos]])
-        episodes = [(data[k]["obs"]["state"][:], data[k]["labels"][:]) for k in names[args.demos:]]
+    read = read_episodes(args.file, obs_keys=["state"]).episodes  # the frames are not needed
+    targets = [ep.labels if ep.labels is not None else ep.actions for ep in read]  # as training reads them
+    demo_labels = np.concatenate(targets[: args.demos])
+    episodes = [(ep.obs["state"], target) for ep, target in zip(read[args.demos:], targets[args.demos:])]
     for states, stored in episodes[: args.check]:
         if not np.allclose(labels(LiberoExpert(RECIPE), states), stored, atol=1e-4):
             raise SystemExit(f"{args.file}: the replayed labels differ from the stored ones")
     counts = {"own phase machine": [0, 0], "for_actor": [0, 0]}
     lifting = 0
+    labellers = (("own phase machine", LiberoExpert(RECIPE)), ("for_actor", LiberoExpert(RECIPE).for_actor()))
     for states, _ in episodes:
         bowl = states[:, BOWL]
         lifted = (bowl[:, 2] - bowl[0, 2] > 0.03) & (np.linalg.norm(states[:, :3] - bowl, axis=1) < 0.1)
         lifting += int(lifted.any())
-        labellers = (("own phase machine", LiberoExpert(RECIPE)), ("for_actor", LiberoExpert(RECIPE).for_actor()))
         for name, expert in labellers:
             opened = labels(expert, states)[:, 6] < 0
             counts[name][0] += int((lifted & opened).sum())
